@@ -1,0 +1,1 @@
+"""Scenario configurations shipped with wbc-dcm (installed as ``wbc_dcm.scenarios``)."""

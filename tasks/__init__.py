@@ -1,0 +1,1 @@
+"""Task-stack configurations shipped with wbc-dcm (installed as ``wbc_dcm.tasks``)."""
