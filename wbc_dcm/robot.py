@@ -1,0 +1,545 @@
+"""Robot description: ``robot.toml`` -> :class:`RobotSpec` -> URDF text -> ``placo.HumanoidRobot``.
+
+A robot is a folder with a ``robot.toml`` (see ``robots/biped12/robot.toml`` for every key) that
+points at a URDF. Nothing here is robot specific: a new humanoid needs only a new ``robot.toml``.
+
+- The 12 leg joints are ordered left then right, each ``hip_yaw, hip_roll, hip_pitch, knee,
+  ankle_pitch, ankle_roll`` (:data:`KINDS`). Every other movable joint must be listed under
+  ``[locked]`` with its angle (rad); :func:`urdf_text` turns locked joints into fixed ones, so both
+  Pinocchio/PlaCo and MuJoCo see the same 18-DoF floating-base model.
+- Frames ``trunk``, ``left_foot``, ``right_foot`` (what ``placo.HumanoidRobot`` needs): the foot
+  frames sit at the sole centre, z up (normal out of the ground), x forward. A frame is an existing
+  URDF link, or a new massless link fixed to ``parent`` at ``xyz`` (m) / ``rpy`` (rad, URDF order).
+- Units SI; world z up, x forward, y left.
+
+Also here, once: the MuJoCo <-> Pinocchio state conventions (:func:`wxyz_to_xyzw`,
+:func:`xyzw_to_wxyz`, :class:`JointMap`). MuJoCo ``qpos`` = ``[x y z qw qx qy qz, joints...]``,
+Pinocchio ``q`` = ``[x y z qx qy qz qw, joints...]``; joints are matched by name. No MuJoCo import.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata
+import math
+import tomllib
+import xml.etree.ElementTree as ET
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError
+from .resources import data_dir
+
+KINDS = ("hip_yaw", "hip_roll", "hip_pitch", "knee", "ankle_pitch", "ankle_roll")
+FRAME_KEYS = ("trunk", "left_foot", "right_foot")
+ACTUATOR_KEYS = ("kp", "kv", "force_limit", "armature", "damping")
+_TOP_KEYS = {"name", "urdf", "mesh_dir", "com_height", "sole_size", "legs", "frames", "locked", "standing", "actuators"}
+
+
+@dataclass(frozen=True)
+class FrameSpec:
+    """Frame ``name`` fixed to URDF link ``parent`` at ``xyz`` (m), ``rpy`` (rad); ``added`` if new."""
+
+    name: str
+    parent: str
+    xyz: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    rpy: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    added: bool = False
+
+
+@dataclass(frozen=True)
+class ActuatorSpec:
+    """Position servo of one joint: kp (N m/rad), kv (N m s/rad), force_limit (N m), armature
+    (kg m^2), passive damping (N m s/rad)."""
+
+    kp: float
+    kv: float
+    force_limit: float
+    armature: float
+    damping: float
+
+
+@dataclass(frozen=True)
+class JointLimits:
+    """URDF limits of one joint: lower/upper (rad), velocity (rad/s), effort (N m)."""
+
+    lower: float
+    upper: float
+    velocity: float
+    effort: float
+
+
+@dataclass(frozen=True)
+class RobotSpec:
+    """Everything the controller and the plant need to know about one robot, validated."""
+
+    name: str
+    toml_path: Path
+    urdf_path: Path
+    mesh_dir: Path  # directory that ``package://`` URIs (and placo's model_directory) resolve in
+    leg_joints: tuple[str, ...]  # 12 names: left 6 then right 6, hip_yaw .. ankle_roll
+    frames: dict[str, FrameSpec]  # keys "trunk", "left_foot", "right_foot"
+    sole_size: tuple[float, float]  # (length_x, width_y), m
+    com_height: float  # nominal CoM height above the soles, m
+    locked: dict[str, float] = field(default_factory=dict)  # joint -> angle (rad)
+    standing: dict[str, float] = field(default_factory=dict)  # leg joint -> angle (rad), all 12
+    actuators: dict[str, ActuatorSpec] = field(default_factory=dict)  # leg joint -> servo
+    limits: dict[str, JointLimits] = field(default_factory=dict)  # leg joint -> URDF limits
+
+    def kind(self, joint: str) -> str:
+        """``"hip_yaw"`` ... ``"ankle_roll"`` for a leg joint."""
+        return KINDS[self.leg_joints.index(joint) % 6]
+
+
+# ---- loading ----------------------------------------------------------------------------------
+
+
+def _fail(toml: Path, key: str, why: str) -> ConfigError:
+    return ConfigError(f"{toml}: [{key}] {why}")
+
+
+def _num(toml, key, value) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise _fail(toml, key, f"must be a finite number, got {value!r}")
+    return float(value)
+
+
+def _vec(toml, key, value, n) -> tuple[float, ...]:
+    if not isinstance(value, list) or len(value) != n:
+        raise _fail(toml, key, f"must be a list of {n} numbers, got {value!r}")
+    return tuple(_num(toml, key, v) for v in value)
+
+
+def _table(toml, key, value) -> dict:
+    if not isinstance(value, dict):
+        raise _fail(toml, key, f"must be a table, got {type(value).__name__}")
+    return value
+
+
+def package_data_dir(package: str) -> Path:
+    """``<prefix>/share/<package>`` of an installed (cmeel-style) distribution, from its file list."""
+    try:
+        dist = importlib.metadata.distribution(package)
+    except importlib.metadata.PackageNotFoundError:
+        raise ConfigError(f"package {package!r} is not installed") from None
+    for f in dist.files or ():
+        parts = f.parts
+        for i in range(len(parts) - 1):
+            if parts[i] == "share" and parts[i + 1] == package:
+                return Path(dist.locate_file(Path(*parts[: i + 2])))
+    raise ConfigError(f"package {package!r} has no share/{package} data folder")
+
+
+def _find_toml(name_or_path: str | Path) -> Path:
+    p = Path(name_or_path)
+    if isinstance(name_or_path, Path) or p.suffix == ".toml" or len(p.parts) > 1 or p.exists():
+        p = p / "robot.toml" if p.is_dir() else p
+        if not p.is_file():
+            raise ConfigError(f"robot file {p} not found")
+        return p.resolve()
+    p = data_dir("robots") / str(name_or_path) / "robot.toml"
+    if not p.is_file():
+        raise ConfigError(f"unknown robot {str(name_or_path)!r} (known: {', '.join(list_robots())})")
+    return p
+
+
+def _parse_urdf(toml: Path, path: Path) -> ET.Element:
+    try:
+        return ET.parse(path).getroot()
+    except (OSError, ET.ParseError) as e:
+        raise _fail(toml, "urdf", f"cannot read URDF {path}: {e}") from None
+
+
+def _urdf_limits(j: ET.Element) -> JointLimits:
+    lim = j.find("limit")
+    get = (lambda k, d: float(lim.get(k, d))) if lim is not None else (lambda k, d: float(d))
+    return JointLimits(get("lower", -math.pi), get("upper", math.pi), get("velocity", 10.0), get("effort", 0.0))
+
+
+def load_robot(name_or_path: str | Path) -> RobotSpec:
+    """Load and validate a robot: a shipped name (``"biped12"``), a folder, or a ``robot.toml``.
+
+    Raises :class:`ConfigError` with one line naming the file and the key at fault.
+    """
+    toml = _find_toml(name_or_path)
+    try:
+        raw = tomllib.loads(toml.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"{toml}: not valid TOML: {e}") from None
+    unknown = set(raw) - _TOP_KEYS
+    if unknown:
+        raise _fail(toml, sorted(unknown)[0], f"unknown key (allowed: {', '.join(sorted(_TOP_KEYS))})")
+    name = raw.get("name", toml.parent.name)
+    if not isinstance(name, str) or not name:
+        raise _fail(toml, "name", f"must be a non-empty string, got {name!r}")
+
+    # URDF and mesh folder
+    u = raw.get("urdf")
+    if isinstance(u, str):
+        urdf_path, default_mesh = (toml.parent / u).resolve(), None
+    elif isinstance(u, dict) and isinstance(u.get("package"), str) and isinstance(u.get("path"), str):
+        try:
+            share = package_data_dir(u["package"])
+        except ConfigError as e:
+            raise _fail(toml, "urdf.package", str(e)) from None
+        urdf_path, default_mesh = share / u["path"], share.parent
+    else:
+        raise _fail(toml, "urdf", f'must be a path or {{package = "...", path = "..."}}, got {u!r}')
+    if not urdf_path.is_file():
+        raise _fail(toml, "urdf", f"URDF {urdf_path} not found")
+    md = raw.get("mesh_dir")
+    if md is not None and not isinstance(md, str):
+        raise _fail(toml, "mesh_dir", f"must be a path string, got {md!r}")
+    mesh_dir = (toml.parent / md).resolve() if md is not None else (default_mesh or urdf_path.parent)
+    if not mesh_dir.is_dir():
+        raise _fail(toml, "mesh_dir", f"folder {mesh_dir} not found")
+
+    root = _parse_urdf(toml, urdf_path)
+    links = {e.get("name") for e in root.findall("link")}
+    joints = {e.get("name"): e for e in root.findall("joint")}
+    movable = {n for n, e in joints.items() if e.get("type") not in ("fixed", "floating", "planar")}
+
+    # legs
+    legs = _table(toml, "legs", raw.get("legs"))
+    leg_joints: list[str] = []
+    for side in ("left", "right"):
+        names = legs.get(side)
+        if not isinstance(names, list) or len(names) != 6 or not all(isinstance(n, str) for n in names):
+            raise _fail(toml, f"legs.{side}", f"must list 6 joint names ({', '.join(KINDS)}), got {names!r}")
+        for n in names:
+            if n not in movable:
+                raise _fail(toml, f"legs.{side}", f"joint {n!r} is not a movable joint of {urdf_path.name}")
+        leg_joints += names
+    if len(set(leg_joints)) != 12:
+        raise _fail(toml, "legs", "the 12 leg joints must be distinct")
+
+    # locked joints: exactly the movable joints that are not leg joints
+    locked_raw = _table(toml, "locked", raw.get("locked", {}))
+    locked = {}
+    for n, a in locked_raw.items():
+        if n not in movable or n in leg_joints:
+            raise _fail(toml, f"locked.{n}", f"is not a non-leg movable joint of {urdf_path.name}")
+        locked[n] = _num(toml, f"locked.{n}", a)
+    free = movable - set(leg_joints) - set(locked)
+    if free:
+        raise _fail(toml, "locked", f"joint {sorted(free)[0]!r} is neither a leg joint nor locked ({len(free)} such)")
+
+    # frames
+    ftab = _table(toml, "frames", raw.get("frames"))
+    frames = {}
+    for key in FRAME_KEYS:
+        f = ftab.get(key)
+        where = f"frames.{key}"
+        if f is None:
+            raise _fail(toml, where, "missing (an existing link, or {parent = link, xyz = [...], rpy = [...]})")
+        if isinstance(f, str):
+            parent, xyz, rpy = f, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
+        elif isinstance(f, dict) and isinstance(f.get("parent"), str):
+            parent = f["parent"]
+            xyz = _vec(toml, where + ".xyz", f.get("xyz", [0, 0, 0]), 3)
+            rpy = _vec(toml, where + ".rpy", f.get("rpy", [0, 0, 0]), 3)
+        else:
+            raise _fail(toml, where, f"must be a link name or a table with 'parent', got {f!r}")
+        if parent not in links:
+            raise _fail(toml, where, f"link {parent!r} not found in {urdf_path.name}")
+        added = parent != key or xyz != (0.0, 0.0, 0.0) or rpy != (0.0, 0.0, 0.0)
+        if added and key in links:
+            raise _fail(toml, where, f"{urdf_path.name} already has a link {key!r}; name it directly")
+        frames[key] = FrameSpec(key, parent, xyz, rpy, added)
+
+    sole = _vec(toml, "sole_size", raw.get("sole_size"), 2)
+    com_height = _num(toml, "com_height", raw.get("com_height"))
+    if not (sole[0] > 0 and sole[1] > 0):
+        raise _fail(toml, "sole_size", f"must be positive, got {list(sole)}")
+    if not com_height > 0:
+        raise _fail(toml, "com_height", f"must be positive, got {com_height}")
+
+    limits = {n: _urdf_limits(joints[n]) for n in leg_joints}
+    standing = {n: 0.0 for n in leg_joints}
+    for n, a in _table(toml, "standing", raw.get("standing", {})).items():
+        if n not in standing:
+            raise _fail(toml, f"standing.{n}", "is not a leg joint")
+        standing[n] = _num(toml, f"standing.{n}", a)
+        if not limits[n].lower <= standing[n] <= limits[n].upper:
+            raise _fail(toml, f"standing.{n}", f"{standing[n]} outside the URDF limits [{limits[n].lower}, {limits[n].upper}]")
+
+    actuators = _actuators(toml, _table(toml, "actuators", raw.get("actuators", {})), leg_joints, limits)
+    return RobotSpec(name, toml, urdf_path, mesh_dir, tuple(leg_joints), frames, (sole[0], sole[1]), com_height,
+                     locked, standing, actuators, limits)
+
+
+def _actuators(toml, tab, leg_joints, limits) -> dict[str, ActuatorSpec]:
+    """Resolve defaults <- ``[actuators.kind.<kind>]`` <- ``[actuators.joint.<name>]`` per leg joint."""
+    base = {"kp": 3000.0, "kv": 100.0, "armature": 0.0, "damping": 0.0}
+    for k, v in tab.items():
+        if k in ACTUATOR_KEYS:
+            base[k] = _num(toml, f"actuators.{k}", v)
+        elif k not in ("kind", "joint"):
+            raise _fail(toml, f"actuators.{k}", f"unknown key (allowed: {', '.join(ACTUATOR_KEYS)}, kind, joint)")
+    kinds = _table(toml, "actuators.kind", tab.get("kind", {}))
+    per_joint = _table(toml, "actuators.joint", tab.get("joint", {}))
+    for k in kinds:
+        if k not in KINDS:
+            raise _fail(toml, f"actuators.kind.{k}", f"unknown kind (allowed: {', '.join(KINDS)})")
+    for n in per_joint:
+        if n not in leg_joints:
+            raise _fail(toml, f"actuators.joint.{n}", "is not a leg joint")
+    out = {}
+    for i, n in enumerate(leg_joints):
+        vals = dict(base)
+        for where, t in ((f"actuators.kind.{KINDS[i % 6]}", kinds.get(KINDS[i % 6], {})), (f"actuators.joint.{n}", per_joint.get(n, {}))):
+            for k, v in _table(toml, where, t).items():
+                if k not in ACTUATOR_KEYS:
+                    raise _fail(toml, f"{where}.{k}", f"unknown key (allowed: {', '.join(ACTUATOR_KEYS)})")
+                vals[k] = _num(toml, f"{where}.{k}", v)
+        vals.setdefault("force_limit", limits[n].effort)
+        if not vals["force_limit"] > 0:
+            raise _fail(toml, f"actuators.joint.{n}.force_limit", "must be positive (the URDF has no effort limit)")
+        out[n] = ActuatorSpec(**vals)
+    return out
+
+
+def list_robots() -> list[str]:
+    """Names of the shipped robots (folders of ``data_dir("robots")`` with a ``robot.toml``)."""
+    return sorted(p.parent.name for p in data_dir("robots").glob("*/robot.toml"))
+
+
+# ---- URDF text ----------------------------------------------------------------------------------
+
+
+def _rpy_to_R(rpy) -> np.ndarray:
+    r, p, y = rpy
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
+                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
+                     [-sp, cp * sr, cp * cr]])
+
+
+def _R_to_rpy(R) -> tuple[float, float, float]:
+    p = math.atan2(-R[2, 0], math.hypot(R[0, 0], R[1, 0]))
+    return math.atan2(R[2, 1], R[2, 2]), p, math.atan2(R[1, 0], R[0, 0])
+
+
+def _axis_angle(axis, a) -> np.ndarray:
+    k = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K
+
+
+def _fmt(v) -> str:
+    return " ".join(repr(float(x)) for x in v)
+
+
+def urdf_text(spec: RobotSpec, resolve_meshes: bool = False) -> str:
+    """The URDF as both models load it: locked joints fixed at their angle, missing frames added.
+
+    A locked revolute joint becomes a fixed joint whose origin includes the rotation by its angle;
+    a locked prismatic joint, the translation. Added frames are massless links on fixed joints named
+    ``<frame>_fixed``. With ``resolve_meshes``, ``package://`` and relative mesh file names become
+    absolute paths (for loaders without a package path, e.g. MuJoCo).
+    """
+    root = _parse_urdf(spec.toml_path, spec.urdf_path)
+    for j in root.findall("joint"):
+        name = j.get("name")
+        if name not in spec.locked:
+            continue
+        o = j.find("origin")
+        if o is None:
+            o = ET.SubElement(j, "origin")
+        xyz = np.array([float(x) for x in o.get("xyz", "0 0 0").split()])
+        R = _rpy_to_R([float(x) for x in o.get("rpy", "0 0 0").split()])
+        ax = j.find("axis")
+        axis = [float(x) for x in ax.get("xyz", "1 0 0").split()] if ax is not None else [1.0, 0.0, 0.0]
+        if j.get("type") == "prismatic":
+            xyz = xyz + R @ (np.asarray(axis) / np.linalg.norm(axis) * spec.locked[name])
+        else:
+            R = R @ _axis_angle(axis, spec.locked[name])
+        o.set("xyz", _fmt(xyz))
+        o.set("rpy", _fmt(_R_to_rpy(R)))
+        j.set("type", "fixed")
+        for tag in ("axis", "limit", "mimic", "dynamics", "safety_controller", "calibration"):
+            for e in j.findall(tag):
+                j.remove(e)
+    for f in spec.frames.values():
+        if f.added:
+            ET.SubElement(root, "link", name=f.name)
+            j = ET.SubElement(root, "joint", name=f"{f.name}_fixed", type="fixed")
+            ET.SubElement(j, "parent", link=f.parent)
+            ET.SubElement(j, "child", link=f.name)
+            ET.SubElement(j, "origin", xyz=_fmt(f.xyz), rpy=_fmt(f.rpy))
+    if resolve_meshes:
+        for m in root.iter("mesh"):
+            fn = m.get("filename", "")
+            if fn.startswith("package://"):
+                m.set("filename", str(spec.mesh_dir / fn[len("package://"):]))
+            elif not fn.startswith("/"):
+                m.set("filename", str(spec.urdf_path.parent / fn))
+    return ET.tostring(root, encoding="unicode")
+
+
+# ---- PlaCo / Pinocchio --------------------------------------------------------------------------
+
+
+def build_placo(spec: RobotSpec, collisions: bool = False):
+    """``placo.HumanoidRobot`` of ``spec`` in its standing posture, soles flat on z = 0.
+
+    The floating base is placed so that the left sole is level (world-aligned) at z = 0 and the
+    midpoint of the two sole centres is at x = y = 0. Raises ConfigError if the standing posture
+    does not put both soles level on the ground (within 2 mm / 0.02 rad).
+    """
+    import placo
+
+    flags = 0 if collisions else placo.Flags.ignore_collisions
+    robot = placo.HumanoidRobot(str(spec.mesh_dir), flags, urdf_text(spec))
+    for n, a in spec.standing.items():
+        robot.set_joint(n, a)
+    robot.update_kinematics()
+    T_lr = np.linalg.inv(robot.get_T_world_frame("left_foot")) @ robot.get_T_world_frame("right_foot")
+    T = np.eye(4)
+    T[:2, 3] = -0.5 * T_lr[:2, 3]
+    robot.set_T_world_frame("left_foot", T)
+    robot.update_kinematics()
+    Tr = robot.get_T_world_frame("right_foot")
+    if abs(Tr[2, 3]) > 2e-3 or Tr[2, 2] < math.cos(0.02):
+        raise _fail(spec.toml_path, "standing", f"the right sole is not level with the left one (z {Tr[2, 3]:.4f} m)")
+    return robot
+
+
+def pin_model(spec: RobotSpec):
+    """Plain ``pinocchio.Model`` with a free-flyer root, from :func:`urdf_text` (no meshes)."""
+    import pinocchio as pin
+
+    return pin.buildModelFromXML(urdf_text(spec), pin.JointModelFreeFlyer())
+
+
+def _standing_q(spec: RobotSpec, model) -> np.ndarray:
+    import pinocchio as pin
+
+    q = pin.neutral(model)
+    for n, a in spec.standing.items():
+        q[model.joints[model.getJointId(n)].idx_q] = a
+    return q
+
+
+def leg_lengths(spec: RobotSpec, model=None) -> tuple[float, float]:
+    """(thigh, shank) in m: distance hip-pitch -> knee and knee -> ankle-pitch joint origins."""
+    import pinocchio as pin
+
+    model = model if model is not None else pin_model(spec)
+    data = model.createData()
+    pin.forwardKinematics(model, data, pin.neutral(model))
+    p = [data.oMi[model.getJointId(spec.leg_joints[i])].translation for i in (2, 3, 4)]
+    return float(np.linalg.norm(p[1] - p[0])), float(np.linalg.norm(p[2] - p[1]))
+
+
+def standing_com_height(spec: RobotSpec, model=None) -> float:
+    """CoM height above the mean sole height at the standing posture (m)."""
+    import pinocchio as pin
+
+    model = model if model is not None else pin_model(spec)
+    data = model.createData()
+    q = _standing_q(spec, model)
+    c = pin.centerOfMass(model, data, q)
+    pin.updateFramePlacements(model, data)
+    z = np.mean([data.oMf[model.getFrameId(f)].translation[2] for f in ("left_foot", "right_foot")])
+    return float(c[2] - z)
+
+
+def robots_report() -> str:
+    """Table of the shipped robots: name, DoF, mass, thigh/shank, nominal and standing CoM height.
+
+    Loads and validates every ``robot.toml`` (raises ConfigError on a bad one).
+    """
+    import pinocchio as pin
+
+    rows = [("robot", "DoF", "mass kg", "thigh m", "shank m", "com_height m", "standing CoM m")]
+    for name in list_robots():
+        spec = load_robot(name)
+        model = pin_model(spec)
+        thigh, shank = leg_lengths(spec, model)
+        rows.append((name, str(model.nv - 6), f"{pin.computeTotalMass(model):.2f}", f"{thigh:.3f}", f"{shank:.3f}",
+                     f"{spec.com_height:.3f}", f"{standing_com_height(spec, model):.4f}"))
+    widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
+
+
+# ---- MuJoCo <-> Pinocchio state conventions (the one place) --------------------------------------
+
+
+def wxyz_to_xyzw(q) -> np.ndarray:
+    """MuJoCo quaternion ``[w x y z]`` -> Pinocchio/Eigen ``[x y z w]``."""
+    q = np.asarray(q, float)
+    return np.array([q[1], q[2], q[3], q[0]])
+
+
+def xyzw_to_wxyz(q) -> np.ndarray:
+    """Pinocchio/Eigen quaternion ``[x y z w]`` -> MuJoCo ``[w x y z]``."""
+    q = np.asarray(q, float)
+    return np.array([q[3], q[0], q[1], q[2]])
+
+
+def _quat_xyzw_to_R(q) -> np.ndarray:
+    x, y, z, w = np.asarray(q, float) / np.linalg.norm(q)
+    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
+
+
+@dataclass(frozen=True)
+class JointMap:
+    """Maps a MuJoCo state (free joint first) to a Pinocchio one and back, joints by name.
+
+    Free joint: MuJoCo ``qpos[:7] = [p, qw qx qy qz]``, ``qvel[:6] = [v (world), w (body)]``;
+    Pinocchio ``q[:7] = [p, qx qy qz qw]``, ``v[:6] = [v (body), w (body)]``.
+    """
+
+    names: tuple[str, ...]
+    mj_q: np.ndarray  # qpos address of each named joint
+    mj_v: np.ndarray  # qvel (dof) address
+    pin_q: np.ndarray  # Pinocchio idx_q
+    pin_v: np.ndarray  # Pinocchio idx_v
+    mj_nq: int
+    mj_nv: int
+    pin_nq: int
+    pin_nv: int
+
+    @classmethod
+    def build(cls, names, mj_qpos_adr: dict, mj_dof_adr: dict, mj_nq: int, mj_nv: int, model) -> "JointMap":
+        """``mj_*_adr``: joint name -> address in MuJoCo; ``model``: ``pinocchio.Model``."""
+        ids = [model.getJointId(n) for n in names]
+        if any(i >= model.njoints for i in ids):
+            raise ConfigError(f"joint {names[ids.index(max(ids))]!r} missing from the Pinocchio model")
+        return cls(tuple(names), np.array([mj_qpos_adr[n] for n in names]), np.array([mj_dof_adr[n] for n in names]),
+                   np.array([model.joints[i].idx_q for i in ids]), np.array([model.joints[i].idx_v for i in ids]),
+                   mj_nq, mj_nv, model.nq, model.nv)
+
+    def mj_qpos_to_pin_q(self, qpos) -> np.ndarray:
+        qpos = np.asarray(qpos, float)
+        q = np.zeros(self.pin_nq)
+        q[:3], q[3:7] = qpos[:3], wxyz_to_xyzw(qpos[3:7])
+        q[self.pin_q] = qpos[self.mj_q]
+        return q
+
+    def pin_q_to_mj_qpos(self, q) -> np.ndarray:
+        q = np.asarray(q, float)
+        qpos = np.zeros(self.mj_nq)
+        qpos[:3], qpos[3:7] = q[:3], xyzw_to_wxyz(q[3:7])
+        qpos[self.mj_q] = q[self.pin_q]
+        return qpos
+
+    def mj_qvel_to_pin_v(self, qpos, qvel) -> np.ndarray:
+        qvel = np.asarray(qvel, float)
+        R = _quat_xyzw_to_R(wxyz_to_xyzw(np.asarray(qpos, float)[3:7]))
+        v = np.zeros(self.pin_nv)
+        v[:3], v[3:6] = R.T @ qvel[:3], qvel[3:6]
+        v[self.pin_v] = qvel[self.mj_v]
+        return v
+
+    def pin_v_to_mj_qvel(self, q, v) -> np.ndarray:
+        v = np.asarray(v, float)
+        R = _quat_xyzw_to_R(np.asarray(q, float)[3:7])
+        qvel = np.zeros(self.mj_nv)
+        qvel[:3], qvel[3:6] = R @ v[:3], v[3:6]
+        qvel[self.mj_v] = v[self.pin_v]
+        return qvel
