@@ -1,0 +1,368 @@
+"""DCM reference: backward recursion of the exponential solution (eqs. 8-10) + Hermite DSP (eqs. 12-14).
+
+Given per-step CoP references ``r_i`` and step durations ``t_i^step`` (instant-transfer model, see
+:mod:`wbc_dcm.footsteps`):
+
+- end-of-step DCMs by the backward recursion of eq. 9::
+
+      xi_eos[M-1] = xi_eos[M-2] = r[M-1]              (the plan ends standing on r[M-1])
+      xi_eos[i-1] = r[i] + exp(-omega t_i^step) (xi_eos[i] - r[i])
+
+- in single support, eq. 10: ``xi(t) = r_i + exp(omega (t - step_t1[i])) (xi_eos[i] - r_i)``;
+- in each double-support window ``[t_a, t_b]`` straddling a step boundary, the cubic Hermite segment
+  of eqs. 12-14 matching position and velocity of eq. 10 at both ends, so the DCM is C1 and the CoP
+  ``p = xi - xi_dot / omega`` (eq. 11) is continuous (no instant transfer). The first window starts
+  at rest (``xi = r_0``, ``xi_dot = 0``);
+- the CoM from ``c_dot = omega (xi - c)``, in closed form.
+
+Everything is evaluated in closed form at any time ``t`` (scalars or arrays). Internally the time
+line is cut into pieces on which ``xi(t) = P(t - t_s) + d exp(omega (t - T))`` with ``P`` a cubic:
+exponential pieces have ``P = r``, Hermite pieces ``d = 0``. On such a piece the CoM is
+``c = P - P'/w + P''/w^2 - P'''/w^3 + d/2 exp(w (t - T)) + K exp(-w (t - t_s))`` with ``K`` from
+continuity, so the CoM is exact too.
+
+:func:`replan` rebuilds the reference from the current time, the measured DCM and the (possibly
+adapted) remaining CoPs and durations: the recursion above, plus the measured offset
+``xi_meas - xi_plan(t)`` fading out with a Hermite weight (1 at ``t``, 0 with zero slope after
+``converge`` seconds). From the plan's own state it reproduces the plan exactly.
+
+Units SI, world x-y; arrays ``(K, 2)``.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .errors import PlanError
+
+@dataclass
+class DcmPlan:
+    """A DCM / CoP / CoM reference in closed form. Build it with :func:`plan_dcm` or :func:`replan`.
+
+    Attributes (M steps, B blend windows, S pieces):
+        omega: LIPM natural frequency (1/s).
+        cops: (M, 2) CoP reference ``r_i`` of each step (eq. 9).
+        step_t0, step_t1: (M,) start and end of each step, ``inf`` for the last.
+        xi_eos: (M, 2) end-of-step DCM (eq. 9).
+        blend: (B, 2) the DSP windows shaped by eqs. 12-14.
+    """
+
+    omega: float
+    cops: np.ndarray
+    step_t0: np.ndarray
+    step_t1: np.ndarray
+    xi_eos: np.ndarray
+    blend: np.ndarray
+    _ts: np.ndarray  # (S,) piece start times
+    _poly: np.ndarray  # (S, 4, 2) cubic coefficients in tau = t - ts
+    _d: np.ndarray  # (S, 2) exponential amplitude
+    _T: np.ndarray  # (S,) exponential reference time
+    _K: np.ndarray | None = None  # (S, 2) CoM homogeneous term, None if no CoM initial state
+    _off: tuple | None = None  # (t0, Tc, delta (2,)): measured offset fading out (replan)
+
+    # -- evaluation ------------------------------------------------------------------------
+    def _piece(self, t: np.ndarray) -> np.ndarray:
+        return np.clip(np.searchsorted(self._ts, t, side="right") - 1, 0, len(self._ts) - 1)
+
+    def dcm(self, t) -> tuple[np.ndarray, np.ndarray]:
+        """DCM ``xi`` and its rate ``xi_dot`` at time(s) ``t``: arrays (2,) or (K, 2)."""
+        ta = np.asarray(t, dtype=float)
+        tt = np.atleast_1d(ta)
+        j = self._piece(tt)
+        tau = (tt - self._ts[j])[:, None]
+        c = self._poly[j]
+        w = self.omega
+        e = np.exp(w * (tt - self._T[j]))[:, None] * self._d[j]
+        xi = ((c[:, 0] * tau + c[:, 1]) * tau + c[:, 2]) * tau + c[:, 3] + e
+        xid = (3 * c[:, 0] * tau + 2 * c[:, 1]) * tau + c[:, 2] + w * e
+        if self._off is not None:
+            h, hd, _ = self._fade(tt)
+            xi = xi + h[:, None] * self._off[2]
+            xid = xid + hd[:, None] * self._off[2]
+        if ta.ndim == 0:
+            return xi[0], xid[0]
+        return xi, xid
+
+    def cop(self, t) -> np.ndarray:
+        """CoP reference ``p = xi - xi_dot / omega`` (eq. 11)."""
+        xi, xid = self.dcm(t)
+        return xi - xid / self.omega
+
+    def com(self, t) -> tuple[np.ndarray, np.ndarray]:
+        """CoM position and velocity (x-y) from ``c_dot = omega (xi - c)`` in closed form."""
+        if self._K is None:
+            raise PlanError("this plan was replanned without a CoM state: pass com= to replan()")
+        ta = np.asarray(t, dtype=float)
+        tt = np.atleast_1d(ta)
+        j = self._piece(tt)
+        c = self._com_particular(j, tt) + np.exp(-self.omega * (tt - self._ts[j]))[:, None] * self._K[j]
+        if self._off is not None:
+            c = c + self._fade(tt)[2][:, None] * self._off[2]
+        xi, _ = self.dcm(tt)
+        v = self.omega * (xi - c)
+        if ta.ndim == 0:
+            return c[0], v[0]
+        return c, v
+
+    def _fade(self, tt: np.ndarray):
+        """Offset weight ``h`` (Hermite, 1 -> 0 with zero slopes over ``[t0, t0 + Tc]``), its rate, and
+        ``g``, the CoM's share: ``g_dot = omega (h - g)``, ``g(t0) = 0``."""
+        t0, Tc, _ = self._off
+        w = self.omega
+        u = np.clip(tt - t0, 0.0, None)
+        sv = np.clip(u / Tc, 0.0, 1.0)
+        h = (2 * sv - 3) * sv * sv + 1
+        hd = np.where(u < Tc, (6 * sv * sv - 6 * sv) / Tc, 0.0)
+        a = Tc * w
+
+        def part(x):  # particular solution h - h1/w + h2/w^2 - h3/w^3 (hk: k-th derivative), x = u/Tc
+            return (2 * x - 3) * x * x + 1 - (6 * x * x - 6 * x) / a + (12 * x - 6) / a**2 - 12 / a**3
+
+        g0 = part(0.0)
+        gT = part(1.0) - g0 * math.exp(-w * Tc)
+        g = np.where(u < Tc, part(sv) - g0 * np.exp(-w * np.minimum(u, Tc)), gT * np.exp(-w * (u - Tc)))
+        return h, hd, g
+
+    def _com_particular(self, j: np.ndarray, tt: np.ndarray) -> np.ndarray:
+        w = self.omega
+        tau = (tt - self._ts[j])[:, None]
+        a3, a2, a1, a0 = (self._poly[j][:, i] for i in range(4))
+        P = ((a3 * tau + a2) * tau + a1) * tau + a0
+        P1 = (3 * a3 * tau + 2 * a2) * tau + a1
+        P2 = 6 * a3 * tau + 2 * a2
+        P3 = 6 * a3
+        e = np.exp(w * (tt - self._T[j]))[:, None] * self._d[j]
+        return P - P1 / w + P2 / w**2 - P3 / w**3 + 0.5 * e
+
+    def _init_com(self, c0: np.ndarray) -> None:
+        """Set the CoM homogeneous terms so the CoM is continuous and starts at ``c0``."""
+        S = len(self._ts)
+        idx = np.arange(S)
+        start = self._com_particular(idx, self._ts)  # particular solution at each piece start
+        if S > 1:
+            end = self._com_particular(idx[:-1], self._ts[1:])  # ... and at each piece end
+            decay = np.exp(-self.omega * np.diff(self._ts)).tolist()
+        K = np.empty((S, 2))
+        cx, cy = float(c0[0]), float(c0[1])
+        sx, sy = start[:, 0].tolist(), start[:, 1].tolist()
+        for s in range(S):
+            kx, ky = cx - sx[s], cy - sy[s]
+            K[s] = (kx, ky)
+            if s + 1 < S:
+                cx = end[s, 0] + decay[s] * kx
+                cy = end[s, 1] + decay[s] * ky
+        self._K = K
+
+    @property
+    def t_end(self) -> float:
+        """End of the last blend window: from then on the reference stands still."""
+        return float(self.blend[-1, 1]) if len(self.blend) else float(self.step_t0[0])
+
+    def in_blend(self, t) -> np.ndarray:
+        """True where ``t`` lies inside a DSP (Hermite) window."""
+        tt = np.atleast_1d(np.asarray(t, dtype=float))
+        return np.any((tt[:, None] >= self.blend[None, :, 0]) & (tt[:, None] < self.blend[None, :, 1]), axis=1)
+
+
+def end_of_step_dcm(cops: np.ndarray, durations: np.ndarray, omega: float) -> np.ndarray:
+    """Backward recursion of eq. 9: end-of-step DCM of each step (M, 2)."""
+    M = len(cops)
+    rx, ry = cops[:, 0].tolist(), cops[:, 1].tolist()
+    e = np.exp(-omega * np.asarray(durations, dtype=float)).tolist()
+    xi = np.empty((M, 2))
+    x, y = rx[M - 1], ry[M - 1]
+    xi[M - 1] = (x, y)
+    if M >= 2:
+        xi[M - 2] = (x, y)
+    for i in range(M - 2, 0, -1):
+        x = rx[i] + e[i] * (x - rx[i])
+        y = ry[i] + e[i] * (y - ry[i])
+        xi[i - 1] = (x, y)
+    return xi
+
+
+_NO_EXP = 1e12  # exponential reference time of pieces without an exponential term
+
+
+def _build(
+    omega: float,
+    cops: np.ndarray,
+    bounds: np.ndarray,
+    t_first: float,
+    t_ds: float,
+    split: float,
+    standing_start: bool,
+) -> DcmPlan:
+    """Pieces of the reference (pure-Python floats: a 10-step horizon builds in tens of us)."""
+    cops = np.asarray(cops, dtype=float)[:, :2]
+    M = len(cops)
+    if M < 2:
+        raise PlanError("a DCM plan needs at least two steps (a start and a final CoP)")
+    bl = [float(b) for b in bounds]
+    if len(bl) != M - 1:
+        raise PlanError(f"{M} steps need {M - 1} step boundaries, got {len(bl)}")
+    rx, ry = cops[:, 0].tolist(), cops[:, 1].tolist()
+    if not all(map(math.isfinite, rx + ry + bl + [t_first])):
+        raise PlanError("the CoP references and step times must be finite")
+    t0s = [float(t_first)] + bl
+    t1s = bl + [math.inf]
+    for i in range(1, M - 1):
+        if t1s[i] - t0s[i] <= t_ds:
+            raise PlanError(
+                f"step {i}: duration {t1s[i] - t0s[i]:.3f} s is not longer than the double support {t_ds:.3f} s"
+            )
+    w = omega
+    exp = math.exp
+    # eq. 9, backward: end-of-step DCM
+    ex, ey = [0.0] * M, [0.0] * M
+    x, y = rx[-1], ry[-1]
+    ex[-1], ey[-1] = x, y
+    for i in range(M - 2, -1, -1):
+        ex[i], ey[i] = x, y  # xi_eos[i] = xi_ios[i+1]
+        if i >= 1:
+            e = exp(-w * (t1s[i] - t0s[i]))
+            x = rx[i] + e * (x - rx[i])
+            y = ry[i] + e * (y - ry[i])
+    dx = [ex[i] - rx[i] for i in range(M)]
+    dy = [ey[i] - ry[i] for i in range(M)]
+    ts: list[float] = []
+    poly: list = []
+    dd: list = []
+    TT: list[float] = []
+    if not standing_start:
+        ts.append(t0s[0])
+        poly.append(((0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (rx[0], ry[0])))
+        dd.append((dx[0], dy[0]))
+        TT.append(t1s[0])
+    blend = []
+    a_, b_ = split * t_ds, (1 - split) * t_ds
+    for b in range(M - 1):
+        ta = t0s[0] if (standing_start and b == 0) else bl[b] - a_
+        tb = bl[b] + b_
+        blend.append((ta, tb))
+        if standing_start and b == 0:
+            xa, ya, vxa, vya = rx[0], ry[0], 0.0, 0.0
+        else:
+            e = exp(w * (ta - bl[b]))
+            xa, ya = rx[b] + e * dx[b], ry[b] + e * dy[b]
+            vxa, vya = w * e * dx[b], w * e * dy[b]
+        T1 = t1s[b + 1] if b + 1 < M - 1 else _NO_EXP
+        e = exp(w * (tb - T1))
+        xb, yb = rx[b + 1] + e * dx[b + 1], ry[b + 1] + e * dy[b + 1]
+        vxb, vyb = w * e * dx[b + 1], w * e * dy[b + 1]
+        T = tb - ta
+        T2, T3 = T * T, T * T * T
+        poly.append(
+            (
+                (2 * (xa - xb) / T3 + (vxa + vxb) / T2, 2 * (ya - yb) / T3 + (vya + vyb) / T2),
+                (3 * (xb - xa) / T2 - (2 * vxa + vxb) / T, 3 * (yb - ya) / T2 - (2 * vya + vyb) / T),
+                (vxa, vya),
+                (xa, ya),
+            )
+        )
+        ts.append(ta)
+        dd.append((0.0, 0.0))
+        TT.append(_NO_EXP)
+        ts.append(tb)
+        poly.append(((0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (rx[b + 1], ry[b + 1])))
+        dd.append((dx[b + 1], dy[b + 1]))
+        TT.append(T1)
+    return DcmPlan(
+        omega=w,
+        cops=cops,
+        step_t0=np.array(t0s),
+        step_t1=np.array(t1s),
+        xi_eos=np.array([ex, ey]).T,
+        blend=np.array(blend),
+        _ts=np.array(ts),
+        _poly=np.array(poly),
+        _d=np.array(dd),
+        _T=np.array(TT),
+    )
+
+
+def plan_dcm(
+    cops: np.ndarray,
+    step_t0: np.ndarray,
+    step_t1: np.ndarray,
+    omega: float,
+    t_ds: float,
+    split: float = 0.5,
+) -> DcmPlan:
+    """Full plan from standing still: step 0 starts at rest on ``r_0``; the CoM starts at ``r_0``."""
+    plan = _build(omega, cops, np.asarray(step_t1)[:-1], float(step_t0[0]), t_ds, split, standing_start=True)
+    plan._init_com(np.asarray(cops, dtype=float)[0, :2])
+    return plan
+
+
+def plan_from_gait(gait_plan, omega: float) -> DcmPlan:
+    """Plan the DCM of a :class:`~wbc_dcm.footsteps.GaitPlan`."""
+    return plan_dcm(gait_plan.cops, gait_plan.step_t0, gait_plan.step_t1, omega, gait_plan.t_ds, gait_plan.ds_split)
+
+
+def replan(
+    t: float,
+    xi_measured: np.ndarray,
+    cops: np.ndarray,
+    durations: np.ndarray,
+    omega: float,
+    t_ds: float,
+    split: float = 0.5,
+    t_first: float | None = None,
+    com: np.ndarray | None = None,
+    converge: float | None = None,
+) -> DcmPlan:
+    """Reference from time ``t`` for the remaining steps, starting at the measured DCM.
+
+    Args:
+        t: current time (s).
+        xi_measured: measured (estimated) DCM at ``t`` (2,).
+        cops: (R, 2) CoP references of the remaining steps; ``cops[0]`` is the step under way (or the
+            previous one, if ``t`` lies in the DSP window straddling its end).
+        durations: (R,) duration of each of these steps; the last may be ``inf`` (final stance).
+            The last CoP is the terminal CoP of the recursion (eq. 9).
+        t_first: start time of step ``cops[0]`` (default ``t``).
+        com: CoM (x-y) at ``t``, to make :meth:`DcmPlan.com` available.
+        converge: seconds over which the measured offset fades out (default: until the end of the
+            step under way, at least 0.2 s).
+
+    The returned plan is valid for times ``>= t``. When ``xi_measured`` is the plan's own DCM at ``t``
+    and the steps are the same, it equals :func:`plan_dcm`'s plan.
+    """
+    cops = np.asarray(cops, dtype=float)
+    dur = np.asarray(durations, dtype=float)
+    t0 = t if t_first is None else float(t_first)
+    bounds = t0 + np.cumsum(dur[:-1])
+    plan = _build(omega, cops, bounds, t0, t_ds, split, standing_start=False)
+    if com is not None:
+        _init_com_at(plan, t, np.asarray(com, dtype=float))
+    xi_nom, _ = plan.dcm(t)
+    delta = np.asarray(xi_measured, dtype=float)[:2] - xi_nom
+    if not np.all(np.isfinite(delta)):
+        raise PlanError(f"replan at t={t:.3f} s: measured DCM is not finite ({xi_measured})")
+    Tc = converge if converge is not None else max(float(bounds[0]) - t if len(bounds) else 0.5, 0.2)
+    plan._off = (float(t), float(Tc), delta)
+    return plan
+
+
+def _init_com_at(plan: DcmPlan, t: float, com: np.ndarray) -> None:
+    """CoM homogeneous terms such that ``c(t) = com``; the plan is then valid for times >= ``t``."""
+    w = plan.omega
+    S = len(plan._ts)
+    j = int(plan._piece(np.array([t]))[0])
+    idx = np.arange(j, S)
+    t_from = np.concatenate([[t], plan._ts[j + 1 :]])  # where each piece's CoM is first needed
+    start = plan._com_particular(idx, t_from)
+    end = plan._com_particular(idx[:-1], plan._ts[j + 1 :])
+    K = np.zeros((S, 2))
+    cx, cy = float(com[0]), float(com[1])
+    for k, s in enumerate(range(j, S)):
+        kx, ky = cx - start[k, 0], cy - start[k, 1]  # homogeneous amplitude at t_from[k]
+        K[s] = (kx * math.exp(w * (t_from[k] - plan._ts[s])), ky * math.exp(w * (t_from[k] - plan._ts[s])))
+        if s + 1 < S:
+            dec = math.exp(-w * (plan._ts[s + 1] - t_from[k]))
+            cx, cy = end[k, 0] + dec * kx, end[k, 1] + dec * ky
+    plan._K = K
