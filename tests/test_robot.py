@@ -1,0 +1,206 @@
+"""robot.toml loading, the biped's dimensions, PlaCo standing posture, MuJoCo<->Pinocchio maps."""
+
+import importlib.util
+import xml.etree.ElementTree as ET
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from wbc_dcm.errors import ConfigError
+from wbc_dcm.resources import data_dir
+from wbc_dcm.robot import (JointMap, build_placo, leg_lengths, list_robots, load_robot, pin_model, robots_report,
+                           standing_com_height, urdf_text, wxyz_to_xyzw, xyzw_to_wxyz)
+
+BIPED_DIR = data_dir("robots") / "biped12"
+
+
+def test_shipped_robots_listed():
+    assert {"biped12", "talos"} <= set(list_robots())
+
+
+def test_biped_dimensions_and_masses_from_pinocchio():
+    spec = load_robot("biped12")
+    model = pin_model(spec)
+    thigh, shank = leg_lengths(spec, model)
+    assert thigh == pytest.approx(0.40, abs=1e-12) and shank == pytest.approx(0.38, abs=1e-12)
+    mass = {model.names[i]: model.inertias[i].mass for i in range(1, model.njoints)}
+    for side in ("left", "right"):
+        assert mass[f"{side}_hip_pitch"] == pytest.approx(8.0)  # body moved by hip pitch = thigh
+        assert mass[f"{side}_knee"] == pytest.approx(7.6)  # shank
+    assert mass["root_joint"] == pytest.approx(40.0)  # trunk with pelvis
+    assert 70.0 <= pin.computeTotalMass(model) <= 76.0
+    assert model.nv == 18
+
+
+def test_biped_inertias_physically_valid():
+    root = ET.parse(BIPED_DIR / "biped12.urdf").getroot()
+    n = 0
+    for link in root.findall("link"):
+        inertial = link.find("inertial")
+        if inertial is None:
+            continue
+        i = inertial.find("inertia").attrib
+        I = np.array([[i["ixx"], i["ixy"], i["ixz"]], [i["ixy"], i["iyy"], i["iyz"]], [i["ixz"], i["iyz"], i["izz"]]], float)
+        ev = np.linalg.eigvalsh(I)
+        assert ev.min() > 0, link.get("name")
+        a, b, c = ev
+        assert a + b >= c and a + c >= b and b + c >= a, link.get("name")
+        assert float(inertial.find("mass").get("value")) > 0
+        n += 1
+    assert n == 13
+
+
+def test_generated_urdf_is_up_to_date():
+    spec = importlib.util.spec_from_file_location("gen", BIPED_DIR / "generate_urdf.py")
+    gen = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(gen)
+    assert gen.urdf() == (BIPED_DIR / "biped12.urdf").read_text()
+
+
+@pytest.mark.parametrize("name", ["biped12", "talos"])
+def test_standing_posture_in_placo(name):
+    spec = load_robot(name)
+    robot = build_placo(spec)
+    for f in ("left_foot", "right_foot"):
+        T = robot.get_T_world_frame(f)
+        assert abs(T[2, 3]) < 1e-9 and T[2, 2] > np.cos(0.01)
+    c = robot.com_world()
+    assert c[2] == pytest.approx(spec.com_height, abs=3e-3)
+    assert robot.model.nv == 18
+    assert standing_com_height(spec) == pytest.approx(c[2], abs=1e-9)
+    if name == "biped12":
+        y = [robot.get_T_world_frame(f)[1, 3] for f in ("left_foot", "right_foot")]
+        assert y == pytest.approx([0.07, -0.07], abs=1e-12)
+        assert c[2] == pytest.approx(0.78, abs=2e-3)
+
+
+def test_talos_locked_joints_removed():
+    spec = load_robot("talos")
+    assert len(spec.locked) == 20
+    text = urdf_text(spec)
+    model = pin.buildModelFromXML(text, pin.JointModelFreeFlyer())
+    assert [model.names[i] for i in range(2, model.njoints)] == list(spec.leg_joints)
+    assert spec.urdf_path.is_file() and "example-robot-data" in str(spec.urdf_path)
+
+
+def test_load_by_folder_and_toml_path():
+    assert load_robot(BIPED_DIR).name == "biped12"
+    assert load_robot(BIPED_DIR / "robot.toml").name == "biped12"
+    with pytest.raises(ConfigError, match="unknown robot"):
+        load_robot("no_such_robot")
+
+
+def test_robots_report_table():
+    rep = robots_report()
+    lines = rep.splitlines()
+    assert lines[0].split()[0] == "robot" and len(lines) == 1 + len(list_robots())
+    row = next(line for line in lines if line.startswith("biped12")).split()
+    assert row[1] == "12" and row[3] == "0.400" and row[4] == "0.380"
+
+
+# ---- bad robot.toml files ----------------------------------------------------------------------
+
+GOOD = (BIPED_DIR / "robot.toml").read_text().replace('urdf = "biped12.urdf"', f'urdf = "{BIPED_DIR / "biped12.urdf"}"')
+
+
+@pytest.mark.parametrize("old,new,key", [
+    ('right_foot = "right_foot"\n', "", "frames.right_foot"),  # missing frame
+    ('left_foot = "left_foot"', 'left_foot = "left_sole"', "frames.left_foot"),  # no such link
+    ('trunk = "trunk"', 'trunk = { parent = "nolink", xyz = [0, 0, 0] }', "frames.trunk"),
+    ('"left_knee",', '"left_kneee",', "legs.left"),  # wrong joint name
+    ('"left_knee",', "", "legs.left"),  # 5 joints
+    (f'urdf = "{BIPED_DIR / "biped12.urdf"}"', 'urdf = "missing/biped12.urdf"', "urdf"),  # bad path
+    (f'urdf = "{BIPED_DIR / "biped12.urdf"}"', "urdf = 3", "urdf"),
+    (f'urdf = "{BIPED_DIR / "biped12.urdf"}"', 'urdf = { package = "no-such-dist", path = "x.urdf" }', "urdf.package"),
+    ("com_height = 0.78", 'com_height = "high"', "com_height"),  # wrong type
+    ("sole_size = [0.22, 0.12]", "sole_size = [0.22]", "sole_size"),
+    ("left_knee = 0.6", "left_knee = true", "standing.left_knee"),
+    ("left_knee = 0.6", "left_knee = 3.0", "standing.left_knee"),  # outside URDF limits
+    ("left_knee = 0.6", "left_kne = 0.6", "standing.left_kne"),
+    ("kp = 3000.0", 'kp = "stiff"', "actuators.kp"),
+    ("kp = 3000.0", "kp = 3000.0\n[actuators.kind.elbow]\nkp = 1.0", "actuators.kind.elbow"),
+    ("[legs]", "[lgs]", "lgs"),
+])
+def test_bad_robot_toml_names_the_key(tmp_path, old, new, key):
+    assert old in GOOD
+    p = tmp_path / "robot.toml"
+    p.write_text(GOOD.replace(old, new, 1))
+    with pytest.raises(ConfigError) as e:
+        load_robot(p)
+    msg = str(e.value)
+    assert f"[{key}]" in msg and "\n" not in msg and str(p) in msg
+
+
+def test_good_copy_loads_and_bad_toml_syntax(tmp_path):
+    p = tmp_path / "robot.toml"
+    p.write_text(GOOD)
+    assert load_robot(p).leg_joints[3] == "left_knee"
+    p.write_text("name = ")
+    with pytest.raises(ConfigError, match="not valid TOML"):
+        load_robot(tmp_path)
+
+
+def test_per_kind_and_per_joint_actuators(tmp_path):
+    p = tmp_path / "robot.toml"
+    p.write_text(GOOD + "\n[actuators.kind.knee]\nkp = 5000.0\n\n[actuators.joint.right_knee]\nkv = 50.0\n")
+    a = load_robot(p).actuators
+    assert a["left_knee"].kp == 5000.0 and a["left_knee"].kv == 100.0
+    assert a["right_knee"].kp == 5000.0 and a["right_knee"].kv == 50.0
+    assert a["left_hip_yaw"].force_limit == 150.0  # URDF effort by default
+
+
+def test_new_frame_by_parent_and_offset(tmp_path):
+    """A frame given as parent link + offset is added as a massless fixed link."""
+    p = tmp_path / "robot.toml"
+    p.write_text(GOOD.replace('trunk = "trunk"', 'trunk = { parent = "trunk", xyz = [0.0, 0.0, 0.2] }'))
+    with pytest.raises(ConfigError, match="already has a link"):
+        load_robot(p)
+    p.write_text(GOOD.replace('left_foot = "left_foot"', 'left_foot = { parent = "left_foot_link", xyz = [0.02, 0.0, -0.08] }'))
+    urdf = (BIPED_DIR / "biped12.urdf").read_text().replace('<link name="left_foot"/>', "").replace(
+        '<joint name="left_sole_fixed" type="fixed">\n    <parent link="left_foot_link"/><child link="left_foot"/>\n'
+        '    <origin xyz="0.02 0 -0.08" rpy="0 0 0"/>\n  </joint>', "")
+    assert "left_sole_fixed" not in urdf
+    (tmp_path / "b.urdf").write_text(urdf)
+    p.write_text(p.read_text().replace(f'urdf = "{BIPED_DIR / "biped12.urdf"}"', 'urdf = "b.urdf"'))
+    spec = load_robot(p)
+    assert spec.frames["left_foot"].added
+    ref = build_placo(load_robot("biped12"))
+    robot = build_placo(spec)
+    assert np.allclose(robot.get_T_world_frame("left_foot"), ref.get_T_world_frame("left_foot"))
+
+
+# ---- MuJoCo <-> Pinocchio conventions --------------------------------------------------------
+
+
+def test_quaternion_conversion_both_ways():
+    rng = np.random.default_rng(1)
+    for _ in range(20):
+        q = rng.normal(size=4)
+        q /= np.linalg.norm(q)
+        assert np.array_equal(xyzw_to_wxyz(wxyz_to_xyzw(q)), q)
+        assert np.array_equal(wxyz_to_xyzw(xyzw_to_wxyz(q)), q)
+    # identity: MuJoCo [1 0 0 0] == Pinocchio [0 0 0 1]
+    assert np.array_equal(wxyz_to_xyzw([1, 0, 0, 0]), [0, 0, 0, 1])
+    R = pin.Quaternion(*wxyz_to_xyzw([np.cos(0.3), 0, 0, np.sin(0.3)])[[3, 0, 1, 2]]).toRotationMatrix()
+    assert np.allclose(R, pin.utils.rotate("z", 0.6))
+
+
+def test_joint_map_permuted_order_both_ways():
+    model = pin_model(load_robot("biped12"))
+    names = [model.names[i] for i in range(2, model.njoints)]
+    perm = np.random.default_rng(2).permutation(12)  # a plant that orders its joints differently
+    mj_q = {names[k]: 7 + int(i) for i, k in enumerate(perm)}
+    mj_v = {n: a - 1 for n, a in mj_q.items()}
+    jm = JointMap.build(names, mj_q, mj_v, 19, 18, model)
+    q = pin.randomConfiguration(model, -np.ones(19), np.ones(19))
+    qpos = jm.pin_q_to_mj_qpos(q)
+    assert np.array_equal(qpos[3:7], xyzw_to_wxyz(q[3:7]))
+    for n in names:
+        assert qpos[mj_q[n]] == q[model.joints[model.getJointId(n)].idx_q]
+    assert np.allclose(jm.mj_qpos_to_pin_q(qpos), q)
+    v = np.random.default_rng(3).normal(size=18)
+    assert np.allclose(jm.mj_qvel_to_pin_v(qpos, jm.pin_v_to_mj_qvel(q, v)), v)
+    qvel = jm.pin_v_to_mj_qvel(q, v)
+    R = pin.Quaternion(q[6], q[3], q[4], q[5]).toRotationMatrix()
+    assert np.allclose(qvel[:3], R @ v[:3]) and np.allclose(qvel[3:6], v[3:6])
