@@ -1,0 +1,144 @@
+"""Tests of wbc_dcm.step_adaptation: nominal fixed point, push responses, bounds, dead band."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from wbc_dcm.errors import ConfigError, SolverError
+from wbc_dcm.step_adaptation import StepAdapter, needs_adaptation
+
+OMEGA = float(np.sqrt(9.81 / 0.78))
+STANCE = np.array([0.0, -0.07])  # right foot; the LEFT foot swings
+U_NOM = np.array([0.10, 0.07])
+B_NOM = np.array([-0.03, -0.05])
+T_ELAPSED, T_REM = 0.3, 0.5
+
+
+def adapter(**kw):
+    args = dict(T_min=0.3, T_max=1.2, max_length=0.4, min_width=0.08, max_width=0.4)
+    args.update(kw)
+    return StepAdapter(OMEGA, **args)
+
+
+def nominal_dcm(stance=STANCE, u=U_NOM, b=B_NOM, t_rem=T_REM):
+    return stance + np.exp(-OMEGA * t_rem) * (u + b - stance)
+
+
+def solve(sa, xi, **kw):
+    args = dict(t_elapsed=T_ELAPSED, xi_meas=xi, stance_cop=STANCE, stance_yaw=0.0, side="left",
+                u_nom=U_NOM, T_nom_remaining=T_REM, b_nom=B_NOM)
+    args.update(kw)
+    return sa.solve(**args)
+
+
+def test_on_plan_returns_nominal():
+    sa = adapter()
+    r = solve(sa, nominal_dcm())
+    np.testing.assert_allclose(r.u, U_NOM, atol=1e-6)
+    np.testing.assert_allclose(r.b, B_NOM, atol=1e-6)
+    assert r.T_remaining == pytest.approx(T_REM, abs=1e-6)
+    assert not r.changed
+    # rotated stance frame and right swing: still the nominal
+    yaw = 0.4
+    R = np.array([[np.cos(yaw), -np.sin(yaw)], [np.sin(yaw), np.cos(yaw)]])
+    st, u, b = R @ [0.0, 0.07], R @ [0.1, -0.07], R @ [-0.03, 0.05]
+    r = sa.solve(T_ELAPSED, nominal_dcm(st, u, b), st, yaw, "right", u, T_REM, b)
+    np.testing.assert_allclose(r.u, u, atol=1e-6)
+    assert r.T_remaining == pytest.approx(T_REM, abs=1e-6)
+
+
+def test_consistency_constraint_holds():
+    sa = adapter()
+    rng = np.random.default_rng(0)
+    for _ in range(20):
+        xi = nominal_dcm() + rng.normal(0.0, 0.03, 2)
+        r = solve(sa, xi)
+        tau = np.exp(OMEGA * r.T_remaining)
+        np.testing.assert_allclose(r.u + r.b, (xi - STANCE) * tau + STANCE, atol=1e-6)
+
+
+def test_lateral_push_outward_widens_or_hastens():
+    sa = adapter()
+    r0 = solve(sa, nominal_dcm())
+    for dv in (0.01, 0.02, 0.04):
+        r = solve(sa, nominal_dcm() + [0.0, dv])  # left swing: +y is outward
+        assert r.changed
+        assert r.u[1] > r0.u[1] + 1e-3 or r.T_remaining < r0.T_remaining - 1e-3
+        assert r.u[1] > r0.u[1]  # with these weights it does widen
+    # inward push: narrower (but no crossing)
+    r = solve(sa, nominal_dcm() + [0.0, -0.03])
+    assert r.u[1] < r0.u[1]
+    assert r.u[1] >= STANCE[1] + 0.08 - 1e-6
+
+
+def test_forward_push_lengthens_or_hastens():
+    sa = adapter()
+    r0 = solve(sa, nominal_dcm())
+    for dx in (0.01, 0.03):
+        r = solve(sa, nominal_dcm() + [dx, 0.0])
+        assert r.u[0] > r0.u[0] + 1e-3 or r.T_remaining < r0.T_remaining - 1e-3
+        assert r.u[0] > r0.u[0]
+        assert r.T_remaining < r0.T_remaining  # the step also comes earlier
+    r = solve(sa, nominal_dcm() - [0.03, 0.0])  # backward push: shorter step
+    assert r.u[0] < r0.u[0]
+
+
+def test_bounds_and_no_crossing_respected():
+    sa = adapter()
+    rng = np.random.default_rng(1)
+    for yaw in (0.0, 0.5, -1.0):
+        fwd, lat = np.array([np.cos(yaw), np.sin(yaw)]), np.array([-np.sin(yaw), np.cos(yaw)])
+        for side, sgn in (("left", 1.0), ("right", -1.0)):
+            for _ in range(20):
+                t_el = rng.uniform(0.0, 1.1)
+                xi = STANCE + rng.normal(0.0, 0.15, 2)
+                r = sa.solve(t_el, xi, STANCE, yaw, side, STANCE + sgn * 0.15 * lat + 0.1 * fwd, 0.4,
+                             np.zeros(2))
+                d = r.u - STANCE
+                assert -0.4 - 1e-6 <= fwd @ d <= 0.4 + 1e-6
+                assert 0.08 - 1e-6 <= sgn * (lat @ d) <= 0.4 + 1e-6
+                lo = max(0.3 - t_el, 0.05)
+                hi = max(1.2 - t_el, lo)
+                assert lo - 1e-6 <= r.T_remaining <= hi + 1e-6
+
+
+def test_crossing_push_is_clamped_at_margin():
+    sa = adapter()
+    r = solve(sa, nominal_dcm() + [0.0, -0.25])  # huge inward push: would cross
+    assert r.u[1] == pytest.approx(STANCE[1] + 0.08, abs=1e-5)
+    assert r.T_remaining < T_REM  # then the timing shortens too
+
+
+def test_infeasible_raises():
+    sa = adapter(b_max=(0.05, 0.05))
+    with pytest.raises(SolverError, match="step adaptation"):
+        solve(sa, nominal_dcm() + [0.0, 0.5])  # far outside any capturable step
+    # and it recovers on the next, feasible call
+    r = solve(sa, nominal_dcm())
+    np.testing.assert_allclose(r.u, U_NOM, atol=1e-6)
+    with pytest.raises(SolverError, match="non-finite"):
+        solve(sa, np.array([np.nan, 0.0]))
+    with pytest.raises(ConfigError):
+        adapter(min_width=0.5, max_width=0.4)
+
+
+def test_warm_start_matches_cold():
+    rng = np.random.default_rng(2)
+    warm = adapter()
+    for _ in range(20):
+        xi = nominal_dcm() + rng.normal(0.0, 0.04, 2)
+        a = solve(warm, xi)
+        b = solve(adapter(), xi)
+        np.testing.assert_allclose(a.u, b.u, atol=1e-6)
+        assert a.T_remaining == pytest.approx(b.T_remaining, abs=1e-6)
+
+
+def test_dead_band():
+    ref = np.array([0.1, 0.0])
+    assert not needs_adaptation(ref + [0.07, 0.03], ref, (0.08, 0.04))
+    assert needs_adaptation(ref + [0.09, 0.0], ref, (0.08, 0.04))
+    assert needs_adaptation(ref + [0.0, -0.05], ref, (0.08, 0.04))
+    # the band is in the stance-foot frame: a 0.07 m error along a 90 deg yawed foot is lateral
+    assert needs_adaptation(ref + [0.07, 0.0], ref, (0.08, 0.04), yaw=np.pi / 2)
+    assert not needs_adaptation(ref + [0.0, 0.07], ref, (0.08, 0.04), yaw=np.pi / 2)
