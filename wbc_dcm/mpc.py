@@ -92,6 +92,33 @@ def unconstrained_gain(omega: float, dt: float, horizon: int, q: float, s: float
     return -np.linalg.solve(m, q * hx.T @ px)
 
 
+def pad_polygons(A: np.ndarray, b: np.ndarray, m: int) -> tuple[np.ndarray, np.ndarray]:
+    """Pad stage polygons A (N, m', 2), b (N, m') to m rows for a fixed-size proxsuite problem.
+
+    Padding rows (0 p <= 1, or any all-zero row) slow proxsuite's equilibration down (9 vs 1
+    iterations measured): each is replaced by a redundant copy of the stage's first real row,
+    loosened by 1 m, which never binds. Raises SolverError for a zero row with a negative bound or
+    a stage without rows.
+    """
+    n_ = A.shape[0]
+    if A.shape[1] < m:
+        pad = m - A.shape[1]
+        A = np.concatenate([A, np.zeros((n_, pad, 2))], axis=1)
+        b = np.concatenate([b, np.ones((n_, pad))], axis=1)
+    zero = ~A.any(axis=2)
+    if zero.any():
+        if (b[zero] < 0.0).any():
+            raise SolverError("polygon: a zero row with a negative bound (0 <= b < 0) makes the QP infeasible")
+        real = ~zero
+        if not real.any(axis=1).all():
+            raise SolverError("polygon: a stage has no support-polygon rows")
+        first = np.argmax(real, axis=1)
+        idx = np.arange(n_)
+        A = np.where(zero[:, :, None], A[idx, first][:, None, :], A)
+        b = np.where(zero, (b[idx, first] + 1.0)[:, None], b)
+    return A, b
+
+
 class DcmMpc:
     """Receding-horizon DCM tracking MPC with support-polygon CoP constraints (eqs. 15-25).
 
@@ -288,29 +315,7 @@ class DcmMpc:
         return A, b
 
     def _pad(self, A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Pad to n_poly_rows rows per stage for the fixed-size proxsuite problem.
-
-        Padding rows (0 p <= 1, or any all-zero row) slow proxsuite's equilibration down (9 vs 1
-        iterations measured): each is replaced by a redundant copy of the stage's first real row,
-        loosened by 1 m, which never binds.
-        """
-        n_, m = self.horizon, self.n_poly_rows
-        if A.shape[1] < m:
-            pad = m - A.shape[1]
-            A = np.concatenate([A, np.zeros((n_, pad, 2))], axis=1)
-            b = np.concatenate([b, np.ones((n_, pad))], axis=1)
-        zero = ~A.any(axis=2)
-        if zero.any():
-            if (b[zero] < 0.0).any():
-                raise SolverError("mpc: a zero row with a negative bound (0 <= b < 0) makes the QP infeasible")
-            real = ~zero
-            if not real.any(axis=1).all():
-                raise SolverError("mpc: a stage has no support-polygon rows")
-            first = np.argmax(real, axis=1)
-            idx = np.arange(n_)
-            A = np.where(zero[:, :, None], A[idx, first][:, None, :], A)
-            b = np.where(zero, (b[idx, first] + 1.0)[:, None], b)
-        return A, b
+        return pad_polygons(A, b, self.n_poly_rows)
 
     # ------------------------------------------------------------------ solve
     def solve(self, xi0, xi_ref, cop_ref, A, b, cop_prev=None) -> MpcSolution:
