@@ -16,6 +16,7 @@ import numpy as np
 from wbc_dcm.ekf import DcmEkf
 from wbc_dcm.mpc import DcmMpc
 from wbc_dcm.step_adaptation import StepAdapter
+from wbc_dcm.zmp_mpc import ZmpMpc
 
 G = 9.81
 Z_C = 0.78
@@ -107,6 +108,25 @@ def bench_ekf(steps: int = 5000) -> dict:
     return dict(median=np.median(t), p90=np.percentile(t, 90), max=t.max())
 
 
+def bench_zmp_mpc(horizon: int = 32, dt: float = 0.05, ticks: int = 140) -> dict:
+    ref, _ = walking_reference()
+    mpc = ZmpMpc(OMEGA, dt, horizon)
+    state = np.zeros((3, 2))
+    state[0] = ref(np.array([0.0]))[1][0]
+    times, iters = [], []
+    for k in range(ticks):
+        ts = (k + 1 + np.arange(horizon)) * dt
+        cop_ref = ref(ts)[1]
+        A, b = box_polygon(cop_ref)
+        t0 = time.perf_counter()
+        sol = mpc.solve(state, cop_ref, A, b)
+        times.append(time.perf_counter() - t0)
+        iters.append(sol.iterations)
+        state = sol.next_state
+    t = np.array(times) * 1e6
+    return dict(median=np.median(t), p90=np.percentile(t, 90), max=t.max(), iters=np.mean(iters))
+
+
 def main() -> None:
     print("DcmMpc, closed-loop walk with a lateral push (one solve per MPC period over 7 s):")
     for horizon, dt in ((20, 0.05), (25, 0.04), (30, 0.03), (40, 0.02)):
@@ -117,6 +137,9 @@ def main() -> None:
               f"max {r['max']:5.0f} us; proxsuite called on {100 * r['qp_frac']:.0f}% of ticks "
               f"(median {r['qp_median']:5.0f} us there); first-stage CoP on a bound {100 * r['active']:.0f}%; "
               f"proxsuite every tick: median {a['median']:5.0f} us, {a['iters']:.1f} iterations")
+    r = bench_zmp_mpc()
+    print(f"ZmpMpc N=32 T=0.05s (walk, SSP polygons): median {r['median']:6.0f} us, p90 {r['p90']:6.0f} us, "
+          f"max {r['max']:6.0f} us, {r['iters']:.1f} iterations")
     r = bench_step_adaptation()
     print(f"StepAdapter: median {r['median']:6.0f} us, p90 {r['p90']:6.0f} us, max {r['max']:6.0f} us")
     r = bench_ekf()
