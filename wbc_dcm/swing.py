@@ -1,0 +1,33 @@
+"""Swing-foot trajectory: smooth lift-off and touchdown, apex ``height`` above the straight path.
+
+Phase ``s`` in [0, 1] (``s = (t - t_lift) / (t_land - t_lift)``). Horizontal and height-difference
+blend by the quintic ``sigma(s) = 10 s^3 - 15 s^4 + 6 s^5`` (zero velocity and acceleration at both
+ends); the lift is ``16 height s^2 (1 - s)^2`` (zero velocity at both ends, ``height`` at s = 0.5).
+Positions in the world frame (m); pure numpy.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def _sigma(s):
+    return s * s * s * (10 - 15 * s + 6 * s * s), 30 * s * s * (1 - s) ** 2
+
+
+def swing_position(p0, p1, height: float, s: float) -> np.ndarray:
+    """Foot position (3,) at phase ``s`` from ``p0`` to ``p1`` (3,)."""
+    return swing_state(p0, p1, height, s, 1.0)[0]
+
+
+def swing_state(p0, p1, height: float, s: float, duration: float) -> tuple[np.ndarray, np.ndarray]:
+    """Position (3,) and velocity (3,) (m/s, for a swing of ``duration`` s) at phase ``s``."""
+    s = min(max(float(s), 0.0), 1.0)
+    p0 = np.asarray(p0, float)
+    p1 = np.asarray(p1, float)
+    sig, dsig = _sigma(s)
+    p = p0 + sig * (p1 - p0)
+    v = dsig * (p1 - p0)
+    p[2] += 16 * height * s * s * (1 - s) ** 2
+    v[2] += 16 * height * (2 * s * (1 - s) ** 2 - 2 * s * s * (1 - s))
+    return p, v / duration

@@ -1,0 +1,129 @@
+"""Ground height maps: flat, a seeded random heightfield, or a grid loaded from a ``.npy`` file.
+
+A :class:`Terrain` is a regular grid ``heights[i, j]`` (m) at world ``(x0 + j cell, y0 + i cell)``
+(rows along y), the same layout as the MuJoCo heightfield built by :mod:`wbc_dcm.mujoco_model`.
+Between grid points the height is interpolated on the triangles MuJoCo uses (each cell split along
+its ``(i, j) - (i+1, j+1)`` diagonal), so :meth:`Terrain.height_at` matches ray casts on the plant.
+
+The random terrain is Gaussian noise smoothed with a Gaussian kernel of the correlation length,
+scaled so heights span exactly ``[-amplitude, +amplitude]`` over the walked area, blended to 0 on a
+disc of ``flat_radius`` around the start stance. Known-terrain controllers may read it (the only
+truth they may read); numpy only.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from .errors import ConfigError
+
+
+@dataclass
+class Terrain:
+    heights: np.ndarray  # (ny, nx), m
+    cell: float  # m
+    origin: tuple[float, float]  # world x, y of heights[0, 0]
+
+    @property
+    def extent(self) -> tuple[float, float, float, float]:
+        ny, nx = self.heights.shape
+        x0, y0 = self.origin
+        return x0, x0 + (nx - 1) * self.cell, y0, y0 + (ny - 1) * self.cell
+
+    def height_at(self, x, y) -> np.ndarray:
+        """Height (m) at world x, y (scalars or arrays), on MuJoCo's triangulation; clamped at the edges."""
+        h = self.heights
+        ny, nx = h.shape
+        u = np.clip((np.asarray(x, float) - self.origin[0]) / self.cell, 0, nx - 1 - 1e-9)
+        v = np.clip((np.asarray(y, float) - self.origin[1]) / self.cell, 0, ny - 1 - 1e-9)
+        j, i = np.floor(u).astype(int), np.floor(v).astype(int)
+        fu, fv = u - j, v - i
+        h00, h01, h10, h11 = h[i, j], h[i, j + 1], h[i + 1, j], h[i + 1, j + 1]
+        lower = fu >= fv  # triangle (0,0)-(0,1)-(1,1) in (v, u) order
+        z_lo = h00 + fu * (h01 - h00) + fv * (h11 - h01)
+        z_up = h00 + fv * (h10 - h00) + fu * (h11 - h10)
+        return np.where(lower, z_lo, z_up)
+
+    def plane_under(self, x: float, y: float, yaw: float, length: float, width: float):
+        """Least-squares plane under a sole rectangle: (z at centre, unit normal (3,)).
+
+        Samples a 5 x 5 grid over the sole; the normal is what a slope-aligned sole should match.
+        """
+        c, s = math.cos(yaw), math.sin(yaw)
+        a, b = np.meshgrid(np.linspace(-0.5, 0.5, 5) * length, np.linspace(-0.5, 0.5, 5) * width)
+        px = x + c * a - s * b
+        py = y + s * a + c * b
+        pz = self.height_at(px, py)
+        A = np.stack([px.ravel() - x, py.ravel() - y, np.ones(px.size)], axis=1)
+        (gx, gy, z0), *_ = np.linalg.lstsq(A, pz.ravel(), rcond=None)
+        n = np.array([-gx, -gy, 1.0])
+        return float(z0), n / np.linalg.norm(n)
+
+    def max_slope_deg(self) -> float:
+        gy, gx = np.gradient(self.heights, self.cell)
+        return float(np.degrees(np.arctan(np.hypot(gx, gy)).max()))
+
+
+def random_terrain(
+    rng: np.random.Generator,
+    amplitude: float,
+    correlation: float,
+    cell: float,
+    size: tuple[float, float],
+    origin: tuple[float, float],
+    flat_radius: float,
+    flat_center: tuple[float, float] = (0.0, 0.0),
+) -> Terrain:
+    """Seeded rough ground: heights span [-amplitude, +amplitude], flat near ``flat_center``."""
+    nx = int(round(size[0] / cell)) + 1
+    ny = int(round(size[1] / cell)) + 1
+    pad = int(math.ceil(3 * correlation / cell))
+    noise = rng.standard_normal((ny + 2 * pad, nx + 2 * pad))
+    sigma = correlation / cell / 2.0  # kernel std: correlation length ~ 2 sigma
+    k = np.arange(-pad, pad + 1)
+    g = np.exp(-0.5 * (k / sigma) ** 2)
+    g /= g.sum()
+    sm = np.apply_along_axis(lambda r: np.convolve(r, g, mode="same"), 1, noise)
+    sm = np.apply_along_axis(lambda r: np.convolve(r, g, mode="same"), 0, sm)
+    h = sm[pad : pad + ny, pad : pad + nx]
+    xs = origin[0] + cell * np.arange(nx)
+    ys = origin[1] + cell * np.arange(ny)
+    X, Y = np.meshgrid(xs, ys)
+    r = np.hypot(X - flat_center[0], Y - flat_center[1])
+    blend = np.clip((r - flat_radius) / max(correlation, 1e-6), 0.0, 1.0)
+    blend = blend * blend * (3 - 2 * blend)  # smoothstep from the flat disc to full roughness
+    h = (h - h.mean()) * blend
+    lo, hi = h.min(), h.max()
+    scale = amplitude / max(abs(lo), abs(hi), 1e-12)
+    h = h * scale
+    # stretch each sign to reach the full span (+amplitude and -amplitude both attained)
+    h = np.where(h > 0, h * amplitude / max(h.max(), 1e-12), h * amplitude / max(-h.min(), 1e-12))
+    return Terrain(h, cell, (float(origin[0]), float(origin[1])))
+
+
+def load_terrain_file(path: str, cell: float, origin: tuple[float, float]) -> Terrain:
+    """A height grid from a ``.npy`` array (ny, nx) in m, with its cell size and origin."""
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"terrain.file: {path} not found")
+    try:
+        h = np.load(p)
+    except Exception as e:  # noqa: BLE001 - report any unreadable file as a config error
+        raise ConfigError(f"terrain.file: cannot read {path}: {e}") from None
+    if h.ndim != 2 or min(h.shape) < 2 or not np.all(np.isfinite(h)):
+        raise ConfigError(f"terrain.file: {path} must hold a finite 2-D array of heights, got shape {h.shape}")
+    return Terrain(h.astype(float), float(cell), (float(origin[0]), float(origin[1])))
+
+
+def make_terrain(cfg, seed: int) -> Terrain | None:
+    """Terrain of a scenario's ``[terrain]`` table (None for flat ground)."""
+    if cfg.kind == "flat":
+        return None
+    if cfg.kind == "file":
+        return load_terrain_file(cfg.file, cfg.cell, cfg.origin)
+    rng = np.random.default_rng([seed, 0x7E44A1])  # its own stream: terrain does not shift the noise
+    return random_terrain(rng, cfg.amplitude, cfg.correlation, cfg.cell, cfg.size, cfg.origin, cfg.flat_radius)
