@@ -94,3 +94,19 @@ def test_bad_configuration(tmp_path):
     p.write_text("[elbow]\nweight = 1.0\n")
     with pytest.raises(ConfigError, match=r"\[elbow\]"):
         TaskStack.from_toml(p, robot)
+
+
+@pytest.mark.parametrize("name", ["biped12", "talos"])
+def test_kinematic_walk_tracks_the_paper_gait(name):
+    from wbc_dcm.config import load_scenario
+    from wbc_dcm.kinematic_walk import run_ik
+
+    sc = load_scenario("flat", ["gait.n_steps=4", "gait.final_settle=0.5"])
+    out = run_ik(sc, load_robot(name), dt=0.005)
+    assert out["q"].shape[0] == out["t"].shape[0] and out["joints"].shape[1] == 12
+    for k in ("com_error", "left_foot_error", "right_foot_error"):
+        assert out[k].max() < 1e-3, k
+    assert out["com"][-1, 0] == pytest.approx(3 * sc.gait.step_length, abs=2e-3)  # 4 steps: 3 L forward
+    apex = max(out["left_foot"][:, 2].max(), out["right_foot"][:, 2].max())
+    assert apex == pytest.approx(sc.gait.swing_height, abs=1e-3)
+    assert out["joints"][:, [3, 9]].min() > 0.3  # knees stay bent, away from the singularity
