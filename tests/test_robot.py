@@ -204,3 +204,43 @@ def test_joint_map_permuted_order_both_ways():
     qvel = jm.pin_v_to_mj_qvel(q, v)
     R = pin.Quaternion(q[6], q[3], q[4], q[5]).toRotationMatrix()
     assert np.allclose(qvel[:3], R @ v[:3]) and np.allclose(qvel[3:6], v[3:6])
+
+
+def test_third_humanoid_needs_only_a_robot_toml(tmp_path):
+    """Unitree G1 from example-robot-data, described by a robot.toml alone (sole offset approximate)."""
+    legs = {s: [f"{s}_{k}_joint" for k in ("hip_yaw", "hip_roll", "hip_pitch", "knee", "ankle_pitch", "ankle_roll")]
+            for s in ("left", "right")}
+    upper = ["waist_yaw", "waist_roll", "waist_pitch"] + [f"{s}_{k}" for s in ("left", "right") for k in (
+        "shoulder_pitch", "shoulder_roll", "shoulder_yaw", "elbow", "wrist_roll", "wrist_pitch", "wrist_yaw")]
+    locked = "\n".join(f"{n}_joint = 0.0" for n in upper)
+    (tmp_path / "robot.toml").write_text(f"""
+name = "g1"
+com_height = 0.65
+sole_size = [0.2, 0.08]
+[urdf]
+package = "example-robot-data"
+path = "robots/g1_description/urdf/g1_29dof_rev_1_0.urdf"
+[legs]
+left = {legs['left']!r}
+right = {legs['right']!r}
+[frames]
+trunk = "torso_link"
+left_foot = {{ parent = "left_ankle_roll_link", xyz = [0.03, 0.0, -0.035] }}
+right_foot = {{ parent = "right_ankle_roll_link", xyz = [0.03, 0.0, -0.035] }}
+[locked]
+{locked}
+[standing]
+left_hip_pitch_joint = -0.3
+left_knee_joint = 0.6
+left_ankle_pitch_joint = -0.3
+right_hip_pitch_joint = -0.3
+right_knee_joint = 0.6
+right_ankle_pitch_joint = -0.3
+""".replace("'", '"'))
+    spec = load_robot(tmp_path)
+    robot = build_placo(spec)
+    assert robot.model.nv == 18 and abs(robot.get_T_world_frame("right_foot")[2, 3]) < 1e-9
+    from wbc_dcm.mujoco_model import build_model
+
+    mjr = build_model(spec)
+    assert mjr.model.body_mass.sum() == pytest.approx(robot.total_mass(), abs=1e-9)

@@ -335,11 +335,19 @@ def urdf_text(spec: RobotSpec, resolve_meshes: bool = False) -> str:
     """The URDF as both models load it: locked joints fixed at their angle, missing frames added.
 
     A locked revolute joint becomes a fixed joint whose origin includes the rotation by its angle;
-    a locked prismatic joint, the translation. Added frames are massless links on fixed joints named
+    a locked prismatic joint, the translation. A URDF root "floating" joint (and its empty parent
+    link) is dropped: both models add their own free joint. Added frames are massless links on fixed joints named
     ``<frame>_fixed``. With ``resolve_meshes``, ``package://`` and relative mesh file names become
     absolute paths (for loaders without a package path, e.g. MuJoCo).
     """
     root = _parse_urdf(spec.toml_path, spec.urdf_path)
+    for j in root.findall("joint"):  # a URDF "world --floating--> pelvis" root: both models add their own
+        if j.get("type") == "floating":
+            parent = j.find("parent").get("link")
+            root.remove(j)
+            for link in root.findall("link"):
+                if link.get("name") == parent and link.find("inertial") is None:
+                    root.remove(link)
     for j in root.findall("joint"):
         name = j.get("name")
         if name not in spec.locked:
