@@ -67,8 +67,8 @@ class MpcConfig:
 
     horizon: int = _f(30, 2, 400, doc="number of stages")
     dt: float = _f(0.02, 0.001, 0.5, lo_open=True, doc="s, stage period T of eq. 17")
-    q: float = _f(100.0, 0.0, 1e9, lo_open=True, doc="DCM tracking weight (eq. 31)")
-    s: float = _f(1.0, 0.0, 1e9, lo_open=True, doc="CoP deviation weight (eq. 31)")
+    q: float = _f(1.0, 0.0, 1e9, lo_open=True, doc="DCM tracking weight (eq. 31)")
+    s: float = _f(2.0, 0.0, 1e9, lo_open=True, doc="CoP deviation weight (eq. 31)")
 
 
 @dataclass(frozen=True)
@@ -91,7 +91,7 @@ class ControllerConfig:
     ekf: bool = field(default=True, metadata={"doc": "run the MPC on the EKF estimate (else raw)"})
     step_adaptation: bool = field(default=True, metadata={"doc": "adapt step duration and location"})
     weight_tuning: bool = field(default=False, metadata={"doc": "EKF tuning of q, s (eqs. 29-30)"})
-    cop_gain: float = _f(4.0, 0.0, 100.0, doc="1/m, kappa: CoM offset -(p_cmd - p_ref)/kappa realising a CoP")
+    cop_gain: float = _f(4.0, 0.0, 100.0, lo_open=True, doc="kappa (dimensionless): CoM offset -(p_cmd - p_ref)/kappa realising a CoP")
     mpc: MpcConfig = field(default_factory=MpcConfig)
     step: StepConfig = field(default_factory=StepConfig)
 

@@ -1,0 +1,284 @@
+"""The walking controller: sensors -> EKF -> DCM-MPC (+ step adaptation) -> task stack -> joint targets.
+
+One :meth:`WalkingController.step` per control period (``controller.dt``):
+
+1. :class:`~wbc_dcm.sensors.SensorProcessor`: encoders + IMU + sole wrenches -> kinematic CoM
+   (anchored on the stance sole, whose world pose the controller keeps from its own footsteps and
+   measured touchdowns), measured CoP, trunk acceleration.
+2. Estimator: :class:`~wbc_dcm.ekf.DcmEkf` (``controller.ekf = true``) or the raw estimator.
+3. :class:`~wbc_dcm.mpc.DcmMpc` tracks the DCM reference of :mod:`wbc_dcm.dcm_planner` over a
+   receding horizon with the CoP constrained to the support polygon of each stage (SSP and DSP).
+4. CoP realisation. A kinematic task stack on position servos cannot command a CoP; the real CoP
+   follows from where the CoM reference sits relative to the body. We keep the nominal (stable)
+   LIPM CoM reference of the plan and shift it *away* from the requested CoP change:
+   ``c_cmd = c_ref - (p_mpc - p_ref) / kappa`` (``controller.cop_gain = kappa``, dimensionless).
+   Integrating the LIPM under the commanded CoP, or re-anchoring on the measured CoM, fell within
+   seconds in our measurements (``shared/notes/closed-loop-findings.md``); this mapping walks.
+5. :class:`~wbc_dcm.task_stack.TaskStack` (PlaCo): CoM, both soles, trunk orientation, posture;
+   its leg joint angles are the servo targets.
+
+Step timing: swing ``k`` follows the plan's lift-off/touchdown times, retimed by step adaptation
+(:mod:`wbc_dcm.step_adaptation`) when enabled; touchdown is declared from the sole force (the swing
+foot's normal force), not from the clock alone: an early contact ends the swing, a late one extends
+it (the foot keeps descending slowly).
+
+Controller side: numpy, pinocchio/placo and proxsuite only; no MuJoCo, no Meshcat, no truth.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .config import Scenario
+from .dcm_planner import DcmPlan, plan_from_gait, replan
+from .ekf import DcmEkf, RawEstimator
+from .footsteps import GaitPlan, plan_footsteps
+from .lipm import GRAVITY, omega as lipm_omega, padded_halfspaces, support_polygon
+from .mpc import DcmMpc
+from .robot import RobotSpec, build_placo
+from .sensors import Measurement, SensorProcessor
+from .swing import swing_state
+from .task_stack import TaskStack
+
+SIDE_FRAME = {"left": "left_foot", "right": "right_foot"}
+
+
+def _yaw_T(position: np.ndarray, yaw: float) -> np.ndarray:
+    T = np.eye(4)
+    c, s = math.cos(yaw), math.sin(yaw)
+    T[:2, :2] = [[c, -s], [s, c]]
+    T[:3, 3] = position
+    return T
+
+
+@dataclass
+class ControlOutput:
+    """What one tick decided, for the log (all world frame, SI)."""
+
+    ctrl: np.ndarray  # (12,) joint position targets
+    dcm_est: np.ndarray
+    dcm_ref: np.ndarray
+    cop_ref: np.ndarray
+    cop_cmd: np.ndarray
+    cop_meas: np.ndarray
+    com_ref: np.ndarray  # (3,) the task stack's CoM target
+    com_est: np.ndarray  # (3,)
+    support: np.ndarray  # (V, 2) current support polygon vertices
+    swing_side: str  # "left", "right" or "" in double support
+    mpc_status: str = ""
+    extras: dict = field(default_factory=dict)
+
+
+class WalkingController:
+    """The paper's controller on a robot (see the module docstring).
+
+    Mutable gait state (the plan adapts): footstep positions ``fs_pos`` (F, 3) / yaws ``fs_yaw``,
+    their contact intervals ``fs_t0``/``fs_t1``, the swings ``swings`` (dicts: side, src, dst,
+    stance, t_lift, t_land) and the step boundaries ``bounds`` (M-1,) of the instant-transfer model.
+    Swing ``k`` (0-based here) is step ``k + 1`` of the DCM plan.
+    """
+
+    HORIZON_STEPS = 12  # steps kept in a replan (the truncation error is ~exp(-omega 10 T))
+
+    def __init__(self, sc: Scenario, spec: RobotSpec, terrain=None):
+        self.sc = sc
+        self.spec = spec
+        cfg = sc.controller
+        self.dt = cfg.dt
+        self.z_c = sc.gait.com_height if sc.gait.com_height > 0 else spec.com_height
+        self.omega = lipm_omega(self.z_c)
+        self.terrain = terrain if sc.terrain.known else None
+        height = None if self.terrain is None else (lambda x, y: float(self.terrain.height_at(x, y)))
+        self.gait: GaitPlan = plan_footsteps(sc.gait, sole_size=spec.sole_size, height=height)
+        g = self.gait
+        self.fs_pos = np.array([f.position for f in g.footsteps], dtype=float)
+        self.fs_yaw = np.array([f.yaw for f in g.footsteps])
+        self.fs_side = [f.side for f in g.footsteps]
+        self.fs_t0 = np.array([f.t_start for f in g.footsteps])
+        self.fs_t1 = np.array([f.t_end for f in g.footsteps])
+        self.fs_planned = self.fs_pos.copy()
+        self.swings = [dict(side=w.side, src=w.src, dst=w.dst, stance=w.stance, t_lift=w.t_lift, t_land=w.t_land)
+                       for w in g.swings]
+        self.bounds = g.step_t1[:-1].copy()
+        self.t_ds, self.split = g.t_ds, g.ds_split
+        self.plan: DcmPlan = plan_from_gait(g, self.omega)
+        self.robot = build_placo(spec)
+        self.stack = TaskStack.from_toml("walking", self.robot, name=spec.name)
+        model = self.robot.model
+        self.leg_idx_q = np.array([model.joints[model.getJointId(n)].idx_q for n in spec.leg_joints])
+        self.q_stand = self.robot.state.q.copy()
+        self.proc = SensorProcessor(spec)
+        self.mass = self.proc.mass
+        m = cfg.mpc
+        self.mpc = DcmMpc(self.omega, m.dt, m.horizon, q=m.q, s=m.s)
+        self.est = (DcmEkf if cfg.ekf else RawEstimator)(cfg.dt)
+        self.kappa = cfg.cop_gain
+        self.current = {"left": 0, "right": 1}  # footstep each foot stands on (or left from)
+        self.k = 0  # current / next swing
+        self.swing_started = False
+        self.lift_pos = None
+        self._poly_cache: dict = {}
+        self._build_support_timeline()
+        self.cop_cmd = self.plan.cops[0].copy()
+        self.tick = 0
+        self.touchdowns: list = []  # (t, side, measured landing position (3,))
+        yaw = sc.gait.direction
+        self.R_trunk = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0, 0, 1.0]])
+
+    # ---------------------------------------------------------------------------------------
+    def initial_q(self) -> np.ndarray:
+        """Standing configuration (Pinocchio order), soles on the ground: for the plant's reset."""
+        return self.q_stand.copy()
+
+    def foot_T(self, i: int) -> np.ndarray:
+        """World pose (4x4) of footstep ``i`` as the controller believes it."""
+        return _yaw_T(self.fs_pos[i], self.fs_yaw[i])
+
+    def step_cops(self) -> np.ndarray:
+        """CoP reference of every step (M, 2) from the current footsteps (see :mod:`footsteps`)."""
+        last = {}
+        for i, side in enumerate(self.fs_side):
+            last[side] = i
+        cops = [0.5 * (self.fs_pos[0, :2] + self.fs_pos[1, :2])]
+        cops += [self.fs_pos[w["stance"], :2] for w in self.swings]
+        cops.append(0.5 * (self.fs_pos[last["left"], :2] + self.fs_pos[last["right"], :2]))
+        return np.array(cops)
+
+    def _build_support_timeline(self) -> None:
+        """Support polygons between contact events of the footsteps, for vectorised look-up."""
+        t0, t1 = self.fs_t0, self.fs_t1
+        ev = np.unique(np.concatenate([t0, t1[np.isfinite(t1)]]))
+        rows = self.mpc.n_poly_rows
+        self._seg_t = ev
+        self._seg_A = np.empty((len(ev), rows, 2))
+        self._seg_b = np.empty((len(ev), rows))
+        self._seg_v = []
+        for i, te in enumerate(ev):
+            contacts = tuple(np.nonzero((t0 <= te) & (te < t1))[0].tolist())
+            key = (contacts, tuple(self.fs_pos[list(contacts), :2].ravel().round(6).tolist()))
+            hit = self._poly_cache.get(key)
+            if hit is None:
+                feet = [(self.fs_pos[j], self.fs_yaw[j]) for j in contacts]
+                verts = support_polygon(feet, *self.spec.sole_size)
+                hit = (verts, *padded_halfspaces(verts, rows))
+                self._poly_cache[key] = hit
+            self._seg_v.append(hit[0])
+            self._seg_A[i], self._seg_b[i] = hit[1], hit[2]
+
+    def _support_at(self, tk: np.ndarray) -> np.ndarray:
+        i = np.searchsorted(self._seg_t, tk, side="right") - 1
+        np.clip(i, 0, len(self._seg_t) - 1, out=i)
+        return i
+
+    def _replan(self, t: float) -> None:
+        """Rebuild the DCM reference from ``t`` with the current footsteps and timing.
+
+        The new reference starts where the old one is at ``t`` (the offset fades out over the
+        current step), and the CoM reference continues from the old one: references stay continuous.
+        """
+        bounds = self.bounds
+        j = int(np.searchsorted(bounds, t, side="right"))  # current step (instant-transfer model)
+        if j > 0 and t < bounds[j - 1] + (1 - self.split) * self.t_ds:
+            j -= 1  # inside the DSP window straddling the start of step j: keep the previous one
+        if j == 0:
+            return  # still in the standing start: nothing has changed yet
+        cops = self.step_cops()
+        t0s = np.concatenate([[0.0], bounds])
+        t1s = np.concatenate([bounds, [math.inf]])
+        sel = slice(j, min(j + self.HORIZON_STEPS, len(cops)))
+        c = cops[sel]
+        d = (t1s - t0s)[sel].copy()
+        d[-1] = math.inf
+        xi_old, _ = self.plan.dcm(t)
+        c_old, _ = self.plan.com(t)
+        self.plan = replan(t, xi_old, c, d, self.omega, self.t_ds, self.split, t_first=float(t0s[j]), com=c_old)
+
+    # ---------------------------------------------------------------------------------------
+    def step(self, meas: Measurement) -> ControlOutput:
+        meas.check()
+        t = meas.t
+        sw = self.swings[self.k] if self.k < len(self.swings) else None
+        in_swing = sw is not None and t >= sw["t_lift"]
+        m_fz = {s: -float(meas.force[SIDE_FRAME[s]][2]) for s in ("left", "right")}  # sole normal load
+        # --- 1. kinematics anchored on the stance sole (the more loaded one in double support)
+        if in_swing:
+            stance_side = "left" if sw["side"] == "right" else "right"
+        else:
+            stance_side = "left" if m_fz["left"] >= m_fz["right"] else "right"
+        anchor = self.foot_T(self.current[stance_side])
+        pr = self.proc.process(meas, SIDE_FRAME[stance_side], anchor)
+        # --- 2. state estimate
+        e = self.est.step(pr.com, pr.cop, pr.cop_valid, pr.acc_world, self.cop_cmd, z_ground=float(anchor[2, 3]))
+        xi = e.dcm
+        # --- 3. swing: touchdown from the sole force (or the end of the swing on the clock)
+        swing_side = ""
+        if in_swing:
+            dur = sw["t_land"] - sw["t_lift"]
+            s = (t - sw["t_lift"]) / dur
+            if not self.swing_started:
+                self.swing_started = True
+                self.lift_pos = self.fs_pos[sw["src"]].copy()
+            if (s > 0.6 and m_fz[sw["side"]] > 0.25 * self.mass * GRAVITY) or s >= 1.0:
+                self._touchdown(t, sw, pr)
+                in_swing = False
+            else:
+                swing_side = sw["side"]
+        # --- 4. MPC over the horizon
+        N, T = self.mpc.horizon, self.mpc.dt
+        tk = t + T * np.arange(N + 1)
+        xi_ref, xid_ref = self.plan.dcm(tk)
+        cop_ref = xi_ref - xid_ref / self.omega
+        seg = self._support_at(tk[:N])
+        sol = self.mpc.solve(xi, xi_ref, cop_ref[:N], self._seg_A[seg], self._seg_b[seg])
+        p_cmd = sol.cop[0]
+        self.cop_cmd = p_cmd
+        # --- 5. CoM reference with the CoP-realising offset
+        c_ref, _ = self.plan.com(t)
+        com_xy = c_ref - (p_cmd - cop_ref[0]) / self.kappa
+        ground = 0.5 * (self.fs_pos[self.current["left"], 2] + self.fs_pos[self.current["right"], 2])
+        com_target = np.array([com_xy[0], com_xy[1], ground + self.z_c])
+        # --- 6. feet and task stack
+        targets = {side: self.foot_T(self.current[side]) for side in ("left", "right")}
+        if in_swing:
+            dst = sw["dst"]
+            p, _ = swing_state(self.lift_pos, self.fs_pos[dst], self.sc.gait.swing_height, s, dur)
+            T_sw = self.foot_T(dst)
+            T_sw[:3, 3] = p
+            targets[sw["side"]] = T_sw
+        self.stack.set_targets(com=com_target, left_foot=targets["left"], right_foot=targets["right"], trunk_R=self.R_trunk)
+        q = self.stack.solve(self.tick)
+        self.tick += 1
+        return ControlOutput(
+            ctrl=q[self.leg_idx_q],
+            dcm_est=xi.copy(),
+            dcm_ref=xi_ref[0].copy(),
+            cop_ref=cop_ref[0].copy(),
+            cop_cmd=p_cmd.copy(),
+            cop_meas=pr.cop.copy(),
+            com_ref=com_target,
+            com_est=e.com.copy(),
+            support=self._seg_v[int(seg[0])],
+            swing_side=swing_side,
+            mpc_status=sol.status,
+        )
+
+    def _touchdown(self, t: float, sw: dict, pr) -> None:
+        """Swing ``sw`` has ended: the foot stands on footstep ``sw['dst']``, where it was measured.
+
+        The rest of the plan continues from the measured landing (the error is not accumulated):
+        later footsteps shift by the landing error, and the DCM reference is replanned.
+        """
+        dst = sw["dst"]
+        landed = pr.feet[SIDE_FRAME[sw["side"]]][:3, 3]
+        err = landed[:2] - self.fs_pos[dst, :2]
+        self.fs_pos[dst:, :2] += err  # this and every later footstep
+        self.current[sw["side"]] = dst
+        self.fs_t0[dst] = min(self.fs_t0[dst], t)
+        self.touchdowns.append((t, sw["side"], self.fs_pos[dst].copy()))
+        self.k += 1
+        self.swing_started = False
+        self._build_support_timeline()
+        self._replan(t)

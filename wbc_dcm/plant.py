@@ -1,0 +1,196 @@
+"""The physics plant: MuJoCo at ``sim.dt`` (1 kHz, ``implicitfast`` integrator), position servos.
+
+The plant owns the truth. It gives the controller only :class:`~wbc_dcm.sensors.Measurement` (with
+seeded noise and per-run biases, see ``[noise]`` of the scenario) and takes only joint position
+targets. The runner reads :meth:`MujocoPlant.truth` for logging and fall detection, never the
+controller. Pushes (``[push]``) are external forces on a named body at a point, applied through
+``xfrc_applied``.
+
+Swappable: anything with ``reset/step/measure/truth`` and the same types can replace it.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import mujoco
+import numpy as np
+
+from .config import NoiseConfig, PushConfig
+from .errors import ConfigError, StateError
+from .mujoco_model import MjRobot, build_model
+from .robot import RobotSpec
+from .sensors import SIDES, Measurement, quat_wxyz_to_R
+
+
+@dataclass
+class Truth:
+    t: float
+    qpos: np.ndarray
+    com: np.ndarray  # (3,)
+    com_vel: np.ndarray  # (3,)
+    cop: np.ndarray  # (2,) from the true sole wrenches (nan when airborne)
+    tilt: float  # rad, angle between trunk z and world z
+    feet: dict  # side -> (position (3,), R (3, 3)) of the sole frames
+    fz: dict  # side -> true normal force (N)
+    non_foot_contacts: list
+
+
+def _cross(a, b) -> np.ndarray:
+    """3-vector cross product (numpy's is ~100 us for one pair here)."""
+    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
+
+
+def _small_rotation(rng: np.random.Generator, sigma: float) -> np.ndarray:
+    v = rng.normal(0.0, sigma, 3)
+    a = np.linalg.norm(v)
+    if a < 1e-15:
+        return np.array([1.0, 0.0, 0.0, 0.0])
+    return np.concatenate([[math.cos(a / 2)], math.sin(a / 2) * v / a])
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    w1, x1, y1, z1 = a
+    w2, x2, y2, z2 = b
+    return np.array(
+        [
+            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
+            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
+            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
+            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
+        ]
+    )
+
+
+class MujocoPlant:
+    """MuJoCo model of a robot with noisy sensors and optional pushes."""
+
+    def __init__(
+        self,
+        spec: RobotSpec,
+        noise: NoiseConfig,
+        rng: np.random.Generator,
+        terrain=None,
+        push: PushConfig | None = None,
+        dt: float = 0.001,
+    ):
+        self.spec = spec
+        self.mj: MjRobot = build_model(spec, terrain)
+        self.model = self.mj.model
+        self.model.opt.timestep = dt
+        self.data = mujoco.MjData(self.model)
+        self.noise = noise
+        self.rng = rng
+        self.gyro_bias = rng.normal(0.0, noise.gyro_bias, 3)
+        self.acc_bias = rng.normal(0.0, noise.accel_bias, 3)
+        self.push = push if (push is not None and push.enabled) else None
+        self.push_body = -1
+        if self.push is not None:
+            self.push_body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, self.push.body)
+            if self.push_body < 0:
+                bodies = ", ".join(self.model.body(i).name for i in range(1, self.model.nbody))
+                raise ConfigError(f"push.body: {self.push.body!r} is not a body of {spec.name}; bodies: {bodies}")
+        self.qadr = np.array([self.mj.qpos_adr[n] for n in spec.leg_joints])
+        self.vadr = np.array([self.mj.dof_adr[n] for n in spec.leg_joints])
+        self._s = {n: slice(a, a + d) for n, (a, d) in self.mj.sensor_adr.items()}
+        self.total_mass = float(self.model.body_subtreemass[1])
+        self._foot_or_world = np.zeros(self.model.nbody, dtype=bool)
+        self._foot_or_world[0] = True
+        self._foot_or_world[list(self.mj.all_foot_body_ids)] = True
+        self._sole_bodies = {s: self.mj.frame_body_ids[s] for s in SIDES}
+
+    # -- state ------------------------------------------------------------------------------
+    def reset(self, qpos: np.ndarray) -> None:
+        mujoco.mj_resetData(self.model, self.data)
+        self.data.qpos[:] = qpos
+        self.data.ctrl[:] = qpos[self.qadr]
+        mujoco.mj_forward(self.model, self.data)
+
+    @property
+    def t(self) -> float:
+        return float(self.data.time)
+
+    def push_active(self, t: float | None = None) -> bool:
+        t = self.t if t is None else t
+        return self.push is not None and self.push.time <= t < self.push.time + self.push.duration
+
+    def step(self, ctrl: np.ndarray, n: int = 1) -> None:
+        """Hold the joint targets ``ctrl`` (12,) for ``n`` physics steps."""
+        if not np.all(np.isfinite(ctrl)):
+            raise StateError(f"t={self.t:.3f} s: non-finite joint command refused by the plant")
+        self.data.ctrl[:] = ctrl
+        for _ in range(n):
+            if self.push is not None:
+                self._apply_push()
+            mujoco.mj_step(self.model, self.data)
+
+    def _apply_push(self) -> None:
+        b = self.push_body
+        xf = self.data.xfrc_applied
+        # the step integrates over [t, t + dt): push on while that interval overlaps the push
+        if self.push_active(self.t + 0.5 * self.model.opt.timestep):
+            R = self.data.xmat[b].reshape(3, 3)
+            p = self.data.xpos[b] + R @ np.asarray(self.push.point)
+            f = np.asarray(self.push.force, dtype=float)
+            xf[b, :3] = f
+            xf[b, 3:] = _cross(p - self.data.xipos[b], f)
+        else:
+            xf[b] = 0.0
+
+    # -- what the controller sees ----------------------------------------------------------
+    def measure(self) -> Measurement:
+        d, nz, rng = self.data, self.noise, self.rng
+        sd = d.sensordata
+        q = d.qpos[self.qadr] + rng.normal(0.0, nz.encoder, 12)
+        quat = _quat_mul(sd[self._s["imu_quat"]], _small_rotation(rng, nz.orientation))
+        gyro = sd[self._s["imu_gyro"]] + self.gyro_bias + rng.normal(0.0, nz.gyro, 3)
+        acc = sd[self._s["imu_acc"]] + self.acc_bias + rng.normal(0.0, nz.accel, 3)
+        force = {s: sd[self._s[f"{s}_force"]] + rng.normal(0.0, nz.force, 3) for s in SIDES}
+        torque = {s: sd[self._s[f"{s}_torque"]] + rng.normal(0.0, nz.torque, 3) for s in SIDES}
+        return Measurement(self.t, q, quat, gyro, acc, force, torque)
+
+    # -- the truth, for the runner ----------------------------------------------------------
+    def truth(self) -> Truth:
+        m, d = self.model, self.data
+        com = d.subtree_com[1].copy()
+        mujoco.mj_subtreeVel(m, d)
+        cvel = d.subtree_linvel[1].copy()  # CoM velocity of the whole robot
+        R_trunk = d.xmat[self.mj.frame_body_ids["trunk"]].reshape(3, 3)
+        tilt = math.acos(max(-1.0, min(1.0, R_trunk[2, 2])))
+        feet, fz = {}, {}
+        F = np.zeros(3)
+        n = np.zeros(3)
+        zs = 0.0
+        sd = d.sensordata
+        for s in SIDES:
+            b = self.mj.frame_body_ids[s]
+            R = d.xmat[b].reshape(3, 3).copy()
+            o = d.xpos[b].copy()
+            feet[s] = (o, R)
+            f = -R @ sd[self._s[f"{s}_force"]]
+            tau = -R @ sd[self._s[f"{s}_torque"]]
+            fz[s] = max(float(f[2]), 0.0)
+            if fz[s] > 1.0:
+                F += f
+                n += _cross(o, f) + tau
+                zs += fz[s] * o[2]
+        if F[2] > 1.0:
+            z0 = zs / F[2]
+            cop = np.array([(z0 * F[0] - n[1]) / F[2], (n[0] + z0 * F[1]) / F[2]])
+        else:
+            cop = np.full(2, np.nan)
+        return Truth(self.t, d.qpos.copy(), com, cvel, cop, tilt, feet, fz, self.non_foot_contacts())
+
+    def non_foot_contacts(self) -> list[int]:
+        """Bodies other than the feet touching the ground (vectorised over the contact list)."""
+        n = self.data.ncon
+        if n == 0:
+            return []
+        g = self.data.contact.geom[:n]
+        b = self.model.geom_bodyid[g]
+        bad = (g[:, ::-1] == self.mj.floor_geom_id) & ~self._foot_or_world[b]
+        return sorted(set(b[bad].tolist()))
+
+    def trunk_R(self) -> np.ndarray:
+        return quat_wxyz_to_R(self.data.xquat[self.mj.frame_body_ids["trunk"]])

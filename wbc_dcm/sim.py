@@ -1,0 +1,178 @@
+"""The closed loop, short and boring: read sensors, step the controller, apply commands, step physics, log.
+
+:func:`simulate` runs a scenario and returns a :class:`RunResult` (log arrays + summary); the CLI's
+``wbc-dcm run`` writes them to ``log.npz``, ``summary.json`` and ``plots.png``. The physics runs at
+``sim.dt`` (1 kHz), the controller every ``controller.dt``; the log is sampled at the control rate
+(200 Hz by default). The runner alone reads the plant's truth (for the log and fall detection).
+
+A fall is a trunk tilt over 30 degrees, a CoM height under 75 % of its start, or any body other
+than the feet touching the ground; the run stops there.
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .config import Scenario, to_dict
+from .controller import WalkingController
+from .errors import WbcError
+from .robot import RobotSpec
+from .terrain import make_terrain
+
+FALL_TILT = math.radians(30.0)
+FALL_HEIGHT = 0.75
+
+
+@dataclass
+class RunResult:
+    log: dict
+    summary: dict
+    gait: object = None
+    terrain: object = None
+    extras: dict = field(default_factory=dict)
+
+
+class Progress:
+    """A one-line progress bar on stderr, only on a TTY and when not quiet."""
+
+    def __init__(self, total: float, enabled: bool):
+        self.total = total
+        self.enabled = enabled and sys.stderr.isatty()
+        self.last = -1.0
+
+    def update(self, t: float, extra: str = "") -> None:
+        if not self.enabled or t - self.last < 0.25:
+            return
+        self.last = t
+        frac = min(t / self.total, 1.0) if self.total > 0 else 1.0
+        n = int(30 * frac)
+        sys.stderr.write(f"\r[{'#' * n}{'.' * (30 - n)}] {t:6.2f}/{self.total:.2f} s {extra}   ")
+        sys.stderr.flush()
+
+    def close(self) -> None:
+        if self.enabled:
+            sys.stderr.write("\n")
+            sys.stderr.flush()
+
+
+def simulate(
+    sc: Scenario,
+    spec: RobotSpec,
+    duration: float | None = None,
+    progress: bool = False,
+    on_frame: Callable | None = None,
+    frame_period: float = 1 / 30,
+) -> RunResult:
+    """Run ``sc`` on ``spec``; ``on_frame(frame: dict)`` (the viewer) is called every ``frame_period``."""
+    from .plant import MujocoPlant
+
+    rng = np.random.default_rng(sc.seed)
+    terrain = make_terrain(sc.terrain, sc.seed)
+    ctrl = WalkingController(sc, spec, terrain=terrain)
+    plant = MujocoPlant(spec, sc.noise, rng, terrain=terrain, push=sc.push, dt=sc.sim.dt)
+    jm = plant.mj.joint_map(ctrl.robot.model)
+    qpos0 = jm.pin_q_to_mj_qpos(ctrl.initial_q())
+    plant.reset(qpos0)
+    T_end = duration if duration is not None else (sc.duration if sc.duration > 0 else ctrl.plan.t_end + sc.gait.final_settle)
+    n_sub = int(round(sc.controller.dt / sc.sim.dt))
+    truth0 = plant.truth()
+    z0 = truth0.com[2]
+    keys = ("t", "qpos", "com", "com_vel", "dcm", "dcm_est", "dcm_ref", "cop", "cop_ref", "cop_cmd", "cop_meas",
+            "com_ref", "com_est", "tilt", "fz")
+    log: dict = {k: [] for k in keys}
+    touchdowns = []
+    prev_contact = {s: truth0.fz[s] > 20.0 for s in truth0.fz}
+    bar = Progress(T_end, progress)
+    fell, fall_time, fall_reason = False, None, ""
+    error = None
+    wall0 = time.perf_counter()
+    next_frame = 0.0
+    w = ctrl.omega
+    try:
+        while plant.t < T_end - 1e-9:
+            meas = plant.measure()
+            out = ctrl.step(meas)
+            plant.step(out.ctrl, n_sub)
+            tr = plant.truth()
+            dcm_true = tr.com[:2] + tr.com_vel[:2] / w
+            for k, v in (("t", tr.t), ("qpos", tr.qpos), ("com", tr.com), ("com_vel", tr.com_vel), ("dcm", dcm_true),
+                         ("dcm_est", out.dcm_est), ("dcm_ref", out.dcm_ref), ("cop", tr.cop), ("cop_ref", out.cop_ref),
+                         ("cop_cmd", out.cop_cmd), ("cop_meas", out.cop_meas), ("com_ref", out.com_ref),
+                         ("com_est", out.com_est), ("tilt", tr.tilt), ("fz", [tr.fz["left_foot"], tr.fz["right_foot"]])):
+                log[k].append(v)
+            for s in tr.fz:
+                c = tr.fz[s] > 20.0
+                if c and not prev_contact[s] and tr.t > 0.05:
+                    touchdowns.append([tr.t, *tr.feet[s][0]])
+                prev_contact[s] = c
+            if on_frame is not None and tr.t >= next_frame:
+                next_frame += frame_period
+                on_frame({"t": tr.t, "truth": tr, "out": out, "ctrl": ctrl, "plant": plant, "dcm": dcm_true})
+            reason = ""
+            if tr.tilt > FALL_TILT:
+                reason = f"trunk tilt {math.degrees(tr.tilt):.0f} deg"
+            elif tr.com[2] < FALL_HEIGHT * z0:
+                reason = f"CoM height {tr.com[2]:.2f} m < 75 % of {z0:.2f} m"
+            elif tr.non_foot_contacts:
+                reason = f"body {plant.model.body(tr.non_foot_contacts[0]).name} touched the ground"
+            if reason:
+                fell, fall_time, fall_reason = True, tr.t, reason
+                break
+            bar.update(tr.t, f"steps {len(touchdowns)}")
+    except WbcError as e:
+        error = str(e)
+    finally:
+        bar.close()
+    wall = time.perf_counter() - wall0
+    arr = {k: np.array(v) for k, v in log.items()}
+    arr["touchdowns"] = np.array(touchdowns).reshape(-1, 4)
+    from .plan_export import footstep_array
+
+    arr["footsteps_planned"] = footstep_array(ctrl.gait)
+    arr["footsteps_executed"] = np.array([[0.0 if s == "left" else 1.0, t, *p] for t, s, p in ctrl.touchdowns]).reshape(-1, 5)
+    arr["joint_names"] = np.array(plant.mj.joint_names)
+    arr["omega"] = np.float64(w)
+    summary = _summary(sc, arr, fell, fall_time, fall_reason, wall, plant, error)
+    return RunResult(arr, summary, gait=ctrl.gait, terrain=terrain, extras={"controller": ctrl})
+
+
+def _summary(sc, log, fell, fall_time, fall_reason, wall, plant, error) -> dict:
+    t = log["t"]
+    sim_t = float(t[-1]) if len(t) else 0.0
+    dcm_err = np.linalg.norm(log["dcm"] - log["dcm_ref"], axis=1) if len(t) else np.zeros(1)
+    est_err = np.linalg.norm(log["dcm_est"] - log["dcm"], axis=1) if len(t) else np.zeros(1)
+    com_err = np.linalg.norm(log["com"][:, :2] - log["com_ref"][:, :2], axis=1) if len(t) else np.zeros(1)
+    push = None
+    if sc.push.enabled:
+        f = np.asarray(sc.push.force)
+        push = {"body": sc.push.body, "time": sc.push.time, "duration": sc.push.duration, "force": list(f),
+                "impulse": float(np.linalg.norm(f) * sc.push.duration)}
+    return {
+        "scenario": sc.name,
+        "robot": plant.spec.name,
+        "seed": sc.seed,
+        "fell": bool(fell or error is not None),
+        "fall_time": fall_time,
+        "fall_reason": fall_reason or (error or ""),
+        "error": error,
+        "steps": int(len(log["touchdowns"])),
+        "distance": float(log["com"][-1, 0] - log["com"][0, 0]) if len(t) else 0.0,
+        "mass": float(plant.total_mass),
+        "push": push,
+        "max_dcm_error": float(dcm_err.max()),
+        "rms_dcm_error": float(np.sqrt(np.mean(dcm_err**2))),
+        "rms_com_error": float(np.sqrt(np.mean(com_err**2))),
+        "min_cop_margin": None,
+        "estimation_rmse": float(np.sqrt(np.mean(est_err**2))),
+        "sim_time": sim_t,
+        "wall_time": float(wall),
+        "real_time_factor": float(sim_t / wall) if wall > 0 else None,
+        "ekf": sc.controller.ekf,
+        "step_adaptation": sc.controller.step_adaptation,
+    }
