@@ -98,6 +98,89 @@ def cmd_plan(args) -> int:
     return 0
 
 
+def _run_dir(args, sc) -> Path:
+    if args.out:
+        return Path(args.out)
+    import time as _time
+
+    base = Path("runs") / f"{sc.name}-{_time.strftime('%Y%m%d-%H%M%S')}"
+    out, i = base, 1
+    while out.exists():
+        out, i = Path(f"{base}-{i}"), i + 1
+    return out
+
+
+SUMMARY_KEYS = ("fell", "fall_time", "steps", "distance", "max_dcm_error", "rms_dcm_error", "rms_com_error",
+                "estimation_rmse", "min_cop_margin", "cop_centerline_dev", "real_time_factor")
+
+
+def cmd_run(args) -> int:
+    import json
+
+    from .plots import plot_run
+    from .sim import simulate
+
+    sc = _scenario(args)
+    robot = _robot(sc)
+    if args.duration is not None and not (args.duration > 0):
+        raise ConfigError(f"--duration: must be > 0, got {args.duration}")
+    from .config import validate
+
+    validate(sc, sole_size=robot.sole_size)
+    out = _run_dir(args, sc)
+    on_frame, close = (None, lambda: None)
+    if getattr(args, "viz", False) or getattr(args, "record", None):
+        from .viz.commands import frame_sink
+
+        on_frame, close = frame_sink(args, robot, sc)
+    try:
+        res = simulate(sc, robot, duration=args.duration, progress=not args.quiet, on_frame=on_frame)
+    finally:
+        close()
+    out.mkdir(parents=True, exist_ok=True)
+    np.savez(out / "log.npz", **res.log)
+    (out / "summary.json").write_text(json.dumps(res.summary, indent=2) + "\n")
+    plot_run(out / "plots.png", res.log, res.summary)
+    s = res.summary
+    status = (f"FELL at {s['fall_time']:.2f} s: {s['fall_reason']}" if s["fell"]
+              else f"STOPPED: {s['error']}" if s.get("error") else "upright")
+    print(f"{sc.name} on {robot.name} (seed {sc.seed}): {status}")
+    for k in SUMMARY_KEYS[2:]:
+        v = s.get(k)
+        print(f"  {k:20s} {v:.4f}" if isinstance(v, float) else f"  {k:20s} {v}")
+    if s.get("push"):
+        p = s["push"]
+        print(f"  push                 {p['impulse']:.1f} N s on {p['body']} at {p['time']:.2f} s")
+    print(f"results -> {out}/ (log.npz, summary.json, plots.png)")
+    if s.get("error"):
+        print(f"wbc-dcm: error: {s['error']}", file=sys.stderr)
+        return 2
+    return 0
+
+
+def cmd_ik(args) -> int:
+    from .kinematic_walk import run_ik
+
+    sc = _scenario(args)
+    robot = _robot(sc)
+    from .config import validate
+
+    validate(sc, sole_size=robot.sole_size)
+    res = run_ik(sc, robot)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    np.savez(out, **res)
+    ce, le, re = (float(np.max(res[k])) for k in ("com_error", "left_foot_error", "right_foot_error"))
+    print(f"ik {sc.name} on {robot.name}: {len(res['t'])} ticks, max CoM error {1e3 * ce:.3f} mm, "
+          f"max foot error {1e3 * max(le, re):.3f} mm -> {out}")
+    if args.plot:
+        from .plots import plot_ik
+
+        plot_ik(args.plot, res)
+        print(f"plot -> {args.plot}")
+    return 0
+
+
 def cmd_robots(args) -> int:
     from .robot import robots_report
 
@@ -134,6 +217,39 @@ def build_parser() -> argparse.ArgumentParser:
         description="List the robots (DoF, mass, leg segments, CoM height) and validate each robot.toml.",
     )
     p.set_defaults(func=cmd_robots)
+
+    p = sub.add_parser(
+        "run",
+        help="run a scenario in closed loop (MuJoCo), headless by default; print a summary",
+        description="Closed-loop walk: noisy sensors -> EKF -> DCM-MPC -> task stack -> MuJoCo. Writes log.npz, "
+        "summary.json and plots.png into --out (default: a new folder under runs/).",
+        epilog="examples:\n  wbc-dcm run flat\n  wbc-dcm run push --set \"push.force=[0, 2500, 0]\" --out runs/push25\n"
+        "  wbc-dcm run flat --set controller.ekf=false --duration 8",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    _add_scenario_args(p, positional=True)
+    p.add_argument("--duration", type=float, help="simulated seconds (default: the whole scenario)")
+    p.add_argument("--out", "-o", help="output folder (default runs/<scenario>-<time>)")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    try:
+        from .viz.commands import add_run_viz_args
+
+        add_run_viz_args(p)
+    except ImportError:
+        pass
+    p.set_defaults(func=cmd_run)
+
+    p = sub.add_parser(
+        "ik",
+        help="kinematic walk (task stack only, no physics): joint trajectories and tracking errors",
+        description="Kinematic walking from the planner's CoM reference and swing-foot trajectories, no physics.",
+        epilog="example:\n  wbc-dcm ik --scenario flat --robot talos --out ik.npz --plot ik.png",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    _add_scenario_args(p)
+    p.add_argument("--out", "-o", default="ik.npz", help="output .npz (default ik.npz)")
+    p.add_argument("--plot", help="also plot the tracking into this image (png)")
+    p.set_defaults(func=cmd_ik)
 
     for register in _EXTRA:
         register(sub)

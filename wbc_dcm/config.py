@@ -115,7 +115,7 @@ class PushConfig:
     """An external force on a named body at a point (body frame), for a duration."""
 
     enabled: bool = False
-    body: str = "right_hip"
+    body: str = "right_hip_roll_link"
     point: tuple = (0.0, 0.0, 0.0)
     time: float = _f(9.0, 0.0, 1e6, doc="s, start of the push")
     duration: float = _f(0.01, 0.0, 10.0, lo_open=True, doc="s")

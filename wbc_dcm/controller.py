@@ -133,6 +133,11 @@ class WalkingController:
         """Standing configuration (Pinocchio order), soles on the ground: for the plant's reset."""
         return self.q_stand.copy()
 
+    def footstep_table(self) -> np.ndarray:
+        """(F, 7) current footsteps: side (0 left, 1 right), x, y, z, yaw, t_start, t_end."""
+        side = np.array([0.0 if s == "left" else 1.0 for s in self.fs_side])
+        return np.column_stack([side, self.fs_pos, self.fs_yaw, self.fs_t0, self.fs_t1])
+
     def foot_T(self, i: int) -> np.ndarray:
         """World pose (4x4) of footstep ``i`` as the controller believes it."""
         return _yaw_T(self.fs_pos[i], self.fs_yaw[i])
@@ -210,7 +215,10 @@ class WalkingController:
             stance_side = "left" if m_fz["left"] >= m_fz["right"] else "right"
         anchor = self.foot_T(self.current[stance_side])
         pr = self.proc.process(meas, SIDE_FRAME[stance_side], anchor)
-        # --- 2. state estimate
+        # --- 2. state estimate (the robot starts standing still)
+        if self.tick == 0:
+            self.est.reset(pr.com, com_vel0=np.zeros(3), cop0=pr.cop if pr.cop_valid else self.cop_cmd,
+                           z_ground=float(anchor[2, 3]))
         e = self.est.step(pr.com, pr.cop, pr.cop_valid, pr.acc_world, self.cop_cmd, z_ground=float(anchor[2, 3]))
         xi = e.dcm
         # --- 3. swing: touchdown from the sole force (or the end of the swing on the clock)

@@ -60,3 +60,102 @@ def plot_plan(path: str | Path, plan: dict, sole_size=(0.22, 0.12)) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def plot_run(path: str | Path, log: dict, summary: dict, compare: dict | None = None) -> None:
+    """The paper's figures for one closed-loop run (``log.npz`` arrays).
+
+    Row 1: CoM in the coronal plane (y, Fig. 7), sagittal plane (x, Fig. 8) and its height (Fig. 9).
+    Row 2: DCM x / y against reference and estimate; CoP x / y (true, commanded, reference) against
+    the reference (Fig. 10-11). Row 3: top view of nominal, adapted and executed footsteps with the
+    CoM, DCM and CoP paths. ``compare``: another run's log (e.g. EKF off) overlaid in grey.
+    """
+    plt = _plt()
+    t = log["t"]
+    fig, axes = plt.subplots(3, 3, figsize=(16, 11))
+    title = (f"{summary.get('scenario', '')} on {summary.get('robot', '')}: {summary.get('steps', 0)} steps, "
+             f"{summary.get('distance', 0):.2f} m, max DCM error {100 * summary.get('max_dcm_error', 0):.1f} cm"
+             + (f", FELL at {summary['fall_time']:.2f} s ({summary.get('fall_reason', '')})" if summary.get("fell") else ""))
+    fig.suptitle(title)
+    push_t = float(log["push_time"]) if "push_time" in log else None
+    for ax, (i, lab, fig_n) in zip(axes[0], ((1, "CoM y (coronal) [m]", 7), (0, "CoM x (sagittal) [m]", 8),
+                                              (2, "CoM z (height) [m]", 9))):
+        ax.plot(t, log["com"][:, i], color="tab:red", label="CoM (true)")
+        ax.plot(t, log["com_ref"][:, i], color="k", lw=0.7, ls="--", label="CoM command")
+        if compare is not None:
+            ax.plot(compare["t"], compare["com"][:, i], color="0.6", lw=0.8, label="comparison run")
+        ax.set_title(f"Fig. {fig_n}")
+        ax.set_ylabel(lab)
+        ax.set_xlabel("t [s]")
+        if push_t is not None:
+            ax.axvline(push_t, color="m", lw=0.8, label="push")
+        ax.legend(fontsize=7)
+    for j, (i, lab) in enumerate(((0, "x"), (1, "y"))):
+        ax = axes[1, j]
+        ax.plot(t, log["dcm_ref"][:, i], color="tab:orange", label="DCM reference")
+        ax.plot(t, log["dcm"][:, i], color="tab:red", lw=0.9, label="DCM (true)")
+        ax.plot(t, log["dcm_est"][:, i], color="tab:blue", lw=0.7, label="DCM (estimate)")
+        ax.plot(t, log["cop_ref"][:, i], color="tab:green", lw=0.8, ls="--", label="CoP reference")
+        ax.set_ylabel(f"{lab} [m]")
+        ax.set_xlabel("t [s]")
+        ax.set_title(f"DCM {lab}: reference, truth, estimate")
+        ax.legend(fontsize=7)
+    ax = axes[1, 2]
+    ax.plot(t, log["cop_ref"][:, 1], color="tab:green", label="CoP reference y")
+    ax.plot(t, log["cop_cmd"][:, 1], color="tab:purple", lw=0.7, label="CoP MPC command y")
+    ax.plot(t, log["cop"][:, 1], color="k", lw=0.6, label="CoP (true) y")
+    if compare is not None:
+        ax.plot(compare["t"], compare["cop"][:, 1], color="0.6", lw=0.6, label="comparison CoP y")
+    ax.set_title("Fig. 11: CoP in the coronal plane")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("y [m]")
+    ax.legend(fontsize=7)
+    gs = axes[2, 0].get_gridspec()
+    for a in axes[2]:
+        a.remove()
+    ax = fig.add_subplot(gs[2, :])
+    sole = tuple(log["sole_size"]) if "sole_size" in log else (0.22, 0.12)
+    if "footsteps_nominal" in log:
+        _draw_feet(ax, log["footsteps_nominal"], sole, ec="0.5", ls=":", alpha=0.05)
+    _draw_feet(ax, log["footsteps_planned"], sole)
+    ex = log["footsteps_executed"]
+    if len(ex):
+        ax.plot(ex[:, 2], ex[:, 3], "k+", ms=8, label="touchdowns (measured)")
+    ax.plot(log["com"][:, 0], log["com"][:, 1], color="tab:red", lw=1.0, label="CoM")
+    ax.plot(log["dcm"][:, 0], log["dcm"][:, 1], color="tab:orange", lw=0.8, label="DCM")
+    cop = log["cop"]
+    ax.plot(cop[:, 0], cop[:, 1], color="tab:green", lw=0.5, alpha=0.7, label="CoP (true)")
+    ax.set_aspect("equal")
+    ax.set_xlabel("x [m]")
+    ax.set_ylabel("y [m]")
+    ax.set_title("top view: footsteps (dotted: nominal, blue/red: adapted), touchdowns, CoM, DCM, CoP")
+    ax.legend(fontsize=7, loc="upper left")
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def plot_ik(path: str | Path, res: dict) -> None:
+    """Kinematic walk (``wbc-dcm ik``): CoM and sole trajectories against their references, errors."""
+    plt = _plt()
+    t = res["t"]
+    fig, ax = plt.subplots(2, 2, figsize=(13, 8))
+    for i, lab in enumerate("xy"):
+        ax[0, i].plot(t, res["com_ref"][:, i], color="k", lw=2, alpha=0.4, label="CoM reference")
+        ax[0, i].plot(t, res["com"][:, i], color="tab:red", lw=0.8, label="CoM achieved")
+        ax[0, i].set_ylabel(f"CoM {lab} [m]")
+        ax[0, i].set_xlabel("t [s]")
+        ax[0, i].legend(fontsize=8)
+    for side, c in (("left_foot", "tab:blue"), ("right_foot", "tab:red")):
+        ax[1, 0].plot(t, res[f"{side}_ref"][:, 2], color=c, lw=2, alpha=0.3, label=f"{side} z reference")
+        ax[1, 0].plot(t, res[side][:, 2], color=c, lw=0.8, label=f"{side} z")
+        ax[1, 1].semilogy(t, np.maximum(res[f"{side}_error"], 1e-9) * 1e3, color=c, lw=0.7, label=f"{side} error")
+    ax[1, 1].semilogy(t, np.maximum(res["com_error"], 1e-9) * 1e3, color="k", lw=0.7, label="CoM error")
+    ax[1, 0].set_ylabel("sole height [m]")
+    ax[1, 1].set_ylabel("tracking error [mm]")
+    for a in ax[1]:
+        a.set_xlabel("t [s]")
+        a.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)

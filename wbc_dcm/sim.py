@@ -84,16 +84,19 @@ def simulate(
     truth0 = plant.truth()
     z0 = truth0.com[2]
     keys = ("t", "qpos", "com", "com_vel", "dcm", "dcm_est", "dcm_ref", "cop", "cop_ref", "cop_cmd", "cop_meas",
-            "com_ref", "com_est", "tilt", "fz")
+            "com_ref", "com_est", "tilt", "fz", "feet_pos", "feet_yaw", "support", "push_active")
     log: dict = {k: [] for k in keys}
     touchdowns = []
     prev_contact = {s: truth0.fz[s] > 20.0 for s in truth0.fz}
     bar = Progress(T_end, progress)
     fell, fall_time, fall_reason = False, None, ""
-    error = None
+    error, stop_time = None, None
     wall0 = time.perf_counter()
     next_frame = 0.0
     w = ctrl.omega
+    push_body = plant.push_body
+    sole = np.asarray(spec.sole_size, dtype=float)
+    joint_names = np.array(plant.mj.joint_names)
     try:
         while plant.t < T_end - 1e-9:
             meas = plant.measure()
@@ -101,11 +104,18 @@ def simulate(
             plant.step(out.ctrl, n_sub)
             tr = plant.truth()
             dcm_true = tr.com[:2] + tr.com_vel[:2] / w
-            for k, v in (("t", tr.t), ("qpos", tr.qpos), ("com", tr.com), ("com_vel", tr.com_vel), ("dcm", dcm_true),
-                         ("dcm_est", out.dcm_est), ("dcm_ref", out.dcm_ref), ("cop", tr.cop), ("cop_ref", out.cop_ref),
-                         ("cop_cmd", out.cop_cmd), ("cop_meas", out.cop_meas), ("com_ref", out.com_ref),
-                         ("com_est", out.com_est), ("tilt", tr.tilt), ("fz", [tr.fz["left_foot"], tr.fz["right_foot"]])):
-                log[k].append(v)
+            sup = np.full((8, 2), np.nan)
+            sup[: len(out.support)] = out.support
+            feet_pos = np.array([tr.feet["left_foot"][0], tr.feet["right_foot"][0]])
+            feet_yaw = [math.atan2(tr.feet[s][1][1, 0], tr.feet[s][1][0, 0]) for s in ("left_foot", "right_foot")]
+            pushing = plant.push_active(tr.t - 0.5 * sc.sim.dt)
+            row = {"t": tr.t, "qpos": tr.qpos, "com": tr.com, "com_vel": tr.com_vel, "dcm": dcm_true,
+                   "dcm_est": out.dcm_est, "dcm_ref": out.dcm_ref, "cop": tr.cop, "cop_ref": out.cop_ref,
+                   "cop_cmd": out.cop_cmd, "cop_meas": out.cop_meas, "com_ref": out.com_ref, "com_est": out.com_est,
+                   "tilt": tr.tilt, "fz": [tr.fz["left_foot"], tr.fz["right_foot"]], "feet_pos": feet_pos,
+                   "feet_yaw": feet_yaw, "support": sup, "push_active": pushing}
+            for k in keys:
+                log[k].append(row[k])
             for s in tr.fz:
                 c = tr.fz[s] > 20.0
                 if c and not prev_contact[s] and tr.t > 0.05:
@@ -113,7 +123,17 @@ def simulate(
                 prev_contact[s] = c
             if on_frame is not None and tr.t >= next_frame:
                 next_frame += frame_period
-                on_frame({"t": tr.t, "truth": tr, "out": out, "ctrl": ctrl, "plant": plant, "dcm": dcm_true})
+                frame = dict(row)
+                frame.update(
+                    joint_names=joint_names,
+                    support=np.asarray(out.support),
+                    footsteps_planned=ctrl.footstep_table(),
+                    footsteps_executed=_executed(ctrl),
+                    push_force=np.asarray(sc.push.force, dtype=float) if pushing else np.zeros(3),
+                    push_point=_push_point(plant, sc) if push_body >= 0 else np.zeros(3),
+                    sole_size=sole,
+                )
+                on_frame(frame)
             reason = ""
             if tr.tilt > FALL_TILT:
                 reason = f"trunk tilt {math.degrees(tr.tilt):.0f} deg"
@@ -122,11 +142,12 @@ def simulate(
             elif tr.non_foot_contacts:
                 reason = f"body {plant.model.body(tr.non_foot_contacts[0]).name} touched the ground"
             if reason:
-                fell, fall_time, fall_reason = True, tr.t, reason
+                fell, fall_time, fall_reason, stop_time = True, tr.t, reason, tr.t
                 break
             bar.update(tr.t, f"steps {len(touchdowns)}")
     except WbcError as e:
-        error = str(e)
+        error = f"t={plant.t:.3f} s: {e}"
+        stop_time = plant.t
     finally:
         bar.close()
     wall = time.perf_counter() - wall0
@@ -134,12 +155,61 @@ def simulate(
     arr["touchdowns"] = np.array(touchdowns).reshape(-1, 4)
     from .plan_export import footstep_array
 
-    arr["footsteps_planned"] = footstep_array(ctrl.gait)
-    arr["footsteps_executed"] = np.array([[0.0 if s == "left" else 1.0, t, *p] for t, s, p in ctrl.touchdowns]).reshape(-1, 5)
-    arr["joint_names"] = np.array(plant.mj.joint_names)
+    arr["footsteps_nominal"] = footstep_array(ctrl.gait)
+    arr["footsteps_planned"] = ctrl.footstep_table()
+    arr["footsteps_executed"] = _executed(ctrl)
+    arr["joint_names"] = joint_names
     arr["omega"] = np.float64(w)
+    arr["sole_size"] = sole
+    arr["robot"] = np.array(spec.name)
+    arr["scenario"] = np.array(sc.name)
+    if sc.push.enabled:
+        arr["push_time"] = np.float64(sc.push.time)
+        arr["push_duration"] = np.float64(sc.push.duration)
+        arr["push_force"] = np.asarray(sc.push.force, dtype=float)
+        arr["push_body"] = np.array(sc.push.body)
+        arr["push_point"] = np.asarray(sc.push.point, dtype=float)
+    if terrain is not None:
+        arr["terrain_heights"] = terrain.heights
+        arr["terrain_cell"] = np.float64(terrain.cell)
+        arr["terrain_origin"] = np.asarray(terrain.origin, dtype=float)
     summary = _summary(sc, arr, fell, fall_time, fall_reason, wall, plant, error)
+    summary["stop_time"] = stop_time
     return RunResult(arr, summary, gait=ctrl.gait, terrain=terrain, extras={"controller": ctrl})
+
+
+def _executed(ctrl) -> np.ndarray:
+    """(n, 5): side (0 left, 1 right), time, x, y, z of each touchdown as the controller measured it."""
+    rows = [[0.0 if s == "left" else 1.0, t, *p] for t, s, p in ctrl.touchdowns]
+    return np.array(rows, dtype=float).reshape(-1, 5)
+
+
+def _push_point(plant, sc) -> np.ndarray:
+    d = plant.data
+    b = plant.push_body
+    return d.xpos[b] + d.xmat[b].reshape(3, 3) @ np.asarray(sc.push.point, dtype=float)
+
+
+def cop_metrics(log: dict, sole_size) -> tuple[float, float]:
+    """Minimum margin (m) of the true CoP inside the true support polygon (soles with > 20 N), and
+    the mean lateral distance of the true CoP from the stance sole's centre line in single support
+    (the paper's Figure 11)."""
+    from .lipm import halfspaces, margin, support_polygon
+
+    m_min = math.inf
+    dev = []
+    for cop, fz, pos, yaw in zip(log["cop"], log["fz"], log["feet_pos"], log["feet_yaw"]):
+        if not np.all(np.isfinite(cop)):
+            continue
+        feet = [(pos[i], yaw[i]) for i in range(2) if fz[i] > 20.0]
+        if not feet:
+            continue
+        A, b = halfspaces(support_polygon(feet, *sole_size))
+        m_min = min(m_min, float(margin(cop, A, b)[0]))
+        if len(feet) == 1:
+            p, y = feet[0]
+            dev.append(abs(-math.sin(y) * (cop[0] - p[0]) + math.cos(y) * (cop[1] - p[1])))
+    return (m_min if math.isfinite(m_min) else float("nan")), (float(np.mean(dev)) if dev else float("nan"))
 
 
 def _summary(sc, log, fell, fall_time, fall_reason, wall, plant, error) -> dict:
@@ -148,6 +218,7 @@ def _summary(sc, log, fell, fall_time, fall_reason, wall, plant, error) -> dict:
     dcm_err = np.linalg.norm(log["dcm"] - log["dcm_ref"], axis=1) if len(t) else np.zeros(1)
     est_err = np.linalg.norm(log["dcm_est"] - log["dcm"], axis=1) if len(t) else np.zeros(1)
     com_err = np.linalg.norm(log["com"][:, :2] - log["com_ref"][:, :2], axis=1) if len(t) else np.zeros(1)
+    margin_min, centre_dev = cop_metrics(log, plant.spec.sole_size) if len(t) else (float("nan"), float("nan"))
     push = None
     if sc.push.enabled:
         f = np.asarray(sc.push.force)
@@ -157,9 +228,9 @@ def _summary(sc, log, fell, fall_time, fall_reason, wall, plant, error) -> dict:
         "scenario": sc.name,
         "robot": plant.spec.name,
         "seed": sc.seed,
-        "fell": bool(fell or error is not None),
+        "fell": bool(fell),
         "fall_time": fall_time,
-        "fall_reason": fall_reason or (error or ""),
+        "fall_reason": fall_reason,
         "error": error,
         "steps": int(len(log["touchdowns"])),
         "distance": float(log["com"][-1, 0] - log["com"][0, 0]) if len(t) else 0.0,
@@ -168,7 +239,8 @@ def _summary(sc, log, fell, fall_time, fall_reason, wall, plant, error) -> dict:
         "max_dcm_error": float(dcm_err.max()),
         "rms_dcm_error": float(np.sqrt(np.mean(dcm_err**2))),
         "rms_com_error": float(np.sqrt(np.mean(com_err**2))),
-        "min_cop_margin": None,
+        "min_cop_margin": margin_min,
+        "cop_centerline_dev": centre_dev,
         "estimation_rmse": float(np.sqrt(np.mean(est_err**2))),
         "sim_time": sim_t,
         "wall_time": float(wall),

@@ -1,0 +1,106 @@
+"""Short closed-loop runs in MuJoCo: the biped walks, the run is deterministic, bad states raise."""
+
+import json
+
+import numpy as np
+import pytest
+
+from conftest import run_cli
+from wbc_dcm.config import load_scenario
+from wbc_dcm.robot import load_robot
+from wbc_dcm.sim import simulate
+
+
+@pytest.fixture(scope="module")
+def flat_short():
+    sc = load_scenario("flat", ["gait.n_steps=6"])
+    return simulate(sc, load_robot("biped12"))
+
+
+def test_short_flat_walk_stays_upright_and_advances(flat_short):
+    s, log = flat_short.summary, flat_short.log
+    assert not s["fell"], s["fall_reason"]
+    # 6 swings, the last closing the feet: 0.5 m planned; touchdowns counted from the true sole forces
+    assert s["steps"] >= 6
+    assert 0.4 < s["distance"] < 0.8
+    assert s["max_dcm_error"] < 0.08
+    assert s["estimation_rmse"] < 0.05
+    assert np.degrees(log["tilt"]).max() < 10
+    # every logged array is finite where it must be
+    for k in ("qpos", "com", "dcm", "dcm_est", "dcm_ref", "cop_ref", "cop_cmd"):
+        assert np.all(np.isfinite(log[k])), k
+    assert log["qpos"].shape[1] == 7 + 12
+    assert np.allclose(np.linalg.norm(log["qpos"][:, 3:7], axis=1), 1.0)
+    assert len(log["t"]) >= 100 * log["t"][-1] - 1  # at least 100 Hz
+
+
+def test_touchdowns_follow_the_footsteps(flat_short):
+    log = flat_short.log
+    td = log["touchdowns"]
+    fs = log["footsteps_planned"]
+    landed = fs[2:]  # the controller's footsteps after each measured landing
+    for row in landed:
+        d = np.min(np.linalg.norm(td[:, 1:3] - row[1:3], axis=1))
+        assert d < 0.03, row  # a true touchdown within 3 cm of where the controller put the foot
+
+
+def test_same_seed_same_log_bit_for_bit():
+    sc = load_scenario("flat", ["duration=1.5"])
+    a = simulate(sc, load_robot("biped12")).log
+    b = simulate(sc, load_robot("biped12")).log
+    for k in ("qpos", "com", "dcm_est", "cop_cmd"):
+        assert np.array_equal(a[k], b[k]), k
+    c = simulate(load_scenario("flat", ["duration=1.5", "seed=7"]), load_robot("biped12")).log
+    assert not np.array_equal(a["dcm_est"], c["dcm_est"])  # the seed drives the sensor noise
+
+
+def test_nan_measurement_raises_state_error():
+    from wbc_dcm.controller import WalkingController
+    from wbc_dcm.errors import StateError
+    from wbc_dcm.plant import MujocoPlant
+
+    sc = load_scenario("flat")
+    spec = load_robot("biped12")
+    ctrl = WalkingController(sc, spec)
+    plant = MujocoPlant(spec, sc.noise, np.random.default_rng(0))
+    plant.reset(plant.mj.joint_map(ctrl.robot.model).pin_q_to_mj_qpos(ctrl.initial_q()))
+    m = plant.measure()
+    m.q[3] = np.nan
+    with pytest.raises(StateError, match="encoder|q"):
+        ctrl.step(m)
+    with pytest.raises(StateError):
+        plant.step(np.full(12, np.nan))
+
+
+def test_cli_run_writes_log_summary_plots(tmp_path):
+    out = tmp_path / "run"
+    code, stdout, err = run_cli("run", "flat", "--duration", "2", "--out", str(out), "--quiet")
+    assert code == 0, err
+    s = json.loads((out / "summary.json").read_text())
+    for k in ("fell", "fall_time", "steps", "distance", "mass", "push", "max_dcm_error", "min_cop_margin",
+              "estimation_rmse", "wall_time", "real_time_factor"):
+        assert k in s, k
+    assert s["fell"] is False and s["push"] is None and 70 < s["mass"] < 76
+    log = np.load(out / "log.npz")
+    for k in ("t", "qpos", "com", "dcm", "dcm_est", "dcm_ref", "cop", "cop_ref", "touchdowns",
+              "footsteps_planned", "footsteps_executed"):
+        assert k in log.files, k
+    assert log["com"].shape[1] == 3 and log["dcm"].shape[1] == 2 and log["touchdowns"].shape[1] == 4
+    assert (out / "plots.png").stat().st_size > 20000
+    assert "upright" in stdout and "steps" in stdout
+
+
+def test_cli_run_bad_input_exits_2(tmp_path):
+    code, _, err = run_cli("run", "flat", "--duration", "-1", "--out", str(tmp_path / "x"))
+    assert code == 2 and "--duration" in err
+    code, _, err = run_cli("run", "flat", "--set", "controller.dt=0.0015", "--out", str(tmp_path / "x"))
+    assert code == 2 and "controller.dt" in err
+
+
+def test_fall_is_detected_and_reported():
+    """A 200 N s shove must stop the run early with a reason: a detected fall, or the estimator
+    refusing a state that is no longer walking (never a silent continuation)."""
+    sc = load_scenario("push", ["push.time=2.5", "push.force=[0, 20000, 0]", "duration=5"])
+    s = simulate(sc, load_robot("biped12")).summary
+    assert s["stop_time"] is not None and 2.5 <= s["stop_time"] < 5
+    assert (s["fell"] and s["fall_reason"] and s["fall_time"] == s["stop_time"]) or s["error"]
