@@ -10,7 +10,7 @@ child process (``python -m wbc_dcm.viz.server``) with:
 - ``port=None``: the first free port from 7000 (100 tried, then any free port); an explicit port in
   use is a :class:`~wbc_dcm.errors.WbcError` that says so (never a hang: binding fails at once,
   and the parent waits for the child's ready line at most ``timeout`` s);
-- a ``batch`` command (one ZMQ round trip for many scene commands) next to Meshcat's own;
+- a ``batch`` command (one ZMQ message, one round trip, for many scene commands) next to Meshcat's own;
 - lifetime tied to the parent: the child exits when its stdin pipe closes (the parent called
   :meth:`MeshcatServer.close`, exited, or was killed, even by SIGKILL), and on SIGTERM. It ignores
   SIGINT, so a Ctrl-C in the terminal lets the parent shut it down in order.
@@ -132,6 +132,22 @@ class MeshcatServer:
             pass
 
 
+def decode_batch(buf: bytes):
+    """Inverse of :func:`wbc_dcm.viz.viewer.encode_batch`: yields ``(kind: str, path: bytes, data: bytes)``."""
+    import struct
+
+    i, n = 0, len(buf)
+    while i < n:
+        if i + 12 > n:
+            raise ValueError("truncated batch")
+        a, b, c = struct.unpack_from(">III", buf, i)
+        i += 12
+        if i + a + b + c > n:
+            raise ValueError("truncated batch")
+        yield buf[i:i + a].decode(), buf[i + a:i + a + b], buf[i + a + b:i + a + b + c]
+        i += a + b + c
+
+
 # ---- the child ----------------------------------------------------------------------------------
 
 
@@ -199,14 +215,13 @@ def _make_bridge(host: str, port: int):
         def handle_zmq(self, frames):
             cmd = frames[0].decode("utf-8")
             if cmd == "batch":
-                body = frames[1:]
-                if len(body) % 3:
-                    self.zmq_socket.send(b"error: batch needs triples")
+                try:
+                    for c, path_b, data in decode_batch(b"".join(bytes(f) for f in frames[1:])):
+                        if c in zs.MESHCAT_COMMANDS:
+                            self._apply(c, path_b, data)
+                except ValueError as e:
+                    self.zmq_socket.send(f"error: {e}".encode())
                     return
-                for i in range(0, len(body), 3):
-                    c = body[i].decode("utf-8")
-                    if c in zs.MESHCAT_COMMANDS:
-                        self._apply(c, body[i + 1], body[i + 2])
                 self.zmq_socket.send(b"ok")
             elif cmd in zs.MESHCAT_COMMANDS and len(frames) == 3:
                 self._apply(cmd, frames[1], frames[2])

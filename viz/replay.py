@@ -1,0 +1,207 @@
+"""HTML replays: one self-contained file (Meshcat's static page + animation) built from ``log.npz`` alone.
+
+:func:`write_replay` reads a run's log, turns each sample (subsampled to ``fps``) into a viewer frame
+(:func:`frames_from_log`), records them with :class:`~wbc_dcm.viz.viewer.Viewer` (``open_server=False,
+record=True``: no server, no socket) and writes the page. The page inlines Meshcat's JavaScript and
+carries every scene command as a ``data:`` URL: it opens offline from ``file://`` with no network.
+Play / pause / the time slider are under *Open Controls > Animations > default*.
+
+Log keys used (see :mod:`wbc_dcm.sim`); each is optional, a missing one drops its marker:
+``t``, ``qpos``, ``joint_names``, ``robot``, ``com``, ``dcm``, ``dcm_est``, ``dcm_ref``, ``cop``,
+``cop_ref``, ``support`` (K, V, 2, NaN-padded), ``footsteps_planned``, ``footsteps_executed``,
+``push_time``/``push_duration``/``push_force``/``push_point_world``, ``terrain_heights``/
+``terrain_cell``/``terrain_origin`` (absent: a floor), ``sole_size``.
+
+Also here: :func:`fake_frame` / :func:`fake_log`, synthetic data (a robot swaying forward, not a
+walk) for tests and demos that must not depend on the controller.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+
+import numpy as np
+
+
+def _scalar(log, key, default=None):
+    if key not in log:
+        return default
+    v = np.asarray(log[key])
+    return v.item() if v.ndim == 0 or v.size == 1 else v
+
+
+def terrain_from_log(log):
+    """A :class:`wbc_dcm.terrain.Terrain` from the log's ``terrain_*`` keys, or None (flat)."""
+    if "terrain_heights" not in log:
+        return None
+    from wbc_dcm.terrain import Terrain
+
+    o = np.asarray(log["terrain_origin"], float).ravel()
+    return Terrain(np.asarray(log["terrain_heights"], float), float(_scalar(log, "terrain_cell")), (float(o[0]), float(o[1])))
+
+
+def robot_from_log(log, robot=None):
+    from wbc_dcm.robot import load_robot
+
+    if robot is not None:
+        return load_robot(robot) if isinstance(robot, (str, Path)) else robot
+    name = _scalar(log, "robot")
+    return load_robot(str(name) if name is not None else "biped12")
+
+
+def frames_from_log(log, fps: float = 30.0):
+    """Yield viewer frames (dicts, see :mod:`wbc_dcm.viz.viewer`) at ``fps`` from a log."""
+    t = np.asarray(log["t"], float)
+    if len(t) == 0:
+        return
+    names = [str(n) for n in np.asarray(log["joint_names"])] if "joint_names" in log else None
+    planned = np.asarray(log["footsteps_planned"], float).reshape(-1, 7) if "footsteps_planned" in log else None
+    exe = np.asarray(log["footsteps_executed"], float).reshape(-1, 5) if "footsteps_executed" in log else None
+    p_t, p_d = _scalar(log, "push_time"), _scalar(log, "push_duration")
+    p_f = np.asarray(log["push_force"], float).ravel() if "push_force" in log else None
+    p_pt = np.asarray(log["push_point_world"], float) if "push_point_world" in log else None
+    sole = np.asarray(log["sole_size"], float) if "sole_size" in log else None
+    times = np.arange(t[0], t[-1] + 1e-9, 1.0 / fps)
+    idx = np.clip(np.searchsorted(t, times), 0, len(t) - 1)
+    for k in idx:
+        f = {"t": float(t[k])}
+        for key in ("qpos", "com", "dcm", "dcm_est", "dcm_ref", "cop", "cop_ref", "com_ref", "support"):
+            if key in log:
+                f[key] = log[key][k]
+        if names is not None:
+            f["joint_names"] = names
+        if planned is not None:
+            f["footsteps_planned"] = planned
+        if exe is not None:
+            f["footsteps_executed"] = exe[exe[:, 1] <= t[k] + 1e-9]
+        if p_t is not None and p_f is not None:
+            active = bool(p_t <= t[k] < p_t + (p_d or 0.0))
+            f["push_active"] = active
+            f["push_force"] = p_f
+            f["push_point"] = p_pt[k] if p_pt is not None and p_pt.ndim == 2 else (p_pt if p_pt is not None else f.get("com"))
+        if sole is not None:
+            f["sole_size"] = sole
+        yield f
+
+
+def build_replay(log, robot=None, fps: float = 30.0):
+    """A recording :class:`Viewer` (no server) holding the whole log's animation."""
+    from .viewer import Viewer
+
+    spec = robot_from_log(log, robot)
+    sole = np.asarray(log["sole_size"], float) if "sole_size" in log else None
+    v = Viewer(spec, open_server=False, record=True, terrain=terrain_from_log(log), fps=fps, sole_size=sole)
+    for f in frames_from_log(log, fps):
+        v.update(f)
+    return v
+
+
+def load_log(path) -> dict:
+    """``RUN_DIR`` or ``RUN_DIR/log.npz`` -> dict of arrays. Raises WbcError if missing or unreadable."""
+    from wbc_dcm.errors import WbcError
+
+    p = Path(path)
+    if p.is_dir():
+        p = p / "log.npz"
+    if not p.is_file():
+        raise WbcError(f"{p}: no such log (expected RUN_DIR/log.npz from `wbc-dcm run`)")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            log = {k: z[k] for k in z.files}
+    except Exception as e:  # noqa: BLE001
+        raise WbcError(f"{p}: cannot read the log ({type(e).__name__}: {e})") from None
+    missing = [k for k in ("t", "qpos") if k not in log]
+    if missing:
+        raise WbcError(f"{p}: log has no {', '.join(missing)}")
+    return log
+
+
+def write_replay(log_or_path, out, robot=None, fps: float = 30.0, title: str | None = None) -> str:
+    """Write the self-contained HTML replay of a log (dict) or ``RUN_DIR``; returns the output path."""
+    log = load_log(log_or_path) if isinstance(log_or_path, (str, os.PathLike)) else log_or_path
+    v = build_replay(log, robot, fps)
+    try:
+        return v.save_html(out, title=title or f"wbc-dcm replay: {Path(str(out)).stem}")
+    finally:
+        v.close()
+
+
+# ---- synthetic data (tests, demos) --------------------------------------------------------------
+
+
+def fake_frame(spec, t: float, q0=None, joint_names=None) -> dict:
+    """A synthetic frame at time ``t``: the standing robot moving forward at 0.25 m/s with a 0.6 Hz
+    lateral sway and bending knees; markers that move with it; a push from t = 0.5 to 0.7 s."""
+    from .viewer import RobotGeometry
+
+    if q0 is None:
+        geo = RobotGeometry(spec)
+        q0 = geo.standing_q(spec)
+        joint_names = [n for n in geo.model.names[2:]]
+    names = list(joint_names) if joint_names is not None else list(spec.leg_joints)
+    from wbc_dcm.robot import xyzw_to_wxyz
+
+    x, y = 0.25 * t, 0.05 * math.sin(2 * math.pi * 0.6 * t)
+    qpos = np.zeros(7 + len(names))
+    qpos[:3] = q0[:3] + [x, y, -0.01 * (1 - math.cos(2 * math.pi * t))]
+    yaw = 0.1 * math.sin(2 * math.pi * 0.3 * t)
+    qpos[3:7] = xyzw_to_wxyz([0, 0, math.sin(yaw / 2), math.cos(yaw / 2)])
+    qpos[7:] = q0[7:7 + len(names)]
+    for i, n in enumerate(names):
+        if "knee" in n:
+            qpos[7 + i] += 0.3 * math.sin(2 * math.pi * 0.6 * t + (0 if "left" in n else math.pi)) ** 2
+    com = np.array([x, y, 0.78])
+    dcm = com[:2] + np.array([0.08, 0.04 * math.cos(2 * math.pi * 0.6 * t)])
+    sx, sy = spec.sole_size
+    side = 1 if math.sin(2 * math.pi * 0.6 * t) > 0 else 0
+    fy = 0.1 if side == 0 else -0.1
+    fx = round(x / 0.15) * 0.15
+    support = np.array([[fx - sx / 2, fy - sy / 2], [fx + sx / 2, fy - sy / 2], [fx + sx / 2, fy + sy / 2], [fx - sx / 2, fy + sy / 2]])
+    planned = np.array([[i % 2, 0.15 * i, 0.1 if i % 2 == 0 else -0.1, 0.0, 0.0, 0.8 * i, 0.8 * i + 0.7] for i in range(12)])
+    n_exe = int(t / 0.4)
+    exe = np.array([[i % 2, 0.4 * i, 0.15 * i + 0.02, (0.1 if i % 2 == 0 else -0.1) + 0.01, 0.0] for i in range(n_exe)]).reshape(-1, 5)
+    push = 0.5 <= t < 0.7
+    return {
+        "t": float(t), "qpos": qpos, "joint_names": names, "com": com, "dcm": dcm,
+        "dcm_est": dcm + [0.01, -0.01], "dcm_ref": dcm + [-0.03, 0.02], "cop": np.array([fx, fy]),
+        "cop_ref": np.array([fx + 0.02, fy]), "com_ref": com + [0.01, 0, 0], "support": support,
+        "footsteps_planned": planned, "footsteps_executed": exe, "push_active": push,
+        "push_force": np.array([0.0, 300.0, 0.0]), "push_point": com + [0, -0.12, 0.25],
+        "sole_size": np.array(spec.sole_size),
+    }
+
+
+def fake_log(spec, duration: float = 2.0, rate: float = 200.0, terrain: bool = False) -> dict:
+    """A synthetic ``log.npz``-like dict (200 Hz) from :func:`fake_frame`, with the log's keys."""
+    from .viewer import RobotGeometry
+
+    geo = RobotGeometry(spec)
+    q0 = geo.standing_q(spec)
+    names = [n for n in geo.model.names[2:]]
+    ts = np.arange(0.0, duration + 1e-9, 1.0 / rate)
+    fr = [fake_frame(spec, t, q0, names) for t in ts]
+    log = {k: np.array([f[k] for f in fr]) for k in ("t", "qpos", "com", "dcm", "dcm_est", "dcm_ref", "cop", "cop_ref", "com_ref")}
+    log["cop_cmd"] = log["cop_meas"] = log["cop"]
+    sup = np.full((len(ts), 8, 2), np.nan)
+    for i, f in enumerate(fr):
+        sup[i, :4] = f["support"]
+    log["support"] = sup
+    log["joint_names"] = np.array(names)
+    log["footsteps_planned"] = fr[-1]["footsteps_planned"]
+    log["footsteps_executed"] = fr[-1]["footsteps_executed"]
+    log["touchdowns"] = fr[-1]["footsteps_executed"][:, 1:]
+    log["push_time"], log["push_duration"] = np.float64(0.5), np.float64(0.2)
+    log["push_force"] = np.array([0.0, 300.0, 0.0])
+    log["push_point_world"] = np.array([f["push_point"] for f in fr])
+    log["sole_size"] = np.array(spec.sole_size)
+    log["robot"] = np.array(spec.name)
+    log["omega"] = np.float64(3.5)
+    if terrain:
+        ny, nx = 41, 81
+        X, Y = np.meshgrid(np.arange(nx) * 0.05 - 1.0, np.arange(ny) * 0.05 - 1.0)
+        log["terrain_heights"] = 0.02 * np.sin(3 * X) * np.cos(2 * Y) * (np.hypot(X, Y) > 0.4)
+        log["terrain_cell"] = np.float64(0.05)
+        log["terrain_origin"] = np.array([-1.0, -1.0])
+    return log
