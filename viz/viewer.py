@@ -524,6 +524,10 @@ class Viewer:
     def update(self, frame: dict, force: bool = False) -> bool:
         """Draw one frame (dict, see the module docstring). Returns False if dropped by the throttle."""
         t = frame.get("t")
+        if t is not None and t < self._last_t - 1e-9:  # time went back (a replay loops): start afresh
+            self._last_t = -math.inf
+            self._trail = {"dcm": deque(), "com": deque()}
+            self._push_until, self._push_pose = -math.inf, None
         if t is not None and not force:
             if t - self._last_t < self.min_period - 1e-9:
                 return False

@@ -1,0 +1,224 @@
+"""CLI hooks of the viewer, called from :mod:`wbc_dcm.cli` (which owns the parser and the run loop).
+
+- :func:`add_run_viz_args` adds ``--viz --realtime --port --host --record`` to ``wbc-dcm run``.
+- :func:`frame_sink` turns those options into ``(on_frame, close)`` for :func:`wbc_dcm.sim.simulate`:
+  ``--viz`` starts a :class:`~wbc_dcm.viz.viewer.Viewer` (server on ``--host``, default 127.0.0.1)
+  and prints ``viewer: http://127.0.0.1:PORT/static/`` on one stdout line; ``--realtime`` sleeps
+  in ``on_frame`` so simulated time tracks wall time; ``--record FILE.html`` records the frames and
+  ``close()`` writes the self-contained replay. ``close()`` stops the server and its process; it is
+  idempotent and also runs at exit, on SIGTERM (turned into ``SystemExit(143)`` while a server runs)
+  and after Ctrl-C (KeyboardInterrupt unwinds to the caller, which should call ``close()`` in a
+  ``finally``).
+- :func:`register_replay` adds ``wbc-dcm replay RUN_DIR [--viz | --record walk.html]``, built from
+  ``RUN_DIR/log.npz`` alone.
+"""
+
+from __future__ import annotations
+
+import atexit
+import signal
+import sys
+import time
+from pathlib import Path
+
+
+def add_run_viz_args(parser) -> None:
+    """``--viz``, ``--realtime``, ``--port P``, ``--host H``, ``--record FILE.html`` (for ``wbc-dcm run``)."""
+    g = parser.add_argument_group("viewer (Meshcat)")
+    g.add_argument("--viz", action="store_true",
+                   help="stream the run to a Meshcat page; prints its URL (server on 127.0.0.1 only)")
+    g.add_argument("--realtime", action="store_true", help="pace the simulation to wall-clock time (with --viz)")
+    g.add_argument("--port", type=int, default=None,
+                   help="web port of the viewer (default: first free from 7000; a given port in use is an error)")
+    g.add_argument("--host", default="127.0.0.1",
+                   help="interface the viewer listens on (default 127.0.0.1; 0.0.0.0 exposes it to the network)")
+    g.add_argument("--record", metavar="FILE.html", help="also write a self-contained HTML replay of the run")
+
+
+def _validate(args) -> None:
+    from wbc_dcm.errors import ConfigError
+
+    port = getattr(args, "port", None)
+    if port is not None and not (0 < port < 65536):
+        raise ConfigError(f"--port: must be in 1..65535, got {port}")
+    rec = getattr(args, "record", None)
+    if rec and not str(rec).lower().endswith((".html", ".htm")):
+        raise ConfigError(f"--record: expected a .html file name, got {rec!r}")
+
+
+class _SignalGuard:
+    """SIGTERM -> SystemExit(143) while a server runs (so ``finally`` blocks and atexit close it)."""
+
+    def __init__(self):
+        self.old = None
+        try:
+            self.old = signal.signal(signal.SIGTERM, self._handler)
+        except ValueError:  # not the main thread
+            self.old = None
+
+    @staticmethod
+    def _handler(signum, frame):
+        raise SystemExit(128 + signum)
+
+    def restore(self) -> None:
+        if self.old is not None:
+            try:
+                signal.signal(signal.SIGTERM, self.old)
+            except ValueError:
+                pass
+            self.old = None
+
+
+def _terrain(scenario):
+    try:
+        from wbc_dcm.terrain import make_terrain
+
+        return make_terrain(scenario.terrain, scenario.seed)
+    except Exception:  # noqa: BLE001  (the view degrades to a floor; the run reports real errors)
+        return None
+
+
+def frame_sink(args, spec, scenario, out=None):
+    """``(on_frame or None, close)`` for ``wbc-dcm run`` from the ``--viz/--realtime/--record`` options.
+
+    ``on_frame(frame: dict)`` draws/records one frame (see :mod:`wbc_dcm.viz.viewer`); with
+    ``--realtime`` it sleeps so that ``frame["t"]`` tracks wall time since the first frame.
+    ``close()`` writes the HTML (``--record``), stops the server; returns the HTML path or None.
+    Without ``--viz`` and ``--record`` returns ``(None, close)`` and starts nothing.
+    """
+    _validate(args)
+    viz, record = bool(getattr(args, "viz", False)), getattr(args, "record", None)
+    realtime = bool(getattr(args, "realtime", False))
+    out = out if out is not None else sys.stdout
+    if not viz and not record:
+        if realtime:
+            return _pacer(), lambda: None
+        return None, lambda: None
+    from .viewer import Viewer
+
+    guard = _SignalGuard() if viz else None
+    try:
+        viewer = Viewer(spec, host=getattr(args, "host", "127.0.0.1") or "127.0.0.1", port=getattr(args, "port", None),
+                        open_server=viz, terrain=_terrain(scenario), record=bool(record))
+    except BaseException:
+        if guard:
+            guard.restore()
+        raise
+    if viz:
+        print(f"viewer: {viewer.url}", file=out, flush=True)
+    pace = _pacer() if realtime else None
+    state = {"closed": False}
+
+    def on_frame(frame: dict) -> None:
+        viewer.update(frame)
+        if pace is not None:
+            pace(frame)
+
+    def close():
+        if state["closed"]:
+            return None
+        state["closed"] = True
+        path = None
+        try:
+            if record:
+                path = viewer.save_html(record)
+                print(f"replay -> {path}", file=out, flush=True)
+        finally:
+            viewer.close()
+            if guard:
+                guard.restore()
+        return path
+
+    atexit.register(lambda: viewer.close())
+    return on_frame, close
+
+
+def _pacer():
+    """``pace(frame)``: sleep so that simulated time ``frame["t"]`` tracks wall time."""
+    start = {}
+
+    def pace(frame: dict) -> None:
+        t = float(frame["t"])
+        now = time.perf_counter()
+        if not start:
+            start["wall"], start["t"] = now, t
+            return
+        lag = (t - start["t"]) - (now - start["wall"])
+        if lag > 0:
+            time.sleep(min(lag, 1.0))
+
+    return pace
+
+
+# ---- wbc-dcm replay -----------------------------------------------------------------------------
+
+
+def register_replay(subparsers) -> None:
+    """Add ``wbc-dcm replay RUN_DIR [--viz | --record walk.html] [--port P] [--host H]``."""
+    p = subparsers.add_parser(
+        "replay",
+        help="replay a run from its log.npz: an offline HTML file or the live viewer",
+        description="Replay RUN_DIR/log.npz (no re-simulation): --record writes one self-contained HTML file "
+                    "(robot, terrain, markers, time slider and play button) that opens offline; --viz streams "
+                    "it to a Meshcat page at wall-clock speed. Default: --record RUN_DIR/replay.html.",
+        epilog="examples:\n  wbc-dcm replay runs/push --record walk.html\n  wbc-dcm replay runs/push --viz",
+        formatter_class=__import__("argparse").RawDescriptionHelpFormatter,
+    )
+    p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory with log.npz (or the log.npz itself)")
+    p.add_argument("--viz", action="store_true", help="stream the replay to a Meshcat page (prints its URL)")
+    p.add_argument("--record", metavar="FILE.html", help="write the HTML replay here")
+    p.add_argument("--port", type=int, default=None, help="web port (default: first free from 7000)")
+    p.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1)")
+    p.add_argument("--robot", help="robot to draw (default: the log's `robot`, else biped12)")
+    p.add_argument("--fps", type=float, default=30.0, help="frames per simulated second (default 30)")
+    p.add_argument("--speed", type=float, default=1.0, help="--viz playback speed (default 1 = real time)")
+    p.add_argument("--loop", action="store_true", help="--viz: replay until Ctrl-C")
+    p.set_defaults(func=cmd_replay)
+
+
+def cmd_replay(args) -> int:
+    from wbc_dcm.errors import ConfigError
+
+    from .replay import frames_from_log, load_log, robot_from_log, terrain_from_log, write_replay
+
+    _validate(args)
+    if not (args.fps > 0) or not (args.speed > 0):
+        raise ConfigError("--fps and --speed must be > 0")
+    log = load_log(args.run_dir)
+    record = args.record
+    if not args.viz and not record:
+        base = Path(args.run_dir)
+        record = str((base if base.is_dir() else base.parent) / "replay.html")
+    if record and not args.viz:
+        path = write_replay(log, record, robot=args.robot, fps=args.fps)
+        n = len(log["t"])
+        print(f"replay of {n} samples ({float(log['t'][-1]):.2f} s) -> {path}")
+        return 0
+    from .viewer import Viewer
+
+    spec = robot_from_log(log, args.robot)
+    guard = _SignalGuard()
+    sole = log.get("sole_size")
+    try:
+        with Viewer(spec, host=args.host, port=args.port, terrain=terrain_from_log(log), record=bool(record),
+                    fps=args.fps, sole_size=sole) as v:
+            print(f"viewer: {v.url}", flush=True)
+            first = True
+            while first or args.loop:
+                pace = _pacer()
+                for f in frames_from_log(log, args.fps):
+                    v.update(f)
+                    pace({"t": f["t"] / args.speed})
+                if first and record:
+                    print(f"replay -> {v.save_html(record)}", flush=True)
+                first = False
+            v.flush()
+            if not args.loop:
+                print("replay done; Ctrl-C to stop the viewer", flush=True)
+                while True:
+                    time.sleep(3600)
+    except KeyboardInterrupt:
+        return 0
+    finally:
+        guard.restore()
+    return 0
