@@ -173,3 +173,35 @@ def test_infeasible_timing_raises():
 
     with pytest.raises(PlanError, match="double support"):
         replan(0.0, np.zeros(2), np.zeros((4, 2)), np.array([0.5, 0.1, 0.5, np.inf]), W, 0.2)
+
+
+def test_grid_scalar_and_unsorted_evaluations_agree():
+    """The evaluation paths (horizon grid, scalar, times out of order) give the same reference,
+    with and without a replan offset, and before the offset is set (replan evaluates the plan)."""
+    gp = plan_footsteps(GaitConfig())
+    plan = plan_from_gait(gp, W)
+    t = gp.step_t0[5] + 0.3
+    xi, _ = plan.dcm(t)
+    c, _ = plan.com(t)
+    rp = replan(t, xi + [0.02, -0.01], gp.cops[5:15], gp.durations[5:15], W, gp.t_ds, gp.ds_split,
+                t_first=gp.step_t0[5], com=c)
+    rng = np.random.default_rng(0)
+    for p, t_start in ((plan, 0.0), (rp, t)):
+        for k in range(40):
+            grid = t_start + 0.05 * k + 0.02 * np.arange(31)
+            xg, vg = p.dcm(grid)
+            xs = np.array([p.dcm(float(tt))[0] for tt in grid])
+            vs = np.array([p.dcm(tt)[1] for tt in grid])  # numpy scalars
+            np.testing.assert_allclose(xg, xs, atol=1e-12)
+            np.testing.assert_allclose(vg, vs, atol=1e-12)
+            perm = rng.permutation(31)
+            xu, vu = p.dcm(grid[perm])
+            np.testing.assert_allclose(xu, xg[perm], atol=1e-12)
+            np.testing.assert_allclose(vu, vg[perm], atol=1e-12)
+            cg, cvg = p.com(grid)
+            cs = np.array([np.concatenate(p.com(float(tt))) for tt in grid])
+            np.testing.assert_allclose(cg, cs[:, :2], atol=1e-12)
+            np.testing.assert_allclose(cvg, cs[:, 2:], atol=1e-12)
+    assert plan.dcm(0.5)[0].shape == (2,) and plan.dcm(np.float64(0.5))[1].shape == (2,)
+    assert plan.dcm(np.array([]))[0].shape == (0, 2)
+    assert np.isnan(plan.dcm(np.array([np.nan, 1.0]))[0][0]).all()

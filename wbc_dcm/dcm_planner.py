@@ -32,7 +32,8 @@ Units SI, world x-y; arrays ``(K, 2)``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from bisect import bisect_right
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -62,29 +63,39 @@ class DcmPlan:
     _T: np.ndarray  # (S,) exponential reference time
     _K: np.ndarray | None = None  # (S, 2) CoM homogeneous term, None if no CoM initial state
     _off: tuple | None = None  # (t0, Tc, delta (2,)): measured offset fading out (replan)
+    _ev: "_EvalTables | None" = field(default=None, init=False, repr=False, compare=False)
 
     # -- evaluation ------------------------------------------------------------------------
+    # dcm()/com() run every control tick (a 31-point horizon grid and a scalar), where numpy's
+    # per-call overhead dominates: the grid path is a handful of whole-array ops and one small
+    # matmul per piece spanned, the scalar paths are plain Python floats. Both use tables built on
+    # first use from the piece arrays (treated as immutable) and rebuilt when _K or _off is
+    # reassigned (replan sets them after construction).
     def _piece(self, t: np.ndarray) -> np.ndarray:
         return np.clip(np.searchsorted(self._ts, t, side="right") - 1, 0, len(self._ts) - 1)
 
+    def _tables(self) -> "_EvalTables":
+        ev = self._ev
+        if ev is None or ev.off is not self._off or ev.K is not self._K:
+            ev = self._ev = _EvalTables(self)
+        return ev
+
     def dcm(self, t) -> tuple[np.ndarray, np.ndarray]:
         """DCM ``xi`` and its rate ``xi_dot`` at time(s) ``t``: arrays (2,) or (K, 2)."""
+        ev = self._ev
+        if ev is None or ev.off is not self._off or ev.K is not self._K:
+            ev = self._tables()
+        if type(t) is float or type(t) is int:
+            x, y, vx, vy = ev.dcm_scalar(float(t))
+            return np.array((x, y)), np.array((vx, vy))
         ta = np.asarray(t, dtype=float)
-        tt = np.atleast_1d(ta)
-        j = self._piece(tt)
-        tau = (tt - self._ts[j])[:, None]
-        c = self._poly[j]
-        w = self.omega
-        e = np.exp(w * (tt - self._T[j]))[:, None] * self._d[j]
-        xi = ((c[:, 0] * tau + c[:, 1]) * tau + c[:, 2]) * tau + c[:, 3] + e
-        xid = (3 * c[:, 0] * tau + 2 * c[:, 1]) * tau + c[:, 2] + w * e
-        if self._off is not None:
-            h, hd, _ = self._fade(tt)
-            xi = xi + h[:, None] * self._off[2]
-            xid = xid + hd[:, None] * self._off[2]
         if ta.ndim == 0:
-            return xi[0], xid[0]
-        return xi, xid
+            x, y, vx, vy = ev.dcm_scalar(float(ta))
+            return np.array((x, y)), np.array((vx, vy))
+        if ta.ndim != 1:
+            ta = ta.ravel()  # (the result is (K, 2) for any non-scalar t, as before)
+        out = ev.dcm_grid(ta)
+        return out[:, :2], out[:, 2:]
 
     def cop(self, t) -> np.ndarray:
         """CoP reference ``p = xi - xi_dot / omega`` (eq. 11)."""
@@ -95,6 +106,12 @@ class DcmPlan:
         """CoM position and velocity (x-y) from ``c_dot = omega (xi - c)`` in closed form."""
         if self._K is None:
             raise PlanError("this plan was replanned without a CoM state: pass com= to replan()")
+        ev = self._ev
+        if ev is None or ev.off is not self._off or ev.K is not self._K:
+            ev = self._tables()
+        if type(t) is float or type(t) is int or np.ndim(t) == 0:
+            cx, cy, vx, vy = ev.com_scalar(float(t))
+            return np.array((cx, cy)), np.array((vx, vy))
         ta = np.asarray(t, dtype=float)
         tt = np.atleast_1d(ta)
         j = self._piece(tt)
@@ -103,8 +120,6 @@ class DcmPlan:
             c = c + self._fade(tt)[2][:, None] * self._off[2]
         xi, _ = self.dcm(tt)
         v = self.omega * (xi - c)
-        if ta.ndim == 0:
-            return c[0], v[0]
         return c, v
 
     def _fade(self, tt: np.ndarray):
@@ -165,6 +180,186 @@ class DcmPlan:
         """True where ``t`` lies inside a DSP (Hermite) window."""
         tt = np.atleast_1d(np.asarray(t, dtype=float))
         return np.any((tt[:, None] >= self.blend[None, :, 0]) & (tt[:, None] < self.blend[None, :, 1]), axis=1)
+
+
+class _EvalTables:
+    """Evaluation tables of a :class:`DcmPlan` (see ``DcmPlan._tables``).
+
+    Grid path: per point the basis ``B = [1, E, tau, sv, tau^2, sv^2, tau^3, sv^3]`` (8, K), with
+    ``tau = t - ts[j]``, ``E = exp(omega (t - T[j]))`` and ``sv`` the clipped fade coordinate, times
+    the piece's (8, 4) coefficient matrix gives ``[xi_x, xi_y, xid_x, xid_y]``: the cubic, the
+    exponential and the fade ``h = 2 sv^3 - 3 sv^2 + 1``, ``h' = (6 sv^2 - 6 sv) / Tc`` (its constant
+    folded into the cubic's). Scalar paths: the original formulas in Python floats.
+    """
+
+    __slots__ = ("off", "K", "w", "ts", "ts1", "T", "tsl", "Tl", "poly", "dd", "KK", "C", "C_plain",
+                 "fade", "t_fade_end", "bufs")
+
+    def __init__(self, plan: "DcmPlan") -> None:
+        self.off = plan._off
+        self.K = plan._K
+        w = self.w = float(plan.omega)
+        ts = np.ascontiguousarray(plan._ts, dtype=float)
+        self.ts = ts
+        self.ts1 = ts[1:].copy()  # searchsorted(ts1, t, "right") == clip(searchsorted(ts, t, "right") - 1, 0)
+        self.T = np.ascontiguousarray(plan._T, dtype=float)
+        self.tsl = ts.tolist()
+        self.Tl = self.T.tolist()
+        poly = np.asarray(plan._poly, dtype=float)
+        d = np.asarray(plan._d, dtype=float)
+        self.poly = [tuple(r) for r in poly.reshape(len(ts), 8).tolist()]  # a3x a3y a2x a2y a1x a1y a0x a0y
+        self.dd = [tuple(r) for r in d.tolist()]
+        self.KK = None if plan._K is None else [tuple(r) for r in np.asarray(plan._K, dtype=float).tolist()]
+        S = len(ts)
+        a3, a2, a1, a0 = poly[:, 0], poly[:, 1], poly[:, 2], poly[:, 3]
+        C = np.zeros((S, 8, 4))
+        C[:, 0, :2] = a0
+        C[:, 1, :2] = d
+        C[:, 2, :2] = a1
+        C[:, 4, :2] = a2
+        C[:, 6, :2] = a3
+        C[:, 0, 2:] = a1
+        C[:, 1, 2:] = w * d
+        C[:, 2, 2:] = 2 * a2
+        C[:, 4, 2:] = 3 * a3
+        self.C_plain = C
+        if plan._off is None:
+            self.fade = None
+            self.t_fade_end = -math.inf
+            self.C = C
+        else:
+            t0, Tc, delta = plan._off
+            t0, Tc = float(t0), float(Tc)
+            delta = np.asarray(delta, dtype=float).reshape(2)
+            Cf = C.copy()
+            Cf[:, 0, :2] += delta  # h = 1 + ...
+            Cf[:, 5, :2] = -3.0 * delta
+            Cf[:, 7, :2] = 2.0 * delta
+            Cf[:, 3, 2:] = (-6.0 / Tc) * delta
+            Cf[:, 5, 2:] = (6.0 / Tc) * delta
+            self.C = Cf
+            a = Tc * w
+
+            def part(x):  # as DcmPlan._fade
+                return (2 * x - 3) * x * x + 1 - (6 * x * x - 6 * x) / a + (12 * x - 6) / a**2 - 12 / a**3
+
+            g0 = part(0.0)
+            gT = part(1.0) - g0 * math.exp(-w * Tc)
+            dx, dy = delta.tolist()
+            self.fade = (t0, Tc, dx, dy, a, g0, gT)
+            self.t_fade_end = t0 + Tc
+        self.bufs = {}
+
+    # -- grid ------------------------------------------------------------------------------
+    def dcm_grid(self, tt: np.ndarray) -> np.ndarray:
+        """(K, 4) [xi_x, xi_y, xid_x, xid_y] at the times tt (K,)."""
+        n = tt.shape[0]
+        if n == 0:
+            return np.empty((0, 4))
+        B = self.bufs.get(n)
+        if B is None:
+            B = self.bufs[n] = np.zeros((8, n))
+            B[0] = 1.0
+        j = self.ts1.searchsorted(tt, "right")
+        jl = j.tolist()
+        mono = jl == sorted(jl)  # pieces in order: each piece's points are one run
+        j0, j1 = jl[0], jl[-1]
+        Z = B[2:4]
+        np.subtract(tt, self.ts[j], out=B[2])
+        e = B[1]
+        np.subtract(tt, self.T[j], out=e)
+        np.multiply(e, self.w, out=e)
+        np.exp(e, out=e)
+        fade = self.fade
+        sv = B[3]
+        if fade is None or (mono and j0 > 0 and self.tsl[j0] >= self.t_fade_end):
+            C = self.C_plain  # the fade is over (or absent) at every point: h = h' = 0
+            sv.fill(0.0)
+        else:
+            C = self.C
+            np.subtract(tt, fade[0], out=sv)
+            np.divide(sv, fade[1], out=sv)
+            np.maximum(sv, 0.0, out=sv)
+            np.minimum(sv, 1.0, out=sv)
+        np.multiply(Z, Z, out=B[4:6])
+        np.multiply(B[4:6], Z, out=B[6:8])
+        if not mono:
+            return np.einsum("bk,kbc->kc", B, C[j])
+        if j0 == j1:
+            return B.T @ C[j0]
+        out = np.empty((n, 4))
+        BT = B.T
+        a = 0
+        for s in range(j0, j1 + 1):
+            b = bisect_right(jl, s, a)
+            if b > a:
+                np.matmul(BT[a:b], C[s], out=out[a:b])
+                a = b
+        return out
+
+    # -- scalars ---------------------------------------------------------------------------
+    def _piece(self, t: float) -> int:
+        s = bisect_right(self.tsl, t) - 1
+        return s if s > 0 else 0
+
+    def dcm_scalar(self, t: float) -> tuple[float, float, float, float]:
+        s = self._piece(t)
+        a3x, a3y, a2x, a2y, a1x, a1y, a0x, a0y = self.poly[s]
+        tau = t - self.tsl[s]
+        w = self.w
+        ee = math.exp(w * (t - self.Tl[s]))
+        dx, dy = self.dd[s]
+        ex, ey = ee * dx, ee * dy
+        x = ((a3x * tau + a2x) * tau + a1x) * tau + a0x + ex
+        y = ((a3y * tau + a2y) * tau + a1y) * tau + a0y + ey
+        vx = (3 * a3x * tau + 2 * a2x) * tau + a1x + w * ex
+        vy = (3 * a3y * tau + 2 * a2y) * tau + a1y + w * ey
+        f = self.fade
+        if f is not None:
+            t0, Tc, ox, oy = f[0], f[1], f[2], f[3]
+            u = t - t0
+            if not u > 0.0:
+                u = 0.0 if u <= 0.0 else u
+            sv = u / Tc
+            if sv > 1.0:
+                sv = 1.0
+            h = (2 * sv - 3) * sv * sv + 1
+            hd = (6 * sv * sv - 6 * sv) / Tc if u < Tc else 0.0
+            x, y = x + h * ox, y + h * oy
+            vx, vy = vx + hd * ox, vy + hd * oy
+        return x, y, vx, vy
+
+    def com_scalar(self, t: float) -> tuple[float, float, float, float]:
+        s = self._piece(t)
+        a3x, a3y, a2x, a2y, a1x, a1y, a0x, a0y = self.poly[s]
+        tau = t - self.tsl[s]
+        w = self.w
+        w2, w3 = w**2, w**3
+        ee = math.exp(w * (t - self.Tl[s]))
+        dx, dy = self.dd[s]
+        kx, ky = self.KK[s]
+        ek = math.exp(-w * tau)
+        cx = (((a3x * tau + a2x) * tau + a1x) * tau + a0x - ((3 * a3x * tau + 2 * a2x) * tau + a1x) / w
+              + (6 * a3x * tau + 2 * a2x) / w2 - 6 * a3x / w3 + 0.5 * (ee * dx)) + ek * kx
+        cy = (((a3y * tau + a2y) * tau + a1y) * tau + a0y - ((3 * a3y * tau + 2 * a2y) * tau + a1y) / w
+              + (6 * a3y * tau + 2 * a2y) / w2 - 6 * a3y / w3 + 0.5 * (ee * dy)) + ek * ky
+        f = self.fade
+        if f is not None:
+            t0, Tc, ox, oy, a, g0, gT = f
+            u = t - t0
+            if not u > 0.0:
+                u = 0.0 if u <= 0.0 else u
+            if u < Tc:
+                x = u / Tc
+                if x > 1.0:
+                    x = 1.0
+                g = (2 * x - 3) * x * x + 1 - (6 * x * x - 6 * x) / a + (12 * x - 6) / a**2 - 12 / a**3
+                g = g - g0 * math.exp(-w * u)
+            else:
+                g = gT * math.exp(-w * (u - Tc))
+            cx, cy = cx + g * ox, cy + g * oy
+        x, y, _, _ = self.dcm_scalar(t)
+        return cx, cy, w * (x - cx), w * (y - cy)
 
 
 def end_of_step_dcm(cops: np.ndarray, durations: np.ndarray, omega: float) -> np.ndarray:
