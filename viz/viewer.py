@@ -89,6 +89,7 @@ TRAIL_DOTS = 12
 TRAIL_SPAN = 1.0  # s
 PUSH_HOLD = 0.5  # s the arrow stays after a push
 ARROW_LENGTH = 0.45  # m
+FOLLOW_TAU = 0.5  # s, smoothing of the view following the CoM
 _EXT_F32 = 0x17  # meshcat's msgpack extension code for Float32Array
 
 
@@ -321,7 +322,7 @@ def legend_html() -> str:
 class RobotGeometry:
     """The robot's visual geometry (Pinocchio, GeometryType.VISUAL) and the placement of each piece."""
 
-    def __init__(self, spec, opacity: float = 0.55):
+    def __init__(self, spec, opacity: float = 0.45):
         import pinocchio as pin
 
         from wbc_dcm.robot import urdf_text
@@ -460,6 +461,7 @@ class Viewer:
         self._last_t = -math.inf
         self._trail = {"dcm": deque(), "com": deque()}
         self._trail_paths: dict[str, list] = {}
+        self._follow_xy, self._follow_t = None, None
         self._push_until = -math.inf
         self._push_pose = None
         self._pool = {"planned": 0, "executed": 0, "support": 0}
@@ -528,6 +530,7 @@ class Viewer:
             self._last_t = -math.inf
             self._trail = {"dcm": deque(), "com": deque()}
             self._push_until, self._push_pose = -math.inf, None
+            self._follow_xy, self._follow_t = None, None
         if t is not None and not force:
             if t - self._last_t < self.min_period - 1e-9:
                 return False
@@ -624,9 +627,12 @@ class Viewer:
         cmds.append(_set_property(mk("push"), "visible", False))
         self._sent[mk("push")] = None
         cmds += self._ground_objects()
-        # camera: from the robot's right-front (world offset (1.3, -2.3, 0.9) from the target; meshcat's
-        # rotated camera frame is y up: (x, z, -y))
-        cmds.append(_set_property("/Cameras/default/rotated/<object>", "position", [1.3, 0.9, 2.3]))
+        # camera: from the robot's right, a little behind, 2.2 m away, looking at the world origin (Meshcat's
+        # orbit target, which cannot be moved: to follow the robot, update() slides ROOT by -CoM xy instead).
+        # Meshcat's rotated camera frame is y up: world (x, y, z) -> (x, z, -y).
+        cmds.append(_set_property("/Cameras/default/rotated/<object>", "position", [-0.6, 1.0, 1.9]))
+        cmds.append(_set_property("/Axes", "visible", False))
+        cmds.append(_set_property("/Grid", "visible", False))  # it would not slide with ROOT: ours does
         self._send(cmds)
         cmds = []
         self._emit(dict(zip(self.robot.paths, self.robot.placements(self.robot.standing_q(self.spec)))), cmds)
@@ -637,9 +643,19 @@ class Viewer:
 
         T = self.terrain
         if T is None:
+            ticks = np.arange(-10.0, 20.0 + 1e-9, 0.5)
+            seg = []
+            for v in ticks:
+                seg += [[v, -10.0, 0.001], [v, 10.0, 0.001]]
+            for v in ticks[(ticks >= -10) & (ticks <= 10)]:
+                seg += [[-10.0, v, 0.001], [20.0, v, 0.001]]
+            grid = g.LineSegments(g.PointsGeometry(np.array(seg, np.float32).T), g.LineBasicMaterial(color=0x9A9A9A))
             return [
-                _set_object(f"{ROOT}/floor", g.Box([30.0, 30.0, 0.01]), g.MeshLambertMaterial(color=0xD8D8D0)),
-                pack_cmd_transform(f"{ROOT}/floor", _T([0, 0, -0.0055])),
+                _set_object(f"{ROOT}/floor", g.Box([30.0, 20.0, 0.01]), g.MeshBasicMaterial(color=0xE6E6E0)),
+                pack_cmd_transform(f"{ROOT}/floor", _T([5.0, 0, -0.0055])),
+                _cmd("set_object", f"{ROOT}/floor/grid 0.5 m", _pack({"type": "set_object", "path": f"{ROOT}/floor/grid 0.5 m",
+                                                                      "object": grid.lower()})),
+                pack_cmd_transform(f"{ROOT}/floor/grid 0.5 m", _T([-5.0, 0, 0.0055])),
             ]
         h = np.asarray(T.heights, float)
         ny, nx = h.shape
@@ -655,7 +671,6 @@ class Viewer:
         return [
             _set_object(f"{ROOT}/terrain (heightfield)", g.TriangularMeshGeometry(V, F, color=col),
                         g.MeshLambertMaterial(vertexColors=True, side=2)),
-            _set_property("/Grid", "visible", False),
         ]
 
     def _ground(self, x, y) -> float:
@@ -709,8 +724,14 @@ class Viewer:
             c = _finite(f["com"], 3)
             S[marker_path("com")] = None if c is None else _T(c)
             S[marker_path("com_ground")] = None if c is None else _T([c[0], c[1], self._ground(c[0], c[1]) + 0.004], _RX90)
-            if self.follow and c is not None:
-                S["/Cameras/default"] = _T([round(c[0], 2), round(c[1], 2), 0.45])
+            if self.follow and c is not None:  # keep the robot in view: the world slides under the camera
+                if self._follow_xy is None or t is None or self._follow_t is None:
+                    self._follow_xy = c[:2].copy()
+                else:
+                    a = 1.0 - math.exp(-max(t - self._follow_t, 0.0) / FOLLOW_TAU)
+                    self._follow_xy = self._follow_xy + a * (c[:2] - self._follow_xy)
+                self._follow_t = t
+                S[ROOT] = _T([-self._follow_xy[0], -self._follow_xy[1], 0.0])
         if t is not None:
             for key, src in (("dcm", "dcm"), ("com", "com")):
                 v = _finite(f.get(src), 2 if key == "dcm" else 3)
@@ -841,7 +862,7 @@ class Viewer:
             return
         self._frame_i = i
         for path, T in states.items():
-            if path.startswith("/Cameras"):
+            if path == ROOT:
                 val = (tuple(np.round(T[:3, 3], 4)), None, None, True)
             elif T is None:
                 prev = self._anim_last.get(path)
@@ -877,7 +898,7 @@ class Viewer:
             if keys and keys[-1][0] < n:
                 keys = keys + [(n, keys[-1][1])]
             clip = AnimationClip(fps=self._fps)
-            cam = path.startswith("/Cameras")
+            cam = path == ROOT
             scaled = any(k[1][2] is not None and not np.allclose(k[1][2], 1.0) for k in keys)
             for i, (p, q, s, vis) in keys:
                 clip.set_property(i, "position", "vector3", list(p))
