@@ -90,6 +90,7 @@ TRAIL_SPAN = 1.0  # s
 PUSH_HOLD = 0.5  # s the arrow stays after a push
 ARROW_LENGTH = 0.45  # m
 FOLLOW_TAU = 0.5  # s, smoothing of the view following the CoM
+VIEW_HEIGHT = 0.4  # m, height above the ground of the point the camera looks at
 _EXT_F32 = 0x17  # meshcat's msgpack extension code for Float32Array
 
 
@@ -627,10 +628,11 @@ class Viewer:
         cmds.append(_set_property(mk("push"), "visible", False))
         self._sent[mk("push")] = None
         cmds += self._ground_objects()
-        # camera: from the robot's right, a little behind, 2.2 m away, looking at the world origin (Meshcat's
-        # orbit target, which cannot be moved: to follow the robot, update() slides ROOT by -CoM xy instead).
-        # Meshcat's rotated camera frame is y up: world (x, y, z) -> (x, z, -y).
-        cmds.append(_set_property("/Cameras/default/rotated/<object>", "position", [-0.6, 1.0, 1.9]))
+        # camera: from the robot's right, a little behind, 1.9 m away, looking at Meshcat's orbit target (the
+        # origin, which cannot be moved: to follow the robot, update() slides ROOT by -(CoM x, CoM y,
+        # VIEW_HEIGHT) instead). Meshcat's rotated camera frame is y up: world (x, y, z) -> (x, z, -y).
+        cmds.append(_set_property("/Cameras/default/rotated/<object>", "position", [-0.5, 0.55, 1.75]))
+        cmds.append(pack_cmd_transform(ROOT, _T([0.0, 0.0, -VIEW_HEIGHT])))
         cmds.append(_set_property("/Axes", "visible", False))
         cmds.append(_set_property("/Grid", "visible", False))  # it would not slide with ROOT: ours does
         self._send(cmds)
@@ -731,7 +733,7 @@ class Viewer:
                     a = 1.0 - math.exp(-max(t - self._follow_t, 0.0) / FOLLOW_TAU)
                     self._follow_xy = self._follow_xy + a * (c[:2] - self._follow_xy)
                 self._follow_t = t
-                S[ROOT] = _T([-self._follow_xy[0], -self._follow_xy[1], 0.0])
+                S[ROOT] = _T([-self._follow_xy[0], -self._follow_xy[1], -VIEW_HEIGHT])
         if t is not None:
             for key, src in (("dcm", "dcm"), ("com", "com")):
                 v = _finite(f.get(src), 2 if key == "dcm" else 3)
