@@ -78,7 +78,7 @@ class StepConfig:
     min_duration: float = _f(0.3, 0.05, 5.0, doc="s, shortest single support after adaptation")
     max_duration: float = _f(1.2, 0.1, 10.0, doc="s, longest single support after adaptation")
     max_length: float = _f(0.35, 0.0, 1.0, lo_open=True, doc="m, largest forward/backward step")
-    min_width: float = _f(0.10, 0.0, 1.0, doc="m, narrowest lateral foot distance (no crossing)")
+    min_width: float = _f(0.13, 0.0, 1.0, doc="m, narrowest lateral foot distance (no crossing; > the sole width)")
     max_width: float = _f(0.40, 0.0, 1.5, lo_open=True, doc="m, widest lateral foot distance")
     dead_band: tuple = _f((0.08, 0.04), doc="m (forward, lateral) DCM error ignored by adaptation")
 

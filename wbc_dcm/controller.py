@@ -33,11 +33,12 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .config import Scenario
-from .dcm_planner import DcmPlan, plan_from_gait, replan
+from .dcm_planner import DcmPlan, end_of_step_dcm, plan_from_gait, replan
 from .ekf import DcmEkf, RawEstimator
 from .footsteps import GaitPlan, plan_footsteps
 from .lipm import GRAVITY, omega as lipm_omega, padded_halfspaces, support_polygon
 from .mpc import DcmMpc
+from .step_adaptation import StepAdapter, needs_adaptation
 from .robot import RobotSpec, build_placo
 from .sensors import Measurement, SensorProcessor
 from .swing import swing_state
@@ -82,6 +83,13 @@ class WalkingController:
     """
 
     HORIZON_STEPS = 12  # steps kept in a replan (the truncation error is ~exp(-omega 10 T))
+    EARLY_LIFTOFF = True  # lift the next swing foot early when the DCM runs ahead/behind the support
+    EARLY_TOUCHDOWN_SHIFT = False  # measured: shifting the gait to early contacts made pushes worse
+    MIN_SWING_LEFT = 0.15
+    RETARGET_LIFT = 0.0  # extra swing apex per metre of retargeting (clears the ground), at most 3 cm
+    SKIP_INWARD = False  # no adaptation of a swing for a lateral error toward its stance side
+    TOUCHDOWN_RADIUS = 0.04  # m: a contact farther than this from the landing target is a scuff  # s of swing kept after a step adaptation
+    SWING_RETARGET_SPEED = 3.0  # m/s, fastest motion of the landing target when adaptation moves it
 
     def __init__(self, sc: Scenario, spec: RobotSpec, terrain=None):
         self.sc = sc
@@ -116,10 +124,24 @@ class WalkingController:
         self.mpc = DcmMpc(self.omega, m.dt, m.horizon, q=m.q, s=m.s)
         self.est = (DcmEkf if cfg.ekf else RawEstimator)(cfg.dt)
         self.kappa = cfg.cop_gain
+        st = cfg.step
+        self.dead_band = st.dead_band
+        self.adapter = None
+        if cfg.step_adaptation:
+            # bounds are on the whole step of the instant-transfer model: single support + DSP
+            # at least MIN_SWING_LEFT of swing after an adaptation: the foot must be able to get there
+            self.adapter = StepAdapter(self.omega, st.min_duration + self.gait.t_ds, st.max_duration + self.gait.t_ds,
+                                       st.max_length, st.min_width, st.max_width,
+                                       min_remaining=self.MIN_SWING_LEFT + self.gait.ds_split * self.gait.t_ds)
+        self.adaptations: list = []  # (t, swing index, new touchdown time, new footstep x, y)
         self.current = {"left": 0, "right": 1}  # footstep each foot stands on (or left from)
         self.k = 0  # current / next swing
         self.swing_started = False
         self.lift_pos = None
+        self.s_phase = 0.0  # swing phase in [0, 1], reaches 1 at the (possibly adapted) touchdown time
+        self.swing_goal = None  # rate-limited landing target the swing trajectory aims at
+        self._xi_last = None
+        self._goal_at_lift = None
         self._poly_cache: dict = {}
         self._build_support_timeline()
         self.cop_cmd = self.plan.cops[0].copy()
@@ -178,7 +200,7 @@ class WalkingController:
         np.clip(i, 0, len(self._seg_t) - 1, out=i)
         return i
 
-    def _replan(self, t: float) -> None:
+    def _replan(self, t: float, xi_from: np.ndarray | None = None) -> None:
         """Rebuild the DCM reference from ``t`` with the current footsteps and timing.
 
         The new reference starts where the old one is at ``t`` (the offset fades out over the
@@ -199,6 +221,8 @@ class WalkingController:
         d[-1] = math.inf
         xi_old, _ = self.plan.dcm(t)
         c_old, _ = self.plan.com(t)
+        if xi_from is not None:
+            xi_old = xi_from
         self.plan = replan(t, xi_old, c, d, self.omega, self.t_ds, self.split, t_first=float(t0s[j]), com=c_old)
 
     # ---------------------------------------------------------------------------------------
@@ -206,6 +230,9 @@ class WalkingController:
         meas.check()
         t = meas.t
         sw = self.swings[self.k] if self.k < len(self.swings) else None
+        if (self.EARLY_LIFTOFF and sw is not None and t < sw["t_lift"] and self.adapter is not None
+                and self._dcm_escaping(t)):
+            self._shift_events(sw["t_lift"], t - sw["t_lift"])  # lift the next swing foot now
         in_swing = sw is not None and t >= sw["t_lift"]
         m_fz = {s: -float(meas.force[SIDE_FRAME[s]][2]) for s in ("left", "right")}  # sole normal load
         # --- 1. kinematics anchored on the stance sole (the more loaded one in double support)
@@ -221,19 +248,27 @@ class WalkingController:
                            z_ground=float(anchor[2, 3]))
         e = self.est.step(pr.com, pr.cop, pr.cop_valid, pr.acc_world, self.cop_cmd, z_ground=float(anchor[2, 3]))
         xi = e.dcm
+        self._xi_last = xi
         # --- 3. swing: touchdown from the sole force (or the end of the swing on the clock)
         swing_side = ""
         if in_swing:
-            dur = sw["t_land"] - sw["t_lift"]
-            s = (t - sw["t_lift"]) / dur
             if not self.swing_started:
                 self.swing_started = True
                 self.lift_pos = self.fs_pos[sw["src"]].copy()
-            if (s > 0.6 and m_fz[sw["side"]] > 0.25 * self.mass * GRAVITY) or s >= 1.0:
+                self.swing_goal = self.fs_pos[sw["dst"]].copy()
+                self._goal_at_lift = self.swing_goal.copy()
+                self.s_phase = 0.0
+            else:  # the phase reaches 1 exactly at the (possibly adapted) touchdown time
+                self.s_phase += self.dt * (1.0 - self.s_phase) / max(sw["t_land"] - t + self.dt, self.dt)
+            s = min(self.s_phase, 1.0)
+            goal_reached = float(np.linalg.norm(self.fs_pos[sw["dst"]] - self.swing_goal)) < 0.01
+            if (s > 0.6 and goal_reached and m_fz[sw["side"]] > 0.25 * self.mass * GRAVITY) or s >= 1.0 - 1e-9:
                 self._touchdown(t, sw, pr)
                 in_swing = False
             else:
                 swing_side = sw["side"]
+                if self.adapter is not None and s < 0.8:
+                    self._adapt(t, sw, xi)
         # --- 4. MPC over the horizon
         N, T = self.mpc.horizon, self.mpc.dt
         tk = t + T * np.arange(N + 1)
@@ -252,7 +287,14 @@ class WalkingController:
         targets = {side: self.foot_T(self.current[side]) for side in ("left", "right")}
         if in_swing:
             dst = sw["dst"]
-            p, _ = swing_state(self.lift_pos, self.fs_pos[dst], self.sc.gait.swing_height, s, dur)
+            # the landing target moves smoothly when step adaptation retargets it
+            err = self.fs_pos[dst] - self.swing_goal
+            n = float(np.linalg.norm(err))
+            lim = self.SWING_RETARGET_SPEED * self.dt
+            self.swing_goal = self.fs_pos[dst].copy() if n <= lim else self.swing_goal + err * (lim / n)
+            # retargeted far from where it lifted: lift higher to clear the ground on the way
+            extra = min(0.03, self.RETARGET_LIFT * float(np.linalg.norm(self.swing_goal[:2] - self._goal_at_lift[:2])))
+            p, _ = swing_state(self.lift_pos, self.swing_goal, self.sc.gait.swing_height + extra, s, 1.0)
             T_sw = self.foot_T(dst)
             T_sw[:3, 3] = p
             targets[sw["side"]] = T_sw
@@ -273,6 +315,76 @@ class WalkingController:
             mpc_status=sol.status,
         )
 
+    def _dcm_escaping(self, t: float) -> bool:
+        """In double support after a swing: the estimated DCM has left the support polygon by more
+        than the dead band, so waiting for the planned lift-off would let it run away."""
+        if self.k == 0 or self._xi_last is None:
+            return False
+        seg = int(self._support_at(np.array([t]))[0])
+        A, b = self._seg_A[seg], self._seg_b[seg]
+        yaw = self.sc.gait.direction
+        fwd = np.array([math.cos(yaw), math.sin(yaw)])
+        sagittal = np.abs(A @ fwd) > 0.9  # edges facing forward / backward
+        out = A @ self._xi_last - b
+        return bool(np.any(out[sagittal] > self.dead_band[0] * 0.5))
+
+    def _adapt(self, t: float, sw: dict, xi: np.ndarray) -> None:
+        """Step duration and location adaptation (Khadiv-style QP) when the DCM leaves the dead band.
+
+        The QP chooses the next footstep ``u`` and the remaining step time ``T`` so the measured DCM
+        ends the step at ``u + b`` with ``b`` near its nominal offset; the landing, every later event
+        and every later footstep shift accordingly, and the reference is replanned from the
+        measured DCM (which the adapted step makes consistent with the plan again).
+        """
+        k = self.k
+        i = k + 1  # DCM-plan step of this swing
+        stance = sw["stance"]
+        yaw = float(self.fs_yaw[stance])
+        xi_ref, _ = self.plan.dcm(t)
+        if not needs_adaptation(xi, xi_ref, self.dead_band, yaw):
+            return
+        # a lateral error toward the stance side cannot be caught by this swing (no crossing):
+        # leave this step alone and let the next one (the other foot) adapt
+        lat = np.array([-math.sin(yaw), math.cos(yaw)]) * (1.0 if sw["side"] == "left" else -1.0)
+        e = xi - xi_ref
+        fwd = np.array([math.cos(yaw), math.sin(yaw)])
+        if self.SKIP_INWARD and float(lat @ e) < -self.dead_band[1] and abs(float(fwd @ e)) < self.dead_band[0]:
+            return
+        cops = self.step_cops()
+        t0s = np.concatenate([[0.0], self.bounds])
+        t1s = np.concatenate([self.bounds, [math.inf]])
+        sel = slice(i, min(i + self.HORIZON_STEPS, len(cops)))
+        dur = (t1s - t0s)[sel].copy()
+        dur[-1] = math.inf
+        xi_eos_nom = end_of_step_dcm(cops[sel], dur, self.omega)[0]
+        dst = sw["dst"]
+        u_nom = self.fs_pos[dst, :2].copy()
+        b_end = float(self.bounds[i])
+        res = self.adapter.solve(t - float(t0s[i]), xi, cops[i], yaw, sw["side"], u_nom, b_end - t,
+                                 xi_eos_nom - u_nom, stance_foot=self.fs_pos[stance, :2])
+        if not res.changed:
+            return
+        self._shift_events(sw["t_land"], t + res.T_remaining - b_end)
+        self.fs_pos[dst:, :2] += res.u - u_nom
+        self.adaptations.append((t, k, sw["t_land"], *self.fs_pos[dst, :2]))
+        self._build_support_timeline()
+        self._replan(t, xi_from=xi)
+
+    def _shift_events(self, t_from: float, delta: float) -> None:
+        """Move every gait event at or after ``t_from`` (lift-offs, touchdowns, step boundaries,
+        contact intervals) by ``delta`` seconds."""
+        if delta == 0.0:
+            return
+        eps = 1e-9
+        for w in self.swings[self.k :]:
+            for key in ("t_lift", "t_land"):
+                if w[key] >= t_from - eps:
+                    w[key] += delta
+        self.bounds[self.bounds >= t_from - eps] += delta
+        self.fs_t0[self.fs_t0 >= t_from - eps] += delta
+        late = np.isfinite(self.fs_t1) & (self.fs_t1 >= t_from - eps)
+        self.fs_t1[late] += delta
+
     def _touchdown(self, t: float, sw: dict, pr) -> None:
         """Swing ``sw`` has ended: the foot stands on footstep ``sw['dst']``, where it was measured.
 
@@ -280,6 +392,8 @@ class WalkingController:
         later footsteps shift by the landing error, and the DCM reference is replanned.
         """
         dst = sw["dst"]
+        if self.EARLY_TOUCHDOWN_SHIFT and t < sw["t_land"]:  # early contact: the gait comes forward with it
+            self._shift_events(sw["t_land"], t - sw["t_land"])
         landed = pr.feet[SIDE_FRAME[sw["side"]]][:3, 3]
         err = landed[:2] - self.fs_pos[dst, :2]
         self.fs_pos[dst:, :2] += err  # this and every later footstep
