@@ -8,8 +8,9 @@ Play / pause / the time slider are under *Open Controls > Animations > default*.
 
 Log keys used (see :mod:`wbc_dcm.sim`); each is optional, a missing one drops its marker:
 ``t``, ``qpos``, ``joint_names``, ``robot``, ``com``, ``dcm``, ``dcm_est``, ``dcm_ref``, ``cop``,
-``cop_ref``, ``support`` (K, V, 2, NaN-padded), ``footsteps_planned``, ``footsteps_executed``,
-``push_time``/``push_duration``/``push_force``/``push_point_world``, ``terrain_heights``/
+``cop_ref``, ``support`` (K, V, 2, NaN-padded), ``footsteps_nominal`` (drawn as the plan; else
+``footsteps_planned``), ``footsteps_executed``, ``push_active`` (K,) (else from ``push_time``/
+``push_duration``), ``push_force``, ``push_point_world`` (K, 3) (else the arrow points at the CoM), ``terrain_heights``/
 ``terrain_cell``/``terrain_origin`` (absent: a floor), ``sole_size``.
 
 Also here: :func:`fake_frame` / :func:`fake_log`, synthetic data (a robot swaying forward, not a
@@ -57,11 +58,13 @@ def frames_from_log(log, fps: float = 30.0):
     if len(t) == 0:
         return
     names = [str(n) for n in np.asarray(log["joint_names"])] if "joint_names" in log else None
-    planned = np.asarray(log["footsteps_planned"], float).reshape(-1, 7) if "footsteps_planned" in log else None
+    key = "footsteps_nominal" if "footsteps_nominal" in log else "footsteps_planned"  # the plan before adaptation
+    planned = np.asarray(log[key], float).reshape(-1, 7) if key in log else None
     exe = np.asarray(log["footsteps_executed"], float).reshape(-1, 5) if "footsteps_executed" in log else None
     p_t, p_d = _scalar(log, "push_time"), _scalar(log, "push_duration")
     p_f = np.asarray(log["push_force"], float).ravel() if "push_force" in log else None
     p_pt = np.asarray(log["push_point_world"], float) if "push_point_world" in log else None
+    p_on = np.asarray(log["push_active"], bool).ravel() if "push_active" in log else None
     sole = np.asarray(log["sole_size"], float) if "sole_size" in log else None
     times = np.arange(t[0], t[-1] + 1e-9, 1.0 / fps)
     idx = np.clip(np.searchsorted(t, times), 0, len(t) - 1)
@@ -77,10 +80,13 @@ def frames_from_log(log, fps: float = 30.0):
         if exe is not None:
             f["footsteps_executed"] = exe[exe[:, 1] <= t[k] + 1e-9]
         if p_t is not None and p_f is not None:
-            active = bool(p_t <= t[k] < p_t + (p_d or 0.0))
+            active = bool(p_on[k]) if p_on is not None and len(p_on) == len(t) else bool(p_t <= t[k] < p_t + (p_d or 0.0))
             f["push_active"] = active
             f["push_force"] = p_f
-            f["push_point"] = p_pt[k] if p_pt is not None and p_pt.ndim == 2 else (p_pt if p_pt is not None else f.get("com"))
+            if p_pt is not None and p_pt.ndim == 2:
+                f["push_point"] = p_pt[k]
+            elif "com" in log:  # no world push point in the log: the arrow points at the CoM
+                f["push_point"] = np.asarray(log["com"][k], float)
         if sole is not None:
             f["sole_size"] = sole
         yield f

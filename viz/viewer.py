@@ -739,6 +739,8 @@ class Viewer:
                 v = _finite(f.get(src), 2 if key == "dcm" else 3)
                 tr = self._trail[key]
                 if v is not None:
+                    if len(v) == 2:  # ground markers: the height once, when the sample comes in
+                        v = np.array([v[0], v[1], self._ground(v[0], v[1]) + 0.011])
                     tr.append((float(t), v))
                 while tr and tr[0][0] < t - TRAIL_SPAN - 0.1:
                     tr.popleft()
