@@ -206,7 +206,7 @@ def cmd_replay(args) -> int:
             first = True
             while first or args.loop:
                 pace = _pacer()
-                for f in frames_from_log(log, args.fps):
+                for f in frames_from_log(log, args.fps, geometry=v.robot):
                     v.update(f)
                     pace({"t": f["t"] / args.speed})
                 if first and record:

@@ -52,8 +52,13 @@ def robot_from_log(log, robot=None):
     return load_robot(str(name) if name is not None else "biped12")
 
 
-def frames_from_log(log, fps: float = 30.0):
-    """Yield viewer frames (dicts, see :mod:`wbc_dcm.viz.viewer`) at ``fps`` from a log."""
+def frames_from_log(log, fps: float = 30.0, geometry=None):
+    """Yield viewer frames (dicts, see :mod:`wbc_dcm.viz.viewer`) at ``fps`` from a log.
+
+    A push counts as active in a frame if it acted at any log sample since the previous frame (a
+    10 ms push falls between 30 Hz frames). Without ``push_point_world``, the push point is
+    ``push_point`` (in the frame of link ``push_body``) placed by the robot's kinematics when
+    ``geometry`` (a :class:`~wbc_dcm.viz.viewer.RobotGeometry`) is given, else the CoM."""
     t = np.asarray(log["t"], float)
     if len(t) == 0:
         return
@@ -68,6 +73,12 @@ def frames_from_log(log, fps: float = 30.0):
     sole = np.asarray(log["sole_size"], float) if "sole_size" in log else None
     times = np.arange(t[0], t[-1] + 1e-9, 1.0 / fps)
     idx = np.clip(np.searchsorted(t, times), 0, len(t) - 1)
+    body = str(_scalar(log, "push_body")) if "push_body" in log else None
+    local = np.asarray(log["push_point"], float).ravel() if "push_point" in log else np.zeros(3)
+    fid = None
+    if geometry is not None and body is not None and geometry.model.existFrame(body):
+        fid = geometry.model.getFrameId(body)
+    prev = -1
     for k in idx:
         f = {"t": float(t[k])}
         for key in ("qpos", "com", "dcm", "dcm_est", "dcm_ref", "cop", "cop_ref", "com_ref", "support"):
@@ -80,15 +91,24 @@ def frames_from_log(log, fps: float = 30.0):
         if exe is not None:
             f["footsteps_executed"] = exe[exe[:, 1] <= t[k] + 1e-9]
         if p_t is not None and p_f is not None:
-            active = bool(p_on[k]) if p_on is not None and len(p_on) == len(t) else bool(p_t <= t[k] < p_t + (p_d or 0.0))
+            if p_on is not None and len(p_on) == len(t):
+                active = bool(p_on[prev + 1:k + 1].any())
+            else:
+                active = bool(p_t < t[k] + 1e-9 and (prev < 0 or t[prev] < p_t + (p_d or 0.0)))
             f["push_active"] = active
             f["push_force"] = p_f
             if p_pt is not None and p_pt.ndim == 2:
                 f["push_point"] = p_pt[k]
+            elif fid is not None and active and "qpos" in log and names is not None:
+                pin = geometry.pin
+                q = geometry.q_from_qpos(log["qpos"][k], names)
+                pin.framesForwardKinematics(geometry.model, geometry.data, q)
+                f["push_point"] = geometry.data.oMf[fid].act(local)
             elif "com" in log:  # no world push point in the log: the arrow points at the CoM
                 f["push_point"] = np.asarray(log["com"][k], float)
         if sole is not None:
             f["sole_size"] = sole
+        prev = int(k)
         yield f
 
 
@@ -99,7 +119,7 @@ def build_replay(log, robot=None, fps: float = 30.0):
     spec = robot_from_log(log, robot)
     sole = np.asarray(log["sole_size"], float) if "sole_size" in log else None
     v = Viewer(spec, open_server=False, record=True, terrain=terrain_from_log(log), fps=fps, sole_size=sole)
-    for f in frames_from_log(log, fps):
+    for f in frames_from_log(log, fps, geometry=v.robot):
         v.update(f)
     return v
 

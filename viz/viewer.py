@@ -22,7 +22,7 @@ What is drawn (Meshcat path ``/meshcat/...``; the name of each marker carries it
 ``markers/CoM ground projection (yellow disc)``
 ``markers/DCM trail 1 s (red dots)``   12 dots, the last second of the true DCM
 ``markers/CoM trail 1 s (yellow dots)``
-``markers/footsteps planned (white)``  translucent sole-size plates (``footsteps_planned``)
+``markers/footsteps planned (white)``  sole-size outlines (wireframe) (``footsteps_planned``)
 ``markers/footsteps executed (green)`` sole-size plates at the touchdowns (``footsteps_executed``)
 ``markers/support polygon (black)``    edges of the current support polygon
 ``markers/push force (pink arrow)``    while a push acts and 0.5 s after, tip at the push point
@@ -690,8 +690,8 @@ class Viewer:
         for i in range(have, n):
             p = f"{marker_path(key)}/{key}_{i}"
             if key == "planned":
-                obj = g.Box([self.sole_size[0], self.sole_size[1], 0.004])
-                mat = L(color=COLORS[key], opacity=0.45, transparent=True)
+                obj = g.Box([self.sole_size[0], self.sole_size[1], 0.004])  # an outline: plans overlap
+                mat = g.MeshBasicMaterial(color=COLORS[key], wireframe=True)
             elif key == "executed":
                 obj = g.Box([self.sole_size[0] * 0.9, self.sole_size[1] * 0.9, 0.006])
                 mat = L(color=COLORS[key], opacity=0.85, transparent=True)
