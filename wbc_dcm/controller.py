@@ -47,6 +47,18 @@ from .task_stack import TaskStack
 SIDE_FRAME = {"left": "left_foot", "right": "right_foot"}
 
 
+def _tilt_R(normal: np.ndarray) -> np.ndarray:
+    """Smallest rotation taking world z to the unit ``normal`` (a sole lying on a slope)."""
+    z = np.array([0.0, 0.0, 1.0])
+    v = np.cross(z, normal)
+    s, c = float(np.linalg.norm(v)), float(normal[2])
+    if s < 1e-12:
+        return np.eye(3)
+    k = v / s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * K + (1 - c) * K @ K
+
+
 def _yaw_T(position: np.ndarray, yaw: float) -> np.ndarray:
     T = np.eye(4)
     c, s = math.cos(yaw), math.sin(yaw)
@@ -86,6 +98,9 @@ class WalkingController:
     EARLY_LIFTOFF = True  # lift the next swing foot early when the DCM runs ahead/behind the support
     EARLY_TOUCHDOWN_SHIFT = False  # measured: shifting the gait to early contacts made pushes worse
     MIN_SWING_LEFT = 0.15
+    GROUND_TAU = 0.4  # s, low-pass of the support height the CoM height follows (terrain)
+    LATE_DESCENT = 0.15  # m/s: a swing that found no ground on time keeps descending ...
+    LATE_MAX = 0.06  # m ... at most this far below its target
     RETARGET_LIFT = 0.0  # extra swing apex per metre of retargeting (clears the ground), at most 3 cm
     SKIP_INWARD = False  # no adaptation of a swing for a lateral error toward its stance side
     TOUCHDOWN_RADIUS = 0.04  # m: a contact farther than this from the landing target is a scuff  # s of swing kept after a step adaptation
@@ -107,6 +122,8 @@ class WalkingController:
         self.fs_side = [f.side for f in g.footsteps]
         self.fs_t0 = np.array([f.t_start for f in g.footsteps])
         self.fs_t1 = np.array([f.t_end for f in g.footsteps])
+        self.fs_tilt = None if self.terrain is None else np.tile(np.eye(3), (len(self.fs_pos), 1, 1))
+        self._fit_terrain(2)
         self.fs_planned = self.fs_pos.copy()
         self.swings = [dict(side=w.side, src=w.src, dst=w.dst, stance=w.stance, t_lift=w.t_lift, t_land=w.t_land)
                        for w in g.swings]
@@ -142,6 +159,8 @@ class WalkingController:
         self.swing_goal = None  # rate-limited landing target the swing trajectory aims at
         self._xi_last = None
         self._goal_at_lift = None
+        self.ground_f = 0.0
+        self.late = 0.0  # how far a late swing has descended below its target
         self._poly_cache: dict = {}
         self._build_support_timeline()
         self.cop_cmd = self.plan.cops[0].copy()
@@ -161,8 +180,31 @@ class WalkingController:
         return np.column_stack([side, self.fs_pos, self.fs_yaw, self.fs_t0, self.fs_t1])
 
     def foot_T(self, i: int) -> np.ndarray:
-        """World pose (4x4) of footstep ``i`` as the controller believes it."""
-        return _yaw_T(self.fs_pos[i], self.fs_yaw[i])
+        """World pose (4x4) of footstep ``i`` as the controller believes it (tilted on known terrain)."""
+        T = _yaw_T(self.fs_pos[i], self.fs_yaw[i])
+        if self.fs_tilt is not None:
+            T[:3, :3] = self.fs_tilt[i] @ T[:3, :3]
+        return T
+
+    def _fit_terrain(self, first: int) -> None:
+        """Known terrain: height and sole tilt of footsteps ``first ..`` from the map (the only truth
+        the controller reads). The initial stance stays as it stands."""
+        if self.terrain is None:
+            return
+        L, W = self.spec.sole_size
+        for i in range(max(first, 2), len(self.fs_pos)):
+            z, n = self.terrain.plane_under(self.fs_pos[i, 0], self.fs_pos[i, 1], self.fs_yaw[i], L, W)
+            self.fs_pos[i, 2] = z
+            self.fs_tilt[i] = _tilt_R(n)
+
+    def _swing_clearance(self, p0: np.ndarray, p1: np.ndarray) -> float:
+        """Extra apex (m) so the swing clears known terrain bulging above the straight path."""
+        if self.terrain is None:
+            return 0.0
+        a = np.linspace(0.0, 1.0, 12)
+        xy = p0[:2] + a[:, None] * (p1[:2] - p0[:2])
+        bump = self.terrain.height_at(xy[:, 0], xy[:, 1]) - (p0[2] + a * (p1[2] - p0[2]))
+        return float(max(0.0, bump.max()))
 
     def step_cops(self) -> np.ndarray:
         """CoP reference of every step (M, 2) from the current footsteps (see :mod:`footsteps`)."""
@@ -257,12 +299,19 @@ class WalkingController:
                 self.lift_pos = self.fs_pos[sw["src"]].copy()
                 self.swing_goal = self.fs_pos[sw["dst"]].copy()
                 self._goal_at_lift = self.swing_goal.copy()
+                self._clearance = self._swing_clearance(self.lift_pos, self.swing_goal)
                 self.s_phase = 0.0
+                self.late = 0.0
             else:  # the phase reaches 1 exactly at the (possibly adapted) touchdown time
                 self.s_phase += self.dt * (1.0 - self.s_phase) / max(sw["t_land"] - t + self.dt, self.dt)
             s = min(self.s_phase, 1.0)
             goal_reached = float(np.linalg.norm(self.fs_pos[sw["dst"]] - self.swing_goal)) < 0.01
-            if (s > 0.6 and goal_reached and m_fz[sw["side"]] > 0.25 * self.mass * GRAVITY) or s >= 1.0 - 1e-9:
+            contact = m_fz[sw["side"]] > 0.25 * self.mass * GRAVITY
+            waiting = s >= 1.0 - 1e-9 and self.terrain is not None and not contact and self.late < self.LATE_MAX
+            if waiting:  # no contact yet on uneven ground: extend the single support, keep lowering
+                self.late += self.LATE_DESCENT * self.dt
+                self._shift_events(sw["t_land"], t + self.dt - sw["t_land"])
+            elif (s > 0.6 and goal_reached and contact) or s >= 1.0 - 1e-9:
                 self._touchdown(t, sw, pr)
                 in_swing = False
             else:
@@ -282,7 +331,8 @@ class WalkingController:
         c_ref, _ = self.plan.com(t)
         com_xy = c_ref - (p_cmd - cop_ref[0]) / self.kappa
         ground = 0.5 * (self.fs_pos[self.current["left"], 2] + self.fs_pos[self.current["right"], 2])
-        com_target = np.array([com_xy[0], com_xy[1], ground + self.z_c])
+        self.ground_f += (ground - self.ground_f) * min(1.0, self.dt / self.GROUND_TAU)
+        com_target = np.array([com_xy[0], com_xy[1], self.ground_f + self.z_c])
         # --- 6. feet and task stack
         targets = {side: self.foot_T(self.current[side]) for side in ("left", "right")}
         if in_swing:
@@ -294,7 +344,9 @@ class WalkingController:
             self.swing_goal = self.fs_pos[dst].copy() if n <= lim else self.swing_goal + err * (lim / n)
             # retargeted far from where it lifted: lift higher to clear the ground on the way
             extra = min(0.03, self.RETARGET_LIFT * float(np.linalg.norm(self.swing_goal[:2] - self._goal_at_lift[:2])))
+            extra += self._clearance
             p, _ = swing_state(self.lift_pos, self.swing_goal, self.sc.gait.swing_height + extra, s, 1.0)
+            p[2] -= self.late
             T_sw = self.foot_T(dst)
             T_sw[:3, 3] = p
             targets[sw["side"]] = T_sw
@@ -366,6 +418,7 @@ class WalkingController:
             return
         self._shift_events(sw["t_land"], t + res.T_remaining - b_end)
         self.fs_pos[dst:, :2] += res.u - u_nom
+        self._fit_terrain(dst)
         self.adaptations.append((t, k, sw["t_land"], *self.fs_pos[dst, :2]))
         self._build_support_timeline()
         self._replan(t, xi_from=xi)
@@ -397,6 +450,9 @@ class WalkingController:
         landed = pr.feet[SIDE_FRAME[sw["side"]]][:3, 3]
         err = landed[:2] - self.fs_pos[dst, :2]
         self.fs_pos[dst:, :2] += err  # this and every later footstep
+        # heights stay the map's (known terrain) or the plan's (flat): the kinematic z of a landing
+        # drifts by millimetres per step and would tilt the whole plan
+        self._fit_terrain(dst)
         self.current[sw["side"]] = dst
         self.fs_t0[dst] = min(self.fs_t0[dst], t)
         self.touchdowns.append((t, sw["side"], self.fs_pos[dst].copy()))

@@ -88,6 +88,7 @@ def simulate(
     log: dict = {k: [] for k in keys}
     touchdowns = []
     prev_contact = {s: truth0.fz[s] > 20.0 for s in truth0.fz}
+    lift_t = {s: 0.0 for s in truth0.fz}
     bar = Progress(T_end, progress)
     fell, fall_time, fall_reason = False, None, ""
     error, stop_time = None, None
@@ -116,9 +117,11 @@ def simulate(
                    "feet_yaw": feet_yaw, "support": sup, "push_active": pushing}
             for k in keys:
                 log[k].append(row[k])
-            for s in tr.fz:
+            for s in tr.fz:  # a touchdown: > 20 N after at least 0.1 s in the air (no bounce counted)
                 c = tr.fz[s] > 20.0
-                if c and not prev_contact[s] and tr.t > 0.05:
+                if not c and prev_contact[s]:
+                    lift_t[s] = tr.t
+                if c and not prev_contact[s] and tr.t - lift_t[s] >= 0.1:
                     touchdowns.append([tr.t, *tr.feet[s][0]])
                 prev_contact[s] = c
             if on_frame is not None and tr.t >= next_frame:

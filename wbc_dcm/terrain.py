@@ -83,7 +83,9 @@ def random_terrain(
     ny = int(round(size[1] / cell)) + 1
     pad = int(math.ceil(3 * correlation / cell))
     noise = rng.standard_normal((ny + 2 * pad, nx + 2 * pad))
-    sigma = correlation / cell / 2.0  # kernel std: correlation length ~ 2 sigma
+    # kernel std = correlation / 1.2: the height autocorrelation is still 0.7 at one correlation
+    # length, and slopes stay near the ~8 degrees of a step-scale +-5 cm ground (measured 8-10 deg)
+    sigma = correlation / cell / 1.2
     k = np.arange(-pad, pad + 1)
     g = np.exp(-0.5 * (k / sigma) ** 2)
     g /= g.sum()
