@@ -182,3 +182,40 @@ def test_weight_tuner_bounded_and_finite_in_closed_loop():
     assert np.linalg.norm(xi) < 0.1  # and the loop stayed stable
     with pytest.raises(StateError):
         tuner.update(np.array([np.nan, 0.0]), np.zeros(2))
+
+
+def test_step_equals_textbook_ekf_from_the_model_methods():
+    """step() (inlined, Python floats for the small parts) equals a plain EKF written with f, h and
+    the Jacobian methods: predict, update with the 7 or 5 available measurements, Joseph form."""
+    rng = np.random.default_rng(12)
+    t, c, v, a, p, dcm = lipm_truth(1.0, z_ground=0.03)
+    c = c + [0.0, 0.0, 0.03]
+    c_kin, p_ft, valid, a_imu, p_cmd = measurements(rng, c, a, p)
+    ekf = DcmEkf(DT, z_ground=0.03)
+    ekf.reset(c[0], v[0])
+    x, P = ekf.x.copy(), ekf.P.copy()
+    r_all = np.array([2.5e-3**2] * 3 + [8e-3**2] * 2 + [0.1**2] * 2)
+    for k in range(len(t)):
+        e = ekf.step(c_kin[k], p_ft[k], bool(valid[k]), a_imu[k], p_cmd[k], z_ground=0.03)
+        A = ekf.process_jacobian(x)
+        x = ekf.f(x, p_cmd[k], a_imu[k, 2])
+        P = A @ P @ A.T + ekf.Q
+        rows = [0, 1, 2, 3, 4, 5, 6] if valid[k] else [0, 1, 2, 5, 6]
+        H = ekf.measurement_jacobian(x)[rows]
+        y = np.concatenate([c_kin[k], p_ft[k], a_imu[k, :2]])[rows]
+        r = r_all[rows]
+        S = H @ P @ H.T + np.diag(r)
+        K = np.linalg.solve(S, H @ P).T
+        x = x + K @ (y - ekf.h(x)[rows])
+        IKH = np.eye(8) - K @ H
+        P = IKH @ P @ IKH.T + (K * r) @ K.T
+        P = 0.5 * (P + P.T)
+        w = np.sqrt(G / (x[2] - 0.03))
+        np.testing.assert_allclose(e.com, x[:3], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(e.com_vel, x[3:6], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(e.cop, x[6:8], rtol=0, atol=1e-12)
+        np.testing.assert_allclose(e.dcm, x[:2] + x[3:5] / w, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(e.P, P, rtol=0, atol=1e-15)
+        assert e.omega == pytest.approx(w, rel=1e-13)
+        assert e.P is not ekf.P  # a copy
+    assert not valid.all()

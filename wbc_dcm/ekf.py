@@ -48,9 +48,15 @@ controller decides whether to call it).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
+
+try:  # the gufunc behind np.linalg.solve, without its ~10 us of Python wrapping (S is SPD here)
+    from numpy.linalg._umath_linalg import solve as _gu_solve
+except ImportError:  # pragma: no cover - other numpy layouts
+    _gu_solve = np.linalg.solve
 
 from .errors import ConfigError, StateError
 
@@ -73,6 +79,17 @@ class Estimate:
     cop: np.ndarray
     omega: float
     P: np.ndarray | None
+
+
+def _finite_list(name: str, v, n: int) -> list:
+    """``_check_finite(name, v, n).tolist()``, faster for the usual (n,) float arrays."""
+    a = np.asarray(v, dtype=float)
+    if a.shape != (n,):
+        a = a.reshape(n)
+    lst = a.tolist()
+    if not all(map(math.isfinite, lst)):
+        raise StateError(f"estimator: non-finite {name} {lst}")
+    return lst
 
 
 def _check_finite(name: str, v: np.ndarray, n: int) -> np.ndarray:
@@ -145,6 +162,23 @@ class DcmEkf:
         self.P = np.diag(self._p0)
         self._initialised = False
         self._eye = np.eye(N_STATE)
+        # step(): constant parts of A (process_jacobian) and H (measurement_jacobian, all 7 rows or
+        # the 5 without p_ft); the state-dependent entries are written into these buffers each tick.
+        self._A = np.eye(N_STATE)
+        self._A[0, 3] = self._A[1, 4] = self._A[2, 5] = self.dt
+        self._A[6, 6] = self._A[7, 7] = 1.0 - self.alpha
+        self._A_idx = np.ravel_multi_index(
+            ([0, 1, 0, 1, 0, 1, 3, 4, 3, 4, 3, 4], [0, 1, 2, 2, 6, 7, 0, 1, 2, 2, 6, 7]), (N_STATE, N_STATE))
+        self._H7 = np.zeros((7, N_STATE))
+        self._H7[[0, 1, 2, 3, 4], [0, 1, 2, 6, 7]] = 1.0
+        self._H5 = self._H7[[0, 1, 2, 5, 6]].copy()
+        self._H7_idx = np.ravel_multi_index(([5, 6, 5, 6, 5, 6], [0, 1, 6, 7, 2, 2]), (7, N_STATE))
+        self._H5_idx = np.ravel_multi_index(([3, 4, 3, 4, 3, 4], [0, 1, 6, 7, 2, 2]), (5, N_STATE))
+        self._r7 = np.array([self._r_c] * 3 + [self._r_p] * 2 + [self._r_a] * 2)
+        self._r5 = self._r7[[0, 1, 2, 5, 6]].copy()
+        self._R7 = np.diag(self._r7)
+        self._R5 = np.diag(self._r5)
+        self._ones64 = np.ones(N_STATE * N_STATE)
 
     # ------------------------------------------------------------------ model
     def omega2(self, c_z: float, z_ground: float | None = None) -> float:
@@ -226,44 +260,81 @@ class DcmEkf:
             z_ground: optional new support height [m].
         Raises StateError on non-finite inputs or state, or a CoM too close to the ground.
         """
-        c_kin = _check_finite("c_kin", c_kin, 3)
-        a_imu = _check_finite("a_imu", a_imu, 3)
-        p_cmd = _check_finite("p_cmd", p_cmd, 2)
+        # Same arithmetic as process_jacobian / f / measurement_jacobian / h and the matrix update
+        # below (results are bit-identical), with the small-vector parts in Python floats.
+        ck = _finite_list("c_kin", c_kin, 3)
+        ai = _finite_list("a_imu", a_imu, 3)
+        pc = _finite_list("p_cmd", p_cmd, 2)
         if p_ft_valid:
-            p_ft = _check_finite("p_ft", p_ft, 2)
+            pf = _finite_list("p_ft", p_ft, 2)
         if z_ground is not None:
-            if not np.isfinite(z_ground):
+            if not (math.isfinite(z_ground) if type(z_ground) is float else np.isfinite(z_ground)):
                 raise StateError(f"ekf: non-finite z_ground {z_ground}")
             self.z_ground = float(z_ground)
         if not self._initialised:
             self.reset(c_kin, cop0=p_ft if p_ft_valid else p_cmd)
-        # predict (eq. 26)
-        A = self.process_jacobian(self.x)
-        x = self.f(self.x, p_cmd, a_imu[2])
-        P = A @ self.P @ A.T + self.Q
-        # update (eq. 27)
-        H = self.measurement_jacobian(x)
-        y = np.concatenate([c_kin, p_ft if p_ft_valid else x[6:8], a_imu[:2]])
-        r = np.array([self._r_c] * 3 + [self._r_p] * 2 + [self._r_a] * 2)
-        if not p_ft_valid:
-            H = H[[0, 1, 2, 5, 6]]
-            y = y[[0, 1, 2, 5, 6]]
-            r = r[[0, 1, 2, 5, 6]]
-            innov = y - self.h(x)[[0, 1, 2, 5, 6]]
+        dt, zg, g = self.dt, self.z_ground, self.g
+        cx, cy, cz, vx, vy, vz, px, py = self.x.tolist()
+        # predict (eq. 26): A at the prior, f(x)
+        h = cz - zg
+        if not h > _MIN_HEIGHT:
+            raise StateError(f"ekf: CoM height above ground {h:.3f} m is not a walking state")
+        w2 = g / h
+        dx, dy = cx - px, cy - py
+        k = -w2 / h
+        dzx, dzy = k * dx, k * dy
+        c2 = 0.5 * dt * dt
+        nw2 = -w2
+        A = self._A
+        A.put(self._A_idx, [1.0 + c2 * w2, 1.0 + c2 * w2, c2 * dzx, c2 * dzy, c2 * nw2, c2 * nw2,
+                            dt * w2, dt * w2, dt * dzx, dt * dzy, dt * nw2, dt * nw2])
+        ax, ay, az = w2 * dx, w2 * dy, ai[2]
+        alpha = self.alpha
+        cx, cy, cz, vx, vy, vz, px, py = (
+            cx + vx * dt + 0.5 * ax * dt * dt, cy + vy * dt + 0.5 * ay * dt * dt, cz + vz * dt + 0.5 * az * dt * dt,
+            vx + ax * dt, vy + ay * dt, vz + az * dt, px + alpha * (pc[0] - px), py + alpha * (pc[1] - py))
+        P = A.dot(self.P).dot(A.T)  # .dot: the same BLAS product as @, less dispatch
+        P += self.Q
+        # update (eq. 27): H and h at the prediction
+        h = cz - zg
+        if not h > _MIN_HEIGHT:
+            raise StateError(f"ekf: CoM height above ground {h:.3f} m is not a walking state")
+        w2 = g / h
+        dx, dy = cx - px, cy - py
+        k = -w2 / h
+        hx, hy = w2 * dx, w2 * dy
+        if p_ft_valid:
+            H, r, R = self._H7, self._r7, self._R7
+            H.put(self._H7_idx, [w2, w2, -w2, -w2, k * dx, k * dy])
+            innov = np.array((ck[0] - cx, ck[1] - cy, ck[2] - cz, pf[0] - px, pf[1] - py, ai[0] - hx, ai[1] - hy))
         else:
-            innov = y - self.h(x)
-        PHt = P @ H.T
-        S = H @ PHt + np.diag(r)
-        K = np.linalg.solve(S, PHt.T).T
-        x = x + K @ innov
-        IKH = self._eye - K @ H
-        P = IKH @ P @ IKH.T + (K * r) @ K.T
+            H, r, R = self._H5, self._r5, self._R5
+            H.put(self._H5_idx, [w2, w2, -w2, -w2, k * dx, k * dy])
+            innov = np.array((ck[0] - cx, ck[1] - cy, ck[2] - cz, ai[0] - hx, ai[1] - hy))
+        PHt = P.dot(H.T)
+        S = H.dot(PHt)
+        S += R
+        Kt = _gu_solve(S, PHt.T)  # K^T (m, 8)
+        K = Kt.T
+        xl = [a + b for a, b in zip((cx, cy, cz, vx, vy, vz, px, py), innov.dot(Kt).tolist())]
+        IKH = self._eye - K.dot(H)
+        P = IKH.dot(P).dot(IKH.T) + (K * r).dot(K.T)
         P = 0.5 * (P + P.T)
-        if not (np.isfinite(x).all() and np.isfinite(P).all()):
+        x = np.array(xl)
+        # (one dot product is non-finite if any entry is, or on overflow: then the exact test)
+        if not (all(map(math.isfinite, xl)) and math.isfinite(P.ravel().dot(self._ones64))) and not (
+                np.isfinite(x).all() and np.isfinite(P).all()):
             raise StateError("ekf: state or covariance became non-finite")
         self.x = x
         self.P = P
-        return self.estimate()
+        # estimate()
+        cx, cy, cz, vx, vy, vz, px, py = xl
+        h = cz - zg
+        if not h > _MIN_HEIGHT:
+            raise StateError(f"ekf: CoM height above ground {h:.3f} m is not a walking state")
+        omega = math.sqrt(g / h)
+        return Estimate(np.array((cx, cy, cz)), np.array((vx, vy, vz)), np.array((cx + vx / omega, cy + vy / omega)),
+                        np.array((px, py)), omega, P.copy())
 
     def estimate(self) -> Estimate:
         x = self.x
