@@ -92,6 +92,7 @@ class ControllerConfig:
     step_adaptation: bool = field(default=True, metadata={"doc": "adapt step duration and location"})
     weight_tuning: bool = field(default=False, metadata={"doc": "EKF tuning of q, s (eqs. 29-30)"})
     cop_gain: float = _f(4.0, 0.0, 100.0, lo_open=True, doc="kappa (dimensionless): CoM offset -(p_cmd - p_ref)/kappa realising a CoP")
+    compliance_ff: float = _f(0.2, -1.0, 1.0, doc="feedforward k: CoM command + k (c_ref - p_ref) against servo sway")
     mpc: MpcConfig = field(default_factory=MpcConfig)
     step: StepConfig = field(default_factory=StepConfig)
 

@@ -141,6 +141,7 @@ class WalkingController:
         self.mpc = DcmMpc(self.omega, m.dt, m.horizon, q=m.q, s=m.s)
         self.est = (DcmEkf if cfg.ekf else RawEstimator)(cfg.dt)
         self.kappa = cfg.cop_gain
+        self.k_ff = cfg.compliance_ff
         st = cfg.step
         self.dead_band = st.dead_band
         self.adapter = None
@@ -329,7 +330,7 @@ class WalkingController:
         self.cop_cmd = p_cmd
         # --- 5. CoM reference with the CoP-realising offset
         c_ref, _ = self.plan.com(t)
-        com_xy = c_ref - (p_cmd - cop_ref[0]) / self.kappa
+        com_xy = c_ref - (p_cmd - cop_ref[0]) / self.kappa + self.k_ff * (c_ref - cop_ref[0])
         ground = 0.5 * (self.fs_pos[self.current["left"], 2] + self.fs_pos[self.current["right"], 2])
         self.ground_f += (ground - self.ground_f) * min(1.0, self.dt / self.GROUND_TAU)
         com_target = np.array([com_xy[0], com_xy[1], self.ground_f + self.z_c])
