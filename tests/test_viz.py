@@ -72,6 +72,15 @@ def listening_of(pid: int) -> list[tuple[str, int]]:
     return sorted(a for i in inodes for a in table.get(i, []))
 
 
+def free_port() -> int:
+    """A port nobody listens on now (ephemeral range: other test runs on this machine use 7000+)."""
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
 def port_listening(port: int) -> bool:
     return any(p == port for addrs in _listening().values() for _, p in addrs)
 
@@ -247,7 +256,7 @@ def test_markers_and_point_api(spec):
 
 @linux
 def test_server_binds_loopback_only_and_close_leaves_nothing(spec, frames):
-    v = V.Viewer(spec)
+    v = V.Viewer(spec, port=free_port())
     pid, port = v.server.pid, v.server.port
     assert v.url == f"http://127.0.0.1:{port}/static/"
     addrs = listening_of(pid)
@@ -262,8 +271,10 @@ def test_server_binds_loopback_only_and_close_leaves_nothing(spec, frames):
     v.flush()
     v.close()
     assert wait_gone(pid, 5), "server child still running after close()"
-    assert not any(p == port for _, p in addrs if port_listening(p))
-    assert all(not port_listening(p) for _, p in addrs)
+    t = time.monotonic() + 5
+    while any(port_listening(p) for _, p in addrs) and time.monotonic() < t:
+        time.sleep(0.05)
+    assert all(not port_listening(p) for _, p in addrs)  # web and ZMQ ports closed
     v.close()  # idempotent
 
 
@@ -344,13 +355,16 @@ def _start_cli_like(tmp_path, *extra):
 @linux
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT, signal.SIGKILL])
 def test_signal_to_a_viz_run_leaves_no_process_and_no_port(tmp_path, sig):
-    p, port, child = _start_cli_like(tmp_path)
+    p, port, child = _start_cli_like(tmp_path, "--port", str(free_port()))
     assert port_listening(port) and ("127.0.0.1", port) in listening_of(child)
     time.sleep(0.3)
     p.send_signal(sig)
     p.wait(15)
     assert wait_gone(child, 10), f"server child {child} survived {sig.name} of its parent"
-    assert not port_listening(port)
+    t = time.monotonic() + 5
+    while port_listening(port) and time.monotonic() < t:  # the kernel may take a moment after the exit
+        time.sleep(0.05)
+    assert not port_listening(port), subprocess.run(["ss", "-ltnp"], capture_output=True, text=True).stdout
     if sig == signal.SIGTERM:
         assert p.returncode == 128 + signal.SIGTERM
 
