@@ -22,6 +22,9 @@ examples:
   wbc-dcm ik --scenario flat --robot talos --out ik.npz --plot ik.png
   wbc-dcm run flat                       # headless walk, summary printed, results in runs/
   wbc-dcm run push --set "push.force=[0, 2500, 0]" --out runs/push25
+  wbc-dcm run push --viz --realtime      # open the printed URL to watch
+  wbc-dcm run flat --record walk.html    # self-contained replay file
+  wbc-dcm replay runs/flat-...           # replay a run's log.npz (--viz or --record)
   wbc-dcm bench --json
 """
 
@@ -129,7 +132,7 @@ def cmd_run(args) -> int:
     validate(sc, sole_size=robot.sole_size)
     out = _run_dir(args, sc)
     on_frame, close = (None, lambda: None)
-    if getattr(args, "viz", False) or getattr(args, "record", None):
+    if getattr(args, "viz", False) or getattr(args, "record", None) or getattr(args, "realtime", False):
         from .viz.commands import frame_sink
 
         on_frame, close = frame_sink(args, robot, sc)
@@ -272,7 +275,13 @@ def _register_bench(sub) -> None:
     p.set_defaults(func=bench.run)
 
 
-_EXTRA: list = [_register_bench]  # subcommands defined next to their code
+def _register_replay(sub) -> None:
+    from .viz.commands import register_replay
+
+    register_replay(sub)
+
+
+_EXTRA: list = [_register_bench, _register_replay]  # subcommands defined next to their code
 
 
 def main(argv: list[str] | None = None) -> int:

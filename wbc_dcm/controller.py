@@ -37,6 +37,7 @@ from .dcm_planner import DcmPlan, end_of_step_dcm, plan_from_gait, replan
 from .ekf import DcmEkf, RawEstimator
 from .footsteps import GaitPlan, plan_footsteps
 from .lipm import GRAVITY, omega as lipm_omega, padded_halfspaces, support_polygon
+from .errors import SolverError
 from .mpc import DcmMpc
 from .step_adaptation import StepAdapter, needs_adaptation
 from .robot import RobotSpec, build_placo
@@ -152,6 +153,7 @@ class WalkingController:
                                        st.max_length, st.min_width, st.max_width,
                                        min_remaining=self.MIN_SWING_LEFT + self.gait.ds_split * self.gait.t_ds)
         self.adaptations: list = []  # (t, swing index, new touchdown time, new footstep x, y)
+        self.adapt_failures: list = []  # (t, message) of step-adaptation QPs that failed
         self.current = {"left": 0, "right": 1}  # footstep each foot stands on (or left from)
         self.k = 0  # current / next swing
         self.swing_started = False
@@ -413,8 +415,12 @@ class WalkingController:
         dst = sw["dst"]
         u_nom = self.fs_pos[dst, :2].copy()
         b_end = float(self.bounds[i])
-        res = self.adapter.solve(t - float(t0s[i]), xi, cops[i], yaw, sw["side"], u_nom, b_end - t,
-                                 xi_eos_nom - u_nom, stance_foot=self.fs_pos[stance, :2])
+        try:
+            res = self.adapter.solve(t - float(t0s[i]), xi, cops[i], yaw, sw["side"], u_nom, b_end - t,
+                                     xi_eos_nom - u_nom, stance_foot=self.fs_pos[stance, :2])
+        except SolverError as e:  # the step stays as planned; the failure is counted and reported
+            self.adapt_failures.append((t, str(e)))
+            return
         if not res.changed:
             return
         self._shift_events(sw["t_land"], t + res.T_remaining - b_end)

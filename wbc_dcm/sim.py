@@ -84,7 +84,7 @@ def simulate(
     truth0 = plant.truth()
     z0 = truth0.com[2]
     keys = ("t", "qpos", "com", "com_vel", "dcm", "dcm_est", "dcm_ref", "cop", "cop_ref", "cop_cmd", "cop_meas",
-            "com_ref", "com_est", "tilt", "fz", "feet_pos", "feet_yaw", "support", "push_active")
+            "com_ref", "com_est", "tilt", "fz", "feet_pos", "feet_yaw", "support", "push_active", "push_point_world")
     log: dict = {k: [] for k in keys}
     touchdowns = []
     prev_contact = {s: truth0.fz[s] > 20.0 for s in truth0.fz}
@@ -94,6 +94,7 @@ def simulate(
     error, stop_time = None, None
     wall0 = time.perf_counter()
     next_frame = 0.0
+    push_since_frame = False
     w = ctrl.omega
     push_body = plant.push_body
     sole = np.asarray(spec.sole_size, dtype=float)
@@ -109,12 +110,14 @@ def simulate(
             sup[: len(out.support)] = out.support
             feet_pos = np.array([tr.feet["left_foot"][0], tr.feet["right_foot"][0]])
             feet_yaw = [math.atan2(tr.feet[s][1][1, 0], tr.feet[s][1][0, 0]) for s in ("left_foot", "right_foot")]
-            pushing = plant.push_active(tr.t - 0.5 * sc.sim.dt)
+            pushing = any(plant.push_active(tr.t - (j + 0.5) * sc.sim.dt) for j in range(n_sub))
+            push_since_frame = push_since_frame or pushing
             row = {"t": tr.t, "qpos": tr.qpos, "com": tr.com, "com_vel": tr.com_vel, "dcm": dcm_true,
                    "dcm_est": out.dcm_est, "dcm_ref": out.dcm_ref, "cop": tr.cop, "cop_ref": out.cop_ref,
                    "cop_cmd": out.cop_cmd, "cop_meas": out.cop_meas, "com_ref": out.com_ref, "com_est": out.com_est,
                    "tilt": tr.tilt, "fz": [tr.fz["left_foot"], tr.fz["right_foot"]], "feet_pos": feet_pos,
-                   "feet_yaw": feet_yaw, "support": sup, "push_active": pushing}
+                   "feet_yaw": feet_yaw, "support": sup, "push_active": pushing,
+                   "push_point_world": _push_point(plant, sc) if push_body >= 0 else np.zeros(3)}
             for k in keys:
                 log[k].append(row[k])
             for s in tr.fz:  # a touchdown: > 20 N after at least 0.1 s in the air (no bounce counted)
@@ -127,13 +130,15 @@ def simulate(
             if on_frame is not None and tr.t >= next_frame:
                 next_frame += frame_period
                 frame = dict(row)
+                frame["push_active"] = push_since_frame  # a 10 ms push falls between 30 Hz frames
+                push_since_frame = False
                 frame.update(
                     joint_names=joint_names,
                     support=np.asarray(out.support),
                     footsteps_planned=ctrl.footstep_table(),
                     footsteps_executed=_executed(ctrl),
-                    push_force=np.asarray(sc.push.force, dtype=float) if pushing else np.zeros(3),
-                    push_point=_push_point(plant, sc) if push_body >= 0 else np.zeros(3),
+                    push_force=np.asarray(sc.push.force, dtype=float) if frame["push_active"] else np.zeros(3),
+                    push_point=row["push_point_world"],
                     sole_size=sole,
                 )
                 on_frame(frame)
@@ -178,6 +183,8 @@ def simulate(
         arr["terrain_origin"] = np.asarray(terrain.origin, dtype=float)
     summary = _summary(sc, arr, fell, fall_time, fall_reason, wall, plant, error)
     summary["stop_time"] = stop_time
+    summary["adaptations"] = len(ctrl.adaptations)
+    summary["adaptation_failures"] = len(ctrl.adapt_failures)
     return RunResult(arr, summary, gait=ctrl.gait, terrain=terrain, extras={"controller": ctrl})
 
 
