@@ -275,13 +275,55 @@ def _register_bench(sub) -> None:
     p.set_defaults(func=bench.run)
 
 
+def cmd_study(args) -> int:
+    import json
+
+    from . import studies
+
+    out = Path(args.out)
+    if args.name == "push-map":
+        data = studies.push_map(args.robot or "biped12", workers=args.workers)
+        print(f"push map on {data['robot']} ({data['runs']} runs): largest impulse (N s) recovered with every smaller one")
+        print(f"{'dir':>4} {'phase':>5} {'adapt':>6} {'fixed':>6} {'LIPM 0-step':>11} {'LIPM 1-step':>11}")
+        for r in data["table"]:
+            print(f"{r['direction']:>4} {r['phase']:5.2f} {r['with_adaptation']:6.0f} {r['without_adaptation']:6.0f} "
+                  f"{r['lipm_zero_step']:11.1f} {r['lipm_one_step']:11.1f}")
+    elif args.name == "ekf":
+        data = studies.ekf_comparison(workers=args.workers)
+        for k in ("ekf", "raw"):
+            print(k, json.dumps(data[k]))
+    else:
+        data = studies.terrain_sweep(workers=args.workers)
+        for r in data["rows"]:
+            print(f"seed {r['seed']} adaptation {str(r['step_adaptation']):5s}: fell {r['fell']} steps {r['steps']} "
+                  f"distance {r['distance']:.2f} m max DCM error {r['max_dcm_error']:.3f} m")
+    studies.write(out, args.name, data)
+    print(f"-> {out / (args.name + '.json')}")
+    return 0
+
+
+def _register_study(sub) -> None:
+    p = sub.add_parser(
+        "study",
+        help="parameter studies: push-recovery map, EKF on/off, terrain seeds (many runs, in parallel)",
+        description="Run a study of many closed-loop simulations and print / save its table.",
+        epilog="examples:\n  wbc-dcm study push-map\n  wbc-dcm study ekf\n  wbc-dcm study terrain",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("name", choices=["push-map", "ekf", "terrain"])
+    p.add_argument("--robot", help="robot (push-map only; default biped12)")
+    p.add_argument("--out", default="runs/studies", help="folder for the JSON result (default runs/studies)")
+    p.add_argument("--workers", type=int, help="parallel processes (default: one per core)")
+    p.set_defaults(func=cmd_study)
+
+
 def _register_replay(sub) -> None:
     from .viz.commands import register_replay
 
     register_replay(sub)
 
 
-_EXTRA: list = [_register_bench, _register_replay]  # subcommands defined next to their code
+_EXTRA: list = [_register_bench, _register_replay, _register_study]  # subcommands defined next to their code
 
 
 def main(argv: list[str] | None = None) -> int:
