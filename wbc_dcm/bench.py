@@ -42,14 +42,103 @@ def bench_plan(scenario: str = "flat") -> dict:
     }
 
 
+class _Timer:
+    """Wraps a bound method and accumulates its wall time."""
+
+    def __init__(self, obj, name: str):
+        self.fn = getattr(obj, name)
+        self.total = 0.0
+        self.calls = 0
+        setattr(obj, name, self)
+
+    def __call__(self, *a, **k):
+        t0 = time.perf_counter()
+        try:
+            return self.fn(*a, **k)
+        finally:
+            self.total += time.perf_counter() - t0
+            self.calls += 1
+
+    @property
+    def us(self) -> float:
+        return self.total / max(self.calls, 1) * 1e6
+
+
+def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
+    """Closed-loop timing: per-call us of EKF, MPC, task stack, physics step, step adaptation; RTFs."""
+    from .config import load_scenario
+    from .robot import load_robot
+    from . import sim as sim_mod
+    from .controller import WalkingController
+    from .plant import MujocoPlant
+
+    sc = load_scenario(scenario, [f"duration={duration}"])
+    spec = load_robot(sc.robot)
+    timers: dict = {}
+    orig_ctrl_init, orig_plant_init = WalkingController.__init__, MujocoPlant.__init__
+
+    def ctrl_init(self, *a, **k):
+        orig_ctrl_init(self, *a, **k)
+        timers["ekf"] = _Timer(self.est, "step")
+        timers["mpc"] = _Timer(self.mpc, "solve")
+        timers["wbc"] = _Timer(self.stack, "solve")
+        timers["sensors"] = _Timer(self.proc, "process")
+        if self.adapter is not None:
+            timers["step_adapt"] = _Timer(self.adapter, "solve")
+
+    def plant_init(self, *a, **k):
+        orig_plant_init(self, *a, **k)
+        timers["physics_call"] = _Timer(self, "step")
+
+    WalkingController.__init__, MujocoPlant.__init__ = ctrl_init, plant_init
+    try:
+        res = sim_mod.simulate(sc, spec)
+    finally:
+        WalkingController.__init__, MujocoPlant.__init__ = orig_ctrl_init, orig_plant_init
+    sim_t = res.summary["sim_time"]
+    n_sub = round(sc.controller.dt / sc.sim.dt)
+    # bare physics: the same model holding its standing posture for the same simulated time
+    import numpy as np
+
+    ctrl = res.extras["controller"]
+    plant = MujocoPlant(spec, sc.noise, np.random.default_rng(0), dt=sc.sim.dt)
+    jm = plant.mj.joint_map(ctrl.robot.model)
+    q0 = jm.pin_q_to_mj_qpos(ctrl.initial_q())
+    plant.reset(q0)
+    target = q0[plant.qadr]
+    import mujoco
+
+    steps = int(round(sim_t / sc.sim.dt))
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        mujoco.mj_step(plant.model, plant.data)
+        plant.data.ctrl[:] = target
+    bare = time.perf_counter() - t0
+    out = {
+        "ekf_us": timers["ekf"].us,
+        "mpc_us": timers["mpc"].us,
+        "wbc_us": timers["wbc"].us,
+        "sensors_us": timers["sensors"].us,
+        "physics_us": timers["physics_call"].us / n_sub,
+        "step_adapt_us": timers["step_adapt"].us if "step_adapt" in timers and timers["step_adapt"].calls else None,
+        "loop_rtf": res.summary["real_time_factor"],
+        "physics_rtf": sim_t / bare,
+        "loop_over_physics": res.summary["wall_time"] / bare,
+        "sim_time": sim_t,
+    }
+    return out
+
+
 def run(args) -> int:
     results: dict = {}
     only = set(args.only or [])
     if not only or "plan" in only:
         results.update(bench_plan(args.scenario))
+    if not only or "loop" in only:
+        results.update(bench_loop(args.scenario, args.duration))
     if args.json:
         print(json.dumps(results))
     else:
         for k, v in results.items():
-            print(f"{k:>20s}  {v:10.1f}")
+            print(f"{k:>20s}  {v:10.2f}" if isinstance(v, float) else f"{k:>20s}  {v}")
     return 0

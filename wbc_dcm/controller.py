@@ -103,6 +103,7 @@ class WalkingController:
     LATE_DESCENT = 0.15  # m/s: a swing that found no ground on time keeps descending ...
     LATE_MAX = 0.06  # m ... at most this far below its target
     RETARGET_LIFT = 0.0  # extra swing apex per metre of retargeting (clears the ground), at most 3 cm
+    TOUCHDOWN_RADIUS = None  # m: ignore contacts farther than this from the landing target (None: off)
     SKIP_INWARD = False  # no adaptation of a swing for a lateral error toward its stance side
     TOUCHDOWN_RADIUS = 0.04  # m: a contact farther than this from the landing target is a scuff  # s of swing kept after a step adaptation
     SWING_RETARGET_SPEED = 3.0  # m/s, fastest motion of the landing target when adaptation moves it
@@ -165,6 +166,7 @@ class WalkingController:
         self.ground_f = 0.0
         self.late = 0.0  # how far a late swing has descended below its target
         self._poly_cache: dict = {}
+        self._T_cache: dict = {}
         self._build_support_timeline()
         self.cop_cmd = self.plan.cops[0].copy()
         self.tick = 0
@@ -183,11 +185,20 @@ class WalkingController:
         return np.column_stack([side, self.fs_pos, self.fs_yaw, self.fs_t0, self.fs_t1])
 
     def foot_T(self, i: int) -> np.ndarray:
-        """World pose (4x4) of footstep ``i`` as the controller believes it (tilted on known terrain)."""
-        T = _yaw_T(self.fs_pos[i], self.fs_yaw[i])
-        if self.fs_tilt is not None:
-            T[:3, :3] = self.fs_tilt[i] @ T[:3, :3]
-        return T
+        """World pose (4x4) of footstep ``i`` as the controller believes it (tilted on known terrain).
+
+        Cached; the cache is dropped whenever footsteps change (:meth:`_footsteps_changed`)."""
+        T = self._T_cache.get(i)
+        if T is None:
+            T = _yaw_T(self.fs_pos[i], self.fs_yaw[i])
+            if self.fs_tilt is not None:
+                T[:3, :3] = self.fs_tilt[i] @ T[:3, :3]
+            self._T_cache[i] = T
+        return T.copy()
+
+    def _footsteps_changed(self) -> None:
+        self._T_cache.clear()
+        self._build_support_timeline()
 
     def _fit_terrain(self, first: int) -> None:
         """Known terrain: height and sole tilt of footsteps ``first ..`` from the map (the only truth
@@ -242,7 +253,7 @@ class WalkingController:
 
     def _support_at(self, tk: np.ndarray) -> np.ndarray:
         i = np.searchsorted(self._seg_t, tk, side="right") - 1
-        np.clip(i, 0, len(self._seg_t) - 1, out=i)
+        i[i < 0] = 0
         return i
 
     def _replan(self, t: float, xi_from: np.ndarray | None = None) -> None:
@@ -278,6 +289,8 @@ class WalkingController:
         if (self.EARLY_LIFTOFF and sw is not None and t < sw["t_lift"] and self.adapter is not None
                 and self._dcm_escaping(t)):
             self._shift_events(sw["t_lift"], t - sw["t_lift"])  # lift the next swing foot now
+            self._footsteps_changed()
+            self._replan(t)
         in_swing = sw is not None and t >= sw["t_lift"]
         m_fz = {s: -float(meas.force[SIDE_FRAME[s]][2]) for s in ("left", "right")}  # sole normal load
         # --- 1. kinematics anchored on the stance sole (the more loaded one in double support)
@@ -309,11 +322,16 @@ class WalkingController:
                 self.s_phase += self.dt * (1.0 - self.s_phase) / max(sw["t_land"] - t + self.dt, self.dt)
             s = min(self.s_phase, 1.0)
             goal_reached = float(np.linalg.norm(self.fs_pos[sw["dst"]] - self.swing_goal)) < 0.01
+            if self.TOUCHDOWN_RADIUS is not None:  # the measured swing sole, not only its target
+                foot = pr.feet[SIDE_FRAME[sw["side"]]][:2, 3]
+                goal_reached = goal_reached and float(np.linalg.norm(self.fs_pos[sw["dst"], :2] - foot)) < self.TOUCHDOWN_RADIUS
             contact = m_fz[sw["side"]] > 0.25 * self.mass * GRAVITY
             waiting = s >= 1.0 - 1e-9 and self.terrain is not None and not contact and self.late < self.LATE_MAX
             if waiting:  # no contact yet on uneven ground: extend the single support, keep lowering
                 self.late += self.LATE_DESCENT * self.dt
                 self._shift_events(sw["t_land"], t + self.dt - sw["t_land"])
+                self._footsteps_changed()
+                self._replan(t)
             elif (s > 0.6 and goal_reached and contact) or s >= 1.0 - 1e-9:
                 self._touchdown(t, sw, pr)
                 in_swing = False
@@ -427,7 +445,7 @@ class WalkingController:
         self.fs_pos[dst:, :2] += res.u - u_nom
         self._fit_terrain(dst)
         self.adaptations.append((t, k, sw["t_land"], *self.fs_pos[dst, :2]))
-        self._build_support_timeline()
+        self._footsteps_changed()
         self._replan(t, xi_from=xi)
 
     def _shift_events(self, t_from: float, delta: float) -> None:
@@ -465,5 +483,5 @@ class WalkingController:
         self.touchdowns.append((t, sw["side"], self.fs_pos[dst].copy()))
         self.k += 1
         self.swing_started = False
-        self._build_support_timeline()
+        self._footsteps_changed()
         self._replan(t)

@@ -42,16 +42,18 @@ def _cross(a, b) -> np.ndarray:
     return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
 
 
-def _small_rotation(rng: np.random.Generator, sigma: float) -> np.ndarray:
-    v = rng.normal(0.0, sigma, 3)
-    a = np.linalg.norm(v)
+def _small_rotation(v: np.ndarray) -> tuple:
+    """Unit quaternion (w, x, y, z) of the rotation vector ``v`` (rad)."""
+    x, y, z = float(v[0]), float(v[1]), float(v[2])
+    a = math.sqrt(x * x + y * y + z * z)
     if a < 1e-15:
-        return np.array([1.0, 0.0, 0.0, 0.0])
-    return np.concatenate([[math.cos(a / 2)], math.sin(a / 2) * v / a])
+        return (1.0, 0.0, 0.0, 0.0)
+    k = math.sin(a / 2) / a
+    return (math.cos(a / 2), k * x, k * y, k * z)
 
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    w1, x1, y1, z1 = a
+def _quat_mul(a, b) -> np.ndarray:
+    w1, x1, y1, z1 = (float(v) for v in a)
     w2, x2, y2, z2 = b
     return np.array(
         [
@@ -140,14 +142,19 @@ class MujocoPlant:
 
     # -- what the controller sees ----------------------------------------------------------
     def measure(self) -> Measurement:
-        d, nz, rng = self.data, self.noise, self.rng
+        d, nz = self.data, self.noise
         sd = d.sensordata
-        q = d.qpos[self.qadr] + rng.normal(0.0, nz.encoder, 12)
-        quat = _quat_mul(sd[self._s["imu_quat"]], _small_rotation(rng, nz.orientation))
-        gyro = sd[self._s["imu_gyro"]] + self.gyro_bias + rng.normal(0.0, nz.gyro, 3)
-        acc = sd[self._s["imu_acc"]] + self.acc_bias + rng.normal(0.0, nz.accel, 3)
-        force = {s: sd[self._s[f"{s}_force"]] + rng.normal(0.0, nz.force, 3) for s in SIDES}
-        torque = {s: sd[self._s[f"{s}_torque"]] + rng.normal(0.0, nz.torque, 3) for s in SIDES}
+        # one draw per tick: 12 encoders, 3 orientation, 3 gyro, 3 accel, 2 x (3 force + 3 torque)
+        e = self.rng.standard_normal(36)
+        q = d.qpos[self.qadr] + nz.encoder * e[:12]
+        quat = _quat_mul(sd[self._s["imu_quat"]], _small_rotation(nz.orientation * e[12:15]))
+        gyro = sd[self._s["imu_gyro"]] + self.gyro_bias + nz.gyro * e[15:18]
+        acc = sd[self._s["imu_acc"]] + self.acc_bias + nz.accel * e[18:21]
+        force, torque = {}, {}
+        for i, side in enumerate(SIDES):
+            o = 21 + 6 * i
+            force[side] = sd[self._s[f"{side}_force"]] + nz.force * e[o : o + 3]
+            torque[side] = sd[self._s[f"{side}_torque"]] + nz.torque * e[o + 3 : o + 6]
         return Measurement(self.t, q, quat, gyro, acc, force, torque)
 
     # -- the truth, for the runner ----------------------------------------------------------

@@ -208,13 +208,17 @@ def cop_metrics(log: dict, sole_size) -> tuple[float, float]:
 
     m_min = math.inf
     dev = []
+    cache: dict = {}
     for cop, fz, pos, yaw in zip(log["cop"], log["fz"], log["feet_pos"], log["feet_yaw"]):
         if not np.all(np.isfinite(cop)):
             continue
         feet = [(pos[i], yaw[i]) for i in range(2) if fz[i] > 20.0]
         if not feet:
             continue
-        A, b = halfspaces(support_polygon(feet, *sole_size))
+        key = tuple(round(float(v), 3) for p, y in feet for v in (p[0], p[1], y))  # 1 mm / 1 mrad
+        if key not in cache:
+            cache[key] = halfspaces(support_polygon(feet, *sole_size))
+        A, b = cache[key]
         m_min = min(m_min, float(margin(cop, A, b)[0]))
         if len(feet) == 1:
             p, y = feet[0]
