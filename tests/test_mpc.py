@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import warnings
+
 import numpy as np
 import pytest
 
@@ -230,3 +232,66 @@ def test_bad_inputs_raise():
         mpc.solve(np.array([np.nan, 0.0]), np.zeros((N + 1, 2)), np.zeros((N, 2)), A, b)
     with pytest.raises(SolverError, match="shape"):
         mpc.solve(np.zeros(2), np.zeros((N - 3, 2)), np.zeros((N, 2)), A, b)
+
+
+@pytest.mark.parametrize("r_rate,with_prev", [(0.0, False), (0.0, True), (3.0, False), (3.0, True)])
+def test_shortcut_equals_closed_form_prediction_and_cost(r_rate, with_prev):
+    """The shortcut's single linear map gives unconstrained(), predict() and the cost J (with the
+    controller's weight ratio; at q/s = 10 both sides carry ~1e-12 rounding error at the horizon
+    end, measured against an extended-precision solution)."""
+    rng = np.random.default_rng(6)
+    cop_ref = walking_cop()
+    xi_ref = consistent_reference(np.array([0.3, -0.05]), cop_ref + [0.3, 0.0])
+    A, b = stage_boxes(cop_ref + [0.3, 0.0])
+    b = b + 1.0  # nothing binds
+    mpc = DcmMpc(OMEGA, DT, N, q=1.0, s=2.0, r_rate=r_rate)
+    for _ in range(5):
+        xi0 = xi_ref[0] + rng.normal(0.0, 0.02, 2)
+        cp = cop_ref[0] + [0.3, 0.0] + rng.normal(0.0, 0.01, 2) if with_prev else None
+        sol = mpc.solve(xi0, xi_ref, cop_ref + [0.3, 0.0], A, b, cop_prev=cp)
+        assert sol.status == "UNCONSTRAINED_OPTIMAL" and sol.iterations == 0
+        cop = mpc.unconstrained(xi0, xi_ref, cop_ref + [0.3, 0.0], cop_prev=cp)
+        np.testing.assert_allclose(sol.cop, cop, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(sol.xi_pred, mpc.predict(xi0, cop), rtol=0, atol=1e-12)
+        j = mpc._cost(xi0, xi_ref[1:], cop_ref + [0.3, 0.0], cop, cp)
+        assert sol.cost == pytest.approx(j, rel=1e-10, abs=1e-14)
+        assert sol.xi_pred[0].tolist() == xi0.tolist()
+    # after a weight or omega change the map is rebuilt
+    mpc.set_weights(q=2.0, s=0.5)
+    mpc.set_omega(OMEGA * 1.01)
+    sol = mpc.solve(xi0, xi_ref, cop_ref + [0.3, 0.0], A, b, cop_prev=cp)
+    np.testing.assert_allclose(sol.cop, mpc.unconstrained(xi0, xi_ref, cop_ref + [0.3, 0.0], cop_prev=cp), atol=1e-12)
+
+
+def test_non_finite_inputs_raise_with_the_shortcut():
+    cop_ref = walking_cop()
+    xi_ref = consistent_reference(np.array([0.0, -0.05]), cop_ref)
+    A, b = stage_boxes(cop_ref)
+    b = b + 1.0
+    mpc = DcmMpc(OMEGA, DT, N, r_rate=1.0)
+    bad_xi = xi_ref.copy()
+    bad_xi[7, 1] = np.inf
+    bad_cop = cop_ref.copy()
+    bad_cop[3, 0] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the error, not a floating-point warning on the way
+        with pytest.raises(SolverError, match="non-finite DCM state or reference"):
+            mpc.solve(xi_ref[0], bad_xi, cop_ref, A, b)
+        with pytest.raises(SolverError, match="non-finite DCM state or reference"):
+            mpc.solve(xi_ref[0], xi_ref, bad_cop, A, b)
+        with pytest.raises(SolverError, match="non-finite DCM state or reference"):
+            mpc.solve(np.array([0.0, -np.inf]), xi_ref, cop_ref, A, b)
+        with pytest.raises(SolverError, match="non-finite cop_prev"):
+            mpc.solve(xi_ref[0], xi_ref, cop_ref, A, b, cop_prev=np.array([np.nan, 0.0]))
+        with pytest.raises(SolverError, match="non-finite cop_prev"):
+            mpc.solve(xi_ref[0], xi_ref, cop_ref, A, b, cop_prev=np.array([np.inf, 0.0]))
+    for arr in ("A", "b"):
+        for val in (np.inf, -np.inf, np.nan):
+            A2, b2 = A.copy(), b.copy()
+            (A2 if arr == "A" else b2)[4, 1, ...] = val
+            with pytest.raises(SolverError, match="non-finite support polygon"):
+                mpc.solve(xi_ref[0], xi_ref, cop_ref, A2, b2)
+    # a bad first reference DCM is ignored with the (N+1, 2) form, as xi0 stands for it
+    first_bad = xi_ref.copy()
+    first_bad[0] = np.nan
+    assert mpc.solve(xi_ref[0], first_bad, cop_ref, A, b).status == "UNCONSTRAINED_OPTIMAL"

@@ -37,6 +37,7 @@ Frames and units: world frame, x forward, y left; metres, seconds; omega in 1/s.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -136,7 +137,7 @@ class DcmMpc:
         skip_qp_when_inactive: if the unconstrained minimiser (eq. 25 generalised) already satisfies
             all polygon constraints it is returned as is (it is then the exact QP optimum, status
             ``"UNCONSTRAINED_OPTIMAL"``, 0 iterations) and proxsuite is not called. proxsuite costs
-            300-3000 us per solve here even at one iteration, the shortcut about 130 us.
+            300-3000 us per solve here even at one iteration, the shortcut about 50 us.
         warm_start_shift: stages the previous solution is shifted by for the warm start: 1 when
             solve() is called once per MPC period dt, 0 when it is called faster than that.
     """
@@ -192,6 +193,7 @@ class DcmMpc:
         self._hessian_dirty = True
         self._x_prev: np.ndarray | None = None
         self._z_prev: np.ndarray | None = None
+        self._ones: dict = {}
         self.omega = float(omega)
         self.q = float(q)
         self.s = float(s)
@@ -232,6 +234,35 @@ class DcmMpc:
         if np.linalg.eigvalsh(hs_free).min() <= 1e-12:
             raise ConfigError("mpc: Hessian is not positive definite; raise s or q")
         self._hessian_dirty = True
+        self._build_gains()
+
+    def _build_gains(self) -> None:
+        """Unconstrained solution and its prediction as one linear map (the shortcut of solve()).
+
+        Per axis, with z = [xi0, xi_ref_1..N, cop_ref_0..N-1, cop_prev] (2N+2,), the minimiser
+        -Hs^{-1} g (see _gradient) is cop = G z and the prediction (eq. 19) xi_0..N = [e_0; Px e_0^T
+        + Hx G] z. ``_gain_free``/``_gain_prev`` (2N+1+N+1, 2N+2) stack both, without and with the
+        rate term's pull to cop_prev (``_gain_free`` without the last column).
+        """
+        n_ = self.horizon
+        q, s, r = self.q, self.s, self.r_rate
+        HtPx = self.Hx.T @ self.Px
+        out = []
+        for hs_inv, with_prev in ((self._Hs_free_inv, False), (self._Hs_inv, True)):
+            G = np.zeros((n_, 2 * n_ + 2))
+            G[:, 0] = -2.0 * q * (hs_inv @ HtPx)
+            G[:, 1 : n_ + 1] = 2.0 * q * (hs_inv @ self.Hx.T)
+            G[:, n_ + 1 : 2 * n_ + 1] = 2.0 * s * hs_inv
+            if with_prev:
+                G[:, 2 * n_ + 1] = 2.0 * r * hs_inv[:, 0]
+            X = self.Hx @ G
+            X[:, 0] += self.Px
+            x0 = np.zeros((1, 2 * n_ + 2))
+            x0[0, 0] = 1.0
+            out.append(np.vstack([G, x0, X]))
+        self._gain_free = np.ascontiguousarray(out[0][:, : 2 * n_ + 1])
+        self._gain_prev = np.ascontiguousarray(out[1])
+        self._z = np.zeros((2 * n_ + 2, 2))
 
     def set_weights(self, q: float | None = None, s: float | None = None, r_rate: float | None = None) -> None:
         """Change the cost weights (e.g. from :class:`wbc_dcm.ekf.WeightTuner`); rebuilds H."""
@@ -335,28 +366,51 @@ class DcmMpc:
         xi0 = np.asarray(xi0, dtype=float).reshape(2)
         xi_ref, cop_ref = self._refs(xi_ref, cop_ref)
         cp = None if cop_prev is None else np.asarray(cop_prev, dtype=float).reshape(2)
+        use_prev_h = cp is not None and self.r_rate > 0
+        n_ = self.horizon
+        A = np.asarray(A, dtype=float)
+        b = np.asarray(b, dtype=float)
+        if (self.skip_qp_when_inactive and A.ndim == 3 and A.shape[0] == n_ and A.shape[2] == 2
+                and b.shape == A.shape[:2] and A.shape[1] <= self.n_poly_rows):
+            # Exact shortcut: the unconstrained minimiser, if it satisfies every A_k p_k <= b_k, is
+            # the QP optimum (KKT holds with zero multipliers). proxsuite is called otherwise.
+            # One matmul gives it and its prediction. Finiteness: a sum over the inputs first (no
+            # floating-point warnings from the products below), then the slack v = A p - b, finite
+            # only if A and b are; when either test fails (or a constraint binds) the checks below
+            # run and raise as before.
+            z = self._z
+            z[0] = xi0
+            z[1 : n_ + 1] = xi_ref
+            z[n_ + 1 : 2 * n_ + 1] = cop_ref
+            if use_prev_h:
+                z[2 * n_ + 1] = cp
+                zz, gain = z, self._gain_prev
+            else:
+                zz, gain = z[: 2 * n_ + 1], self._gain_free
+            ok = math.isfinite(zz.ravel().dot(self._ones_v(zz.size)))
+            if ok:
+                sol = gain.dot(zz)
+                cop = sol[:n_]
+                v = np.einsum("kmi,ki->km", A, cop)
+                v -= b
+                ok = v.max() <= 0.0 and math.isfinite(v.ravel().dot(self._ones_v(v.size)))
+            if ok:
+                xi_pred = sol[n_:]
+                self._x_prev = cop.ravel().copy()
+                self._z_prev = np.zeros(self._n_in)
+                if self.r_rate > 0:
+                    cost = self._cost(xi0, xi_ref, cop_ref, cop, cp)
+                else:
+                    e = (xi_pred[1:] - xi_ref).ravel()
+                    f = (cop - cop_ref).ravel()
+                    cost = float(self.q * e.dot(e) + self.s * f.dot(f))
+                return MpcSolution(cop, xi_pred, 0, "UNCONSTRAINED_OPTIMAL", cost)
         if not (np.isfinite(xi0).all() and np.isfinite(xi_ref).all() and np.isfinite(cop_ref).all()):
             raise SolverError("mpc: non-finite DCM state or reference")
         if cp is not None and not np.isfinite(cp).all():
             raise SolverError("mpc: non-finite cop_prev")
         A, b = self._check_polygons(A, b)
         g = self._gradient(xi0, xi_ref, cop_ref, cp)
-        use_prev_h = cp is not None and self.r_rate > 0
-        if self.skip_qp_when_inactive:
-            # Exact shortcut: the unconstrained minimiser, if it satisfies every A_k p_k <= b_k, is
-            # the QP optimum (KKT holds with zero multipliers). proxsuite is called otherwise.
-            hs_inv = self._Hs_inv if use_prev_h else self._Hs_free_inv
-            cop = -hs_inv @ g.reshape(self.horizon, 2)
-            if (np.einsum("kmi,ki->km", A, cop) <= b).all() and np.isfinite(cop).all():
-                self._x_prev = cop.ravel().copy()
-                self._z_prev = np.zeros(self._n_in)
-                return MpcSolution(
-                    cop=cop,
-                    xi_pred=self.predict(xi0, cop),
-                    iterations=0,
-                    status="UNCONSTRAINED_OPTIMAL",
-                    cost=self._cost(xi0, xi_ref, cop_ref, cop, cp),
-                )
         A, b = self._pad(A, b)
         self._C[self._c_rows, self._c_cols] = A.ravel()
         u = b.ravel()
@@ -406,6 +460,12 @@ class DcmMpc:
             status=status.name,
             cost=self._cost(xi0, xi_ref, cop_ref, cop, cp),
         )
+
+    def _ones_v(self, n: int) -> np.ndarray:
+        o = self._ones.get(n)
+        if o is None:
+            o = self._ones[n] = np.ones(n)
+        return o
 
     def _cost(self, xi0, xi_ref, cop_ref, cop, cop_prev) -> float:
         xi = self.Px[:, None] * xi0[None, :] + self.Hx @ cop
