@@ -18,6 +18,7 @@ Controller side: numpy + pinocchio only.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -39,6 +40,16 @@ class Measurement:
     torque: dict = field(default_factory=dict)
 
     def check(self) -> None:
+        # Fast path: one Python sum over every reading is finite iff all are (or on overflow, when
+        # the per-sensor tests below decide, as they do to name the failing sensor).
+        try:
+            total = sum(self.q.tolist()) + sum(self.imu_quat.tolist()) + sum(self.gyro.tolist()) + sum(self.acc.tolist())
+            for s in SIDES:
+                total += sum(self.force[s].tolist()) + sum(self.torque[s].tolist())
+            if math.isfinite(total):
+                return
+        except (AttributeError, TypeError):  # not float arrays: the general tests below
+            pass
         for name in ("q", "imu_quat", "gyro", "acc"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise StateError(f"t={self.t:.3f} s: sensor {name} is not finite")
@@ -84,55 +95,77 @@ class SensorProcessor:
         self.q = pin.neutral(self.model)
         self.idx_q = np.array([self.model.joints[self.model.getJointId(n)].idx_q for n in spec.leg_joints])
         self.frame_ids = {f: self.model.getFrameId(f) for f in ("trunk", *SIDES)}
+        self._fid_t, self._fid_l, self._fid_r = (self.frame_ids[f] for f in ("trunk", *SIDES))
+        self._kin_pos = pin.KinematicLevel.POSITION
         self.min_force = min_force
         self.mass = float(pin.computeTotalMass(self.model))
 
     def process(self, m: Measurement, stance: str, stance_pose: np.ndarray) -> Processed:
         """``stance``: the side whose world sole pose ``stance_pose`` (4x4) is taken as known."""
         pin = self.pin
+        model, data = self.model, self.data
         q = self.q
-        q[:3] = 0.0
-        q[3:7] = wxyz_to_xyzw(m.imu_quat)
+        qw, qx, qy, qz = np.asarray(m.imu_quat, float).tolist()
+        q[3:7] = (qx, qy, qz, qw)  # wxyz_to_xyzw
         q[self.idx_q] = m.q
-        pin.forwardKinematics(self.model, self.data, q)
-        pin.updateFramePlacements(self.model, self.data)
-        com = pin.centerOfMass(self.model, self.data, q, False)
-        oMf = {f: self.data.oMf[i] for f, i in self.frame_ids.items()}
+        pin.forwardKinematics(model, data, q)
+        com = pin.centerOfMass(model, data, self._kin_pos, False)  # on the kinematics just computed
+        # only the three frames used (updateFramePlacements would do all of them)
+        Tl = pin.updateFramePlacement(model, data, self._fid_l).homogeneous
+        Tr = pin.updateFramePlacement(model, data, self._fid_r).homogeneous
+        trunk = pin.updateFramePlacement(model, data, self._fid_t).homogeneous
         # the trunk's orientation is the IMU's; its position follows from the stance sole: translate
         # the whole kinematic picture so the stance sole lands on its known position (the sole's
         # measured orientation keeps its own tilt: we trust the IMU for orientation)
-        shift = stance_pose[:3, 3] - oMf[stance].translation
+        Ts = {"left_foot": Tl, "right_foot": Tr, "trunk": trunk}[stance]
+        px, py, pz = stance_pose[:3, 3].tolist()
+        sx, sy, sz = px - Ts[0, 3], py - Ts[1, 3], pz - Ts[2, 3]
         feet = {}
-        for s in SIDES:
-            T = oMf[s].homogeneous.copy()
-            T[:3, 3] += shift
-            feet[s] = T
-        trunk = oMf["trunk"].homogeneous.copy()
-        trunk[:3, 3] += shift
-        # sole wrenches -> CoP on the plane of the loaded soles
-        F = np.zeros(3)
-        n = np.zeros(3)
+        # sole wrenches -> CoP on the plane of the loaded soles (Python floats: 3-vectors)
+        Fx = Fy = Fz = 0.0
+        nx = ny = nz = 0.0
         fz = {}
         zsum = 0.0
-        for s in SIDES:
-            R = feet[s][:3, :3]
-            o = feet[s][:3, 3]
-            f = -R @ m.force[s]
-            tau = -R @ m.torque[s]
-            fz[s] = max(float(f[2]), 0.0)
-            if fz[s] > 0:
-                F += f
-                n += np.array([o[1] * f[2] - o[2] * f[1], o[2] * f[0] - o[0] * f[2], o[0] * f[1] - o[1] * f[0]]) + tau
-                zsum += fz[s] * o[2]
-        valid = F[2] > self.min_force
+        for side, T in (("left_foot", Tl), ("right_foot", Tr)):
+            (r00, r01, r02, ox), (r10, r11, r12, oy), (r20, r21, r22, oz), _ = T.tolist()
+            ox, oy, oz = ox + sx, oy + sy, oz + sz
+            T[:3, 3] = (ox, oy, oz)
+            feet[side] = T
+            a0, a1, a2 = m.force[side].tolist()
+            f0 = -(r00 * a0 + r01 * a1 + r02 * a2)
+            f1 = -(r10 * a0 + r11 * a1 + r12 * a2)
+            f2 = -(r20 * a0 + r21 * a1 + r22 * a2)
+            a0, a1, a2 = m.torque[side].tolist()
+            t0 = -(r00 * a0 + r01 * a1 + r02 * a2)
+            t1 = -(r10 * a0 + r11 * a1 + r12 * a2)
+            t2 = -(r20 * a0 + r21 * a1 + r22 * a2)
+            fzs = max(f2, 0.0)
+            fz[side] = fzs
+            if fzs > 0:
+                Fx, Fy, Fz = Fx + f0, Fy + f1, Fz + f2
+                nx = nx + ((oy * f2 - oz * f1) + t0)
+                ny = ny + ((oz * f0 - ox * f2) + t1)
+                nz = nz + ((ox * f1 - oy * f0) + t2)
+                zsum += fzs * oz
+        ux, uy, uz = trunk[:3, 3].tolist()
+        trunk[:3, 3] = (ux + sx, uy + sy, uz + sz)
+        valid = Fz > self.min_force
         if valid:
-            z0 = zsum / F[2]
-            cop = np.array([(z0 * F[0] - n[1]) / F[2], (n[0] + z0 * F[1]) / F[2]])
+            z0 = zsum / Fz
+            cop = np.array(((z0 * Fx - ny) / Fz, (nx + z0 * Fy) / Fz))
         else:
             cop = np.full(2, np.nan)
-        Rt = quat_wxyz_to_R(m.imu_quat)
-        acc_world = Rt @ m.acc - np.array([0.0, 0.0, 9.81])
-        c = com + shift
-        if not np.all(np.isfinite(c)):
+        # trunk acceleration in the world (quat_wxyz_to_R, inlined)
+        nrm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
+        w, x, y, z = qw / nrm, qx / nrm, qy / nrm, qz / nrm
+        b0, b1, b2 = np.asarray(m.acc, float).tolist()
+        acc_world = np.array((
+            (1 - 2 * (y * y + z * z)) * b0 + 2 * (x * y - w * z) * b1 + 2 * (x * z + w * y) * b2,
+            2 * (x * y + w * z) * b0 + (1 - 2 * (x * x + z * z)) * b1 + 2 * (y * z - w * x) * b2,
+            2 * (x * z - w * y) * b0 + 2 * (y * z + w * x) * b1 + (1 - 2 * (x * x + y * y)) * b2 - 9.81,
+        ))
+        cx, cy, cz = com.tolist()
+        cx, cy, cz = cx + sx, cy + sy, cz + sz
+        if not (math.isfinite(cx) and math.isfinite(cy) and math.isfinite(cz)):
             raise StateError(f"t={m.t:.3f} s: kinematic CoM is not finite")
-        return Processed(c, feet, trunk, fz, cop, bool(valid), acc_world)
+        return Processed(np.array((cx, cy, cz)), feet, trunk, fz, cop, bool(valid), acc_world)
