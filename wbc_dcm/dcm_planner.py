@@ -429,8 +429,8 @@ def _build(
     TT: list[float] = []
     if not standing_start:
         ts.append(t0s[0])
-        poly.append(((0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (rx[0], ry[0])))
-        dd.append((dx[0], dy[0]))
+        poly += (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, rx[0], ry[0])
+        dd += (dx[0], dy[0])
         TT.append(t1s[0])
     blend = []
     a_, b_ = split * t_ds, (1 - split) * t_ds
@@ -450,20 +450,18 @@ def _build(
         vxb, vyb = w * e * dx[b + 1], w * e * dy[b + 1]
         T = tb - ta
         T2, T3 = T * T, T * T * T
-        poly.append(
-            (
-                (2 * (xa - xb) / T3 + (vxa + vxb) / T2, 2 * (ya - yb) / T3 + (vya + vyb) / T2),
-                (3 * (xb - xa) / T2 - (2 * vxa + vxb) / T, 3 * (yb - ya) / T2 - (2 * vya + vyb) / T),
-                (vxa, vya),
-                (xa, ya),
-            )
+        poly += (
+            2 * (xa - xb) / T3 + (vxa + vxb) / T2, 2 * (ya - yb) / T3 + (vya + vyb) / T2,
+            3 * (xb - xa) / T2 - (2 * vxa + vxb) / T, 3 * (yb - ya) / T2 - (2 * vya + vyb) / T,
+            vxa, vya,
+            xa, ya,
         )
         ts.append(ta)
-        dd.append((0.0, 0.0))
+        dd += (0.0, 0.0)
         TT.append(_NO_EXP)
         ts.append(tb)
-        poly.append(((0.0, 0.0), (0.0, 0.0), (0.0, 0.0), (rx[b + 1], ry[b + 1])))
-        dd.append((dx[b + 1], dy[b + 1]))
+        poly += (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, rx[b + 1], ry[b + 1])
+        dd += (dx[b + 1], dy[b + 1])
         TT.append(T1)
     return DcmPlan(
         omega=w,
@@ -473,8 +471,8 @@ def _build(
         xi_eos=np.array([ex, ey]).T,
         blend=np.array(blend),
         _ts=np.array(ts),
-        _poly=np.array(poly),
-        _d=np.array(dd),
+        _poly=np.array(poly).reshape(len(ts), 4, 2),  # (flat lists: np.array is slow on nested tuples)
+        _d=np.array(dd).reshape(len(ts), 2),
         _T=np.array(TT),
     )
 
@@ -544,20 +542,48 @@ def replan(
 
 
 def _init_com_at(plan: DcmPlan, t: float, com: np.ndarray) -> None:
-    """CoM homogeneous terms such that ``c(t) = com``; the plan is then valid for times >= ``t``."""
-    w = plan.omega
-    S = len(plan._ts)
-    j = int(plan._piece(np.array([t]))[0])
-    idx = np.arange(j, S)
-    t_from = np.concatenate([[t], plan._ts[j + 1 :]])  # where each piece's CoM is first needed
-    start = plan._com_particular(idx, t_from)
-    end = plan._com_particular(idx[:-1], plan._ts[j + 1 :])
-    K = np.zeros((S, 2))
+    """CoM homogeneous terms such that ``c(t) = com``; the plan is then valid for times >= ``t``.
+
+    (Python floats, piece by piece: the particular solution is DcmPlan._com_particular's.)"""
+    w = float(plan.omega)
+    ts = plan._ts.tolist()
+    TT = plan._T.tolist()
+    poly = plan._poly.reshape(len(ts), 8).tolist()  # a3x a3y a2x a2y a1x a1y a0x a0y
+    dd = plan._d.tolist()
+    S = len(ts)
+    j = bisect_right(ts, float(t)) - 1
+    j = min(max(j, 0), S - 1)
+    w2, w3 = w**2, w**3
+    exp = math.exp
+
+    def particular(s: int, tt: float) -> tuple[float, float]:
+        a3x, a3y, a2x, a2y, a1x, a1y, a0x, a0y = poly[s]
+        dx, dy = dd[s]
+        if a3x == a3y == a2x == a2y == a1x == a1y == 0.0:  # exponential piece: the polynomial terms vanish
+            e = exp(w * (tt - TT[s]))
+            return a0x + 0.5 * (e * dx), a0y + 0.5 * (e * dy)
+        tau = tt - ts[s]
+        ex = ey = 0.0  # Hermite piece (d = 0)
+        if dx != 0.0 or dy != 0.0:
+            e = exp(w * (tt - TT[s]))
+            ex, ey = e * dx, e * dy
+        px = (((a3x * tau + a2x) * tau + a1x) * tau + a0x - ((3 * a3x * tau + 2 * a2x) * tau + a1x) / w
+              + (6 * a3x * tau + 2 * a2x) / w2 - 6 * a3x / w3 + 0.5 * ex)
+        py = (((a3y * tau + a2y) * tau + a1y) * tau + a0y - ((3 * a3y * tau + 2 * a2y) * tau + a1y) / w
+              + (6 * a3y * tau + 2 * a2y) / w2 - 6 * a3y / w3 + 0.5 * ey)
+        return px, py
+
+    K = [(0.0, 0.0)] * S
     cx, cy = float(com[0]), float(com[1])
-    for k, s in enumerate(range(j, S)):
-        kx, ky = cx - start[k, 0], cy - start[k, 1]  # homogeneous amplitude at t_from[k]
-        K[s] = (kx * math.exp(w * (t_from[k] - plan._ts[s])), ky * math.exp(w * (t_from[k] - plan._ts[s])))
+    t_from = float(t)  # where each piece's CoM is first needed
+    for s in range(j, S):
+        sx, sy = particular(s, t_from)
+        kx, ky = cx - sx, cy - sy  # homogeneous amplitude at t_from
+        g = exp(w * (t_from - ts[s]))
+        K[s] = (kx * g, ky * g)
         if s + 1 < S:
-            dec = math.exp(-w * (plan._ts[s + 1] - t_from[k]))
-            cx, cy = end[k, 0] + dec * kx, end[k, 1] + dec * ky
-    plan._K = K
+            dec = exp(-w * (ts[s + 1] - t_from))
+            ex, ey = particular(s, ts[s + 1])
+            cx, cy = ex + dec * kx, ey + dec * ky
+            t_from = ts[s + 1]
+    plan._K = np.array(K)
