@@ -219,3 +219,24 @@ def test_step_equals_textbook_ekf_from_the_model_methods():
         assert e.omega == pytest.approx(w, rel=1e-13)
         assert e.P is not ekf.P  # a copy
     assert not valid.all()
+
+
+def test_raw_estimator_is_a_low_passed_finite_difference():
+    rng = np.random.default_rng(13)
+    t, c, v, a, p, dcm = lipm_truth(0.3)
+    c_kin, p_ft, valid, a_imu, p_cmd = measurements(rng, c, a, p)
+    raw = RawEstimator(DT, tau_vel=0.02)
+    beta = 1.0 - np.exp(-DT / 0.02)
+    vel = np.zeros(3)
+    for k in range(len(t)):
+        e = raw.step(c_kin[k], p_ft[k], bool(valid[k]), a_imu[k], p_cmd[k])
+        if k:
+            vel = vel + beta * ((c_kin[k] - c_kin[k - 1]) / DT - vel)
+        np.testing.assert_array_equal(e.com, c_kin[k])
+        np.testing.assert_allclose(e.com_vel, vel, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(e.dcm, c_kin[k, :2] + vel[:2] / np.sqrt(G / c_kin[k, 2]), rtol=0, atol=1e-12)
+        np.testing.assert_array_equal(e.cop, p_ft[k] if valid[k] else p_cmd[k])
+        assert e.P is None
+    raw.reset(c[0], com_vel0=[0.1, 0.0, 0.0])
+    e = raw.step(c[0], p_ft[0], False, a_imu[0], p_cmd[0])
+    np.testing.assert_allclose(e.com_vel, [0.1 * (1 - beta), 0.0, 0.0], rtol=0, atol=1e-15)  # no motion: decays from the reset value

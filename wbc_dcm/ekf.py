@@ -333,8 +333,9 @@ class DcmEkf:
         if not h > _MIN_HEIGHT:
             raise StateError(f"ekf: CoM height above ground {h:.3f} m is not a walking state")
         omega = math.sqrt(g / h)
-        return Estimate(np.array((cx, cy, cz)), np.array((vx, vy, vz)), np.array((cx + vx / omega, cy + vy / omega)),
-                        np.array((px, py)), omega, P.copy())
+        # one buffer, four disjoint views (one allocation instead of four)
+        out = np.array((cx, cy, cz, vx, vy, vz, cx + vx / omega, cy + vy / omega, px, py))
+        return Estimate(out[0:3], out[3:6], out[6:8], out[8:10], omega, P.copy())
 
     def estimate(self) -> Estimate:
         x = self.x
@@ -374,23 +375,28 @@ class RawEstimator:
         self._v = np.zeros(3) if com_vel0 is None else _check_finite("com_vel0", com_vel0, 3).copy()
 
     def step(self, c_kin, p_ft, p_ft_valid: bool, a_imu, p_cmd, z_ground: float | None = None) -> Estimate:
-        c = _check_finite("c_kin", c_kin, 3)
-        p_cmd = _check_finite("p_cmd", p_cmd, 2)
-        cop = _check_finite("p_ft", p_ft, 2) if p_ft_valid else p_cmd
+        cx, cy, cz = ck = _finite_list("c_kin", c_kin, 3)
+        pc = _finite_list("p_cmd", p_cmd, 2)
+        p0, p1 = _finite_list("p_ft", p_ft, 2) if p_ft_valid else pc
         if z_ground is not None:
-            if not np.isfinite(z_ground):
+            if not (math.isfinite(z_ground) if type(z_ground) is float else np.isfinite(z_ground)):
                 raise StateError(f"raw estimator: non-finite z_ground {z_ground}")
             self.z_ground = float(z_ground)
-        if self._c_prev is not None:
-            v_fd = (c - self._c_prev) / self.dt
-            self._v = self._v + self.beta * (v_fd - self._v)
-        self._c_prev = c.copy()
-        h = c[2] - self.z_ground
+        vx, vy, vz = self._v.tolist()
+        if self._c_prev is not None:  # v += beta ((c - c_prev) / dt - v)
+            qx, qy, qz = self._c_prev.tolist()
+            dt, beta = self.dt, self.beta
+            vx = vx + beta * ((cx - qx) / dt - vx)
+            vy = vy + beta * ((cy - qy) / dt - vy)
+            vz = vz + beta * ((cz - qz) / dt - vz)
+            self._v = np.array((vx, vy, vz))
+        self._c_prev = np.array(ck)
+        h = cz - self.z_ground
         if not h > _MIN_HEIGHT:
             raise StateError(f"raw estimator: CoM height above ground {h:.3f} m is not a walking state")
-        omega = float(np.sqrt(self.g / h))
-        return Estimate(com=c.copy(), com_vel=self._v.copy(), dcm=c[:2] + self._v[:2] / omega,
-                        cop=np.array(cop, dtype=float), omega=omega, P=None)
+        omega = math.sqrt(self.g / h)
+        out = np.array((cx, cy, cz, vx, vy, vz, cx + vx / omega, cy + vy / omega, p0, p1))
+        return Estimate(out[0:3], out[3:6], out[6:8], out[8:10], omega, None)
 
 
 class WeightTuner:
