@@ -96,17 +96,16 @@ class WalkingController:
     """
 
     HORIZON_STEPS = 12  # steps kept in a replan (the truncation error is ~exp(-omega 10 T))
-    EARLY_LIFTOFF = True  # lift the next swing foot early when the DCM runs ahead/behind the support
-    EARLY_TOUCHDOWN_SHIFT = False  # measured: shifting the gait to early contacts made pushes worse
-    MIN_SWING_LEFT = 0.15
+    EARLY_LIFTOFF = True  # lift the next swing foot early when the DCM runs ahead of / behind the support
+    EARLY_TOUCHDOWN_SHIFT = False  # measured: pulling the gait forward to early contacts made pushes worse
+    MIN_SWING_LEFT = 0.15  # s of swing kept after a step adaptation (the foot must get there)
+    SWING_RETARGET_SPEED = 3.0  # m/s, fastest motion of the landing target when adaptation moves it
+    LEG_ODOMETRY = False  # anchor on the more loaded sole (its believed pose) instead of the planned stance:
+    #                      measured: terrain 3/3 vs 2/3 seeds, but pushes +25/+40 N s 1/3 and 0/3 vs 3/3
+    ANCHOR_HYSTERESIS = 0.2  # share of m g by which the other sole must be more loaded to anchor on it
     GROUND_TAU = 0.4  # s, low-pass of the support height the CoM height follows (terrain)
     LATE_DESCENT = 0.15  # m/s: a swing that found no ground on time keeps descending ...
     LATE_MAX = 0.06  # m ... at most this far below its target
-    RETARGET_LIFT = 0.0  # extra swing apex per metre of retargeting (clears the ground), at most 3 cm
-    TOUCHDOWN_RADIUS = None  # m: ignore contacts farther than this from the landing target (None: off)
-    SKIP_INWARD = False  # no adaptation of a swing for a lateral error toward its stance side
-    TOUCHDOWN_RADIUS = 0.04  # m: a contact farther than this from the landing target is a scuff  # s of swing kept after a step adaptation
-    SWING_RETARGET_SPEED = 3.0  # m/s, fastest motion of the landing target when adaptation moves it
 
     def __init__(self, sc: Scenario, spec: RobotSpec, terrain=None):
         self.sc = sc
@@ -162,7 +161,6 @@ class WalkingController:
         self.s_phase = 0.0  # swing phase in [0, 1], reaches 1 at the (possibly adapted) touchdown time
         self.swing_goal = None  # rate-limited landing target the swing trajectory aims at
         self._xi_last = None
-        self._goal_at_lift = None
         self.ground_f = 0.0
         self.late = 0.0  # how far a late swing has descended below its target
         self._poly_cache: dict = {}
@@ -171,6 +169,8 @@ class WalkingController:
         self.cop_cmd = self.plan.cops[0].copy()
         self.tick = 0
         self.touchdowns: list = []  # (t, side, measured landing position (3,))
+        self.belief = {"left": self.foot_T(0), "right": self.foot_T(1)}  # sole poses (leg odometry)
+        self.anchor = "right" if sc.gait.first_swing == "left" else "left"
         yaw = sc.gait.direction
         self.R_trunk = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0, 0, 1.0]])
 
@@ -293,13 +293,23 @@ class WalkingController:
             self._replan(t)
         in_swing = sw is not None and t >= sw["t_lift"]
         m_fz = {s: -float(meas.force[SIDE_FRAME[s]][2]) for s in ("left", "right")}  # sole normal load
-        # --- 1. kinematics anchored on the stance sole (the more loaded one in double support)
-        if in_swing:
-            stance_side = "left" if sw["side"] == "right" else "right"
-        else:
-            stance_side = "left" if m_fz["left"] >= m_fz["right"] else "right"
-        anchor = self.foot_T(self.current[stance_side])
-        pr = self.proc.process(meas, SIDE_FRAME[stance_side], anchor)
+        # --- 1. leg odometry: the kinematics hang from the more loaded sole (with hysteresis), whose
+        #        world pose is believed; the other sole's pose follows from the kinematics. (Anchoring
+        #        on the planned stance foot failed when a retargeted swing foot took the load.)
+        if self.LEG_ODOMETRY:
+            other = "left" if self.anchor == "right" else "right"
+            if m_fz[other] > m_fz[self.anchor] + self.ANCHOR_HYSTERESIS * self.mass * GRAVITY:
+                self.anchor, other = other, self.anchor
+            anchor = self.belief[self.anchor]
+        else:  # the planned stance sole in single support, the more loaded one in double support
+            if in_swing:
+                self.anchor = "left" if sw["side"] == "right" else "right"
+            else:
+                self.anchor = "left" if m_fz["left"] >= m_fz["right"] else "right"
+            other = "left" if self.anchor == "right" else "right"
+            anchor = self.foot_T(self.current[self.anchor])
+        pr = self.proc.process(meas, SIDE_FRAME[self.anchor], anchor)
+        self.belief[other] = pr.feet[SIDE_FRAME[other]]
         # --- 2. state estimate (the robot starts standing still)
         if self.tick == 0:
             self.est.reset(pr.com, com_vel0=np.zeros(3), cop0=pr.cop if pr.cop_valid else self.cop_cmd,
@@ -314,7 +324,6 @@ class WalkingController:
                 self.swing_started = True
                 self.lift_pos = self.fs_pos[sw["src"]].copy()
                 self.swing_goal = self.fs_pos[sw["dst"]].copy()
-                self._goal_at_lift = self.swing_goal.copy()
                 self._clearance = self._swing_clearance(self.lift_pos, self.swing_goal)
                 self.s_phase = 0.0
                 self.late = 0.0
@@ -322,9 +331,6 @@ class WalkingController:
                 self.s_phase += self.dt * (1.0 - self.s_phase) / max(sw["t_land"] - t + self.dt, self.dt)
             s = min(self.s_phase, 1.0)
             goal_reached = float(np.linalg.norm(self.fs_pos[sw["dst"]] - self.swing_goal)) < 0.01
-            if self.TOUCHDOWN_RADIUS is not None:  # the measured swing sole, not only its target
-                foot = pr.feet[SIDE_FRAME[sw["side"]]][:2, 3]
-                goal_reached = goal_reached and float(np.linalg.norm(self.fs_pos[sw["dst"], :2] - foot)) < self.TOUCHDOWN_RADIUS
             contact = m_fz[sw["side"]] > 0.25 * self.mass * GRAVITY
             waiting = s >= 1.0 - 1e-9 and self.terrain is not None and not contact and self.late < self.LATE_MAX
             if waiting:  # no contact yet on uneven ground: extend the single support, keep lowering
@@ -364,9 +370,7 @@ class WalkingController:
             lim = self.SWING_RETARGET_SPEED * self.dt
             self.swing_goal = self.fs_pos[dst].copy() if n <= lim else self.swing_goal + err * (lim / n)
             # retargeted far from where it lifted: lift higher to clear the ground on the way
-            extra = min(0.03, self.RETARGET_LIFT * float(np.linalg.norm(self.swing_goal[:2] - self._goal_at_lift[:2])))
-            extra += self._clearance
-            p, _ = swing_state(self.lift_pos, self.swing_goal, self.sc.gait.swing_height + extra, s, 1.0)
+            p, _ = swing_state(self.lift_pos, self.swing_goal, self.sc.gait.swing_height + self._clearance, s, 1.0)
             p[2] -= self.late
             T_sw = self.foot_T(dst)
             T_sw[:3, 3] = p
@@ -415,13 +419,6 @@ class WalkingController:
         yaw = float(self.fs_yaw[stance])
         xi_ref, _ = self.plan.dcm(t)
         if not needs_adaptation(xi, xi_ref, self.dead_band, yaw):
-            return
-        # a lateral error toward the stance side cannot be caught by this swing (no crossing):
-        # leave this step alone and let the next one (the other foot) adapt
-        lat = np.array([-math.sin(yaw), math.cos(yaw)]) * (1.0 if sw["side"] == "left" else -1.0)
-        e = xi - xi_ref
-        fwd = np.array([math.cos(yaw), math.sin(yaw)])
-        if self.SKIP_INWARD and float(lat @ e) < -self.dead_band[1] and abs(float(fwd @ e)) < self.dead_band[0]:
             return
         cops = self.step_cops()
         t0s = np.concatenate([[0.0], self.bounds])
@@ -484,4 +481,5 @@ class WalkingController:
         self.k += 1
         self.swing_started = False
         self._footsteps_changed()
+        self.belief[sw["side"]] = self.foot_T(dst)  # snap height and tilt to the footstep
         self._replan(t)
