@@ -105,6 +105,7 @@ class SensorProcessor:
         pin = self.pin
         model, data = self.model, self.data
         q = self.q
+        q[:3] = 0.0
         qw, qx, qy, qz = np.asarray(m.imu_quat, float).tolist()
         q[3:7] = (qx, qy, qz, qw)  # wxyz_to_xyzw
         q[self.idx_q] = m.q
@@ -119,7 +120,8 @@ class SensorProcessor:
         # measured orientation keeps its own tilt: we trust the IMU for orientation)
         Ts = {"left_foot": Tl, "right_foot": Tr, "trunk": trunk}[stance]
         px, py, pz = stance_pose[:3, 3].tolist()
-        sx, sy, sz = px - Ts[0, 3], py - Ts[1, 3], pz - Ts[2, 3]
+        ux, uy, uz = Ts[:3, 3].tolist()
+        sx, sy, sz = px - ux, py - uy, pz - uz
         feet = {}
         # sole wrenches -> CoP on the plane of the loaded soles (Python floats: 3-vectors)
         Fx = Fy = Fz = 0.0
