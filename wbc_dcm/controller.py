@@ -103,6 +103,9 @@ class WalkingController:
     LEG_ODOMETRY = False  # anchor on the more loaded sole (its believed pose) instead of the planned stance:
     #                      measured: terrain 3/3 vs 2/3 seeds, but pushes +25/+40 N s 1/3 and 0/3 vs 3/3
     ANCHOR_HYSTERESIS = 0.2  # share of m g by which the other sole must be more loaded to anchor on it
+    SKIP_INWARD = False
+    INWARD_KEEP_TIMING = False
+    INWARD_LATE_PHASE = 0.3  # swing phase past which an inward error no longer adapts this swing
     GROUND_TAU = 0.4  # s, low-pass of the support height the CoM height follows (terrain)
     LATE_DESCENT = 0.15  # m/s: a swing that found no ground on time keeps descending ...
     LATE_MAX = 0.06  # m ... at most this far below its target
@@ -161,6 +164,7 @@ class WalkingController:
         self.s_phase = 0.0  # swing phase in [0, 1], reaches 1 at the (possibly adapted) touchdown time
         self.swing_goal = None  # rate-limited landing target the swing trajectory aims at
         self._xi_last = None
+        self._first_trigger = None
         self.ground_f = 0.0
         self.late = 0.0  # how far a late swing has descended below its target
         self._poly_cache: dict = {}
@@ -325,6 +329,7 @@ class WalkingController:
                 self.lift_pos = self.fs_pos[sw["src"]].copy()
                 self.swing_goal = self.fs_pos[sw["dst"]].copy()
                 self._clearance = self._swing_clearance(self.lift_pos, self.swing_goal)
+                self._first_trigger = None
                 self.s_phase = 0.0
                 self.late = 0.0
             else:  # the phase reaches 1 exactly at the (possibly adapted) touchdown time
@@ -420,6 +425,18 @@ class WalkingController:
         xi_ref, _ = self.plan.dcm(t)
         if not needs_adaptation(xi, xi_ref, self.dead_band, yaw):
             return
+        lat = np.array([-math.sin(yaw), math.cos(yaw)]) * (1.0 if sw["side"] == "left" else -1.0)
+        fwd = np.array([math.cos(yaw), math.sin(yaw)])
+        e = xi - xi_ref
+        inward = float(lat @ e) < -self.dead_band[1] and abs(float(fwd @ e)) < self.dead_band[0]
+        if self._first_trigger is None:
+            self._first_trigger = (self.s_phase, inward)  # how this swing's disturbance began
+        s0, inward0 = self._first_trigger
+        if inward and (self.SKIP_INWARD or (inward0 and s0 > self.INWARD_LATE_PHASE)):
+            # the disturbance hit mid-swing toward the stance side: this swing cannot catch it (no
+            # crossing), and shortening it would only hand the support to the far foot sooner;
+            # the next swing (the other foot) adapts. Measured: -15 N s 1/3 -> 3/3 seeds.
+            return
         cops = self.step_cops()
         t0s = np.concatenate([[0.0], self.bounds])
         t1s = np.concatenate([self.bounds, [math.inf]])
@@ -438,7 +455,8 @@ class WalkingController:
             return
         if not res.changed:
             return
-        self._shift_events(sw["t_land"], t + res.T_remaining - b_end)
+        if not (inward and self.INWARD_KEEP_TIMING):
+            self._shift_events(sw["t_land"], t + res.T_remaining - b_end)
         self.fs_pos[dst:, :2] += res.u - u_nom
         self._fit_terrain(dst)
         self.adaptations.append((t, k, sw["t_land"], *self.fs_pos[dst, :2]))
