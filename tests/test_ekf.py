@@ -240,3 +240,24 @@ def test_raw_estimator_is_a_low_passed_finite_difference():
     raw.reset(c[0], com_vel0=[0.1, 0.0, 0.0])
     e = raw.step(c[0], p_ft[0], False, a_imu[0], p_cmd[0])
     np.testing.assert_allclose(e.com_vel, [0.1 * (1 - beta), 0.0, 0.0], rtol=0, atol=1e-15)  # no motion: decays from the reset value
+
+
+def test_step_input_forms_and_errors():
+    """Lists, (n, 1) arrays and int arrays are accepted as before; each non-finite input is named."""
+    ekf = DcmEkf(DT)
+    ekf.reset(np.array([0.0, 0.0, Z0]))
+    ref = DcmEkf(DT)
+    ref.reset(np.array([0.0, 0.0, Z0]))
+    e1 = ekf.step([0.01, 0.0, Z0], [0.0, 0.0], True, [0, 0, 0], [0.0, 0.0])
+    e2 = ref.step(np.array([[0.01], [0.0], [Z0]]), np.zeros((2, 1)), True, np.zeros(3, dtype=int), np.zeros(2))
+    np.testing.assert_array_equal(e1.dcm, e2.dcm)
+    np.testing.assert_array_equal(e1.P, e2.P)
+    good = dict(c_kin=np.array([0.0, 0.0, Z0]), p_ft=np.zeros(2), a_imu=np.zeros(3), p_cmd=np.zeros(2))
+    for name in good:
+        for bad in (np.nan, np.inf, -np.inf):
+            args = {k: v.copy() for k, v in good.items()}
+            args[name][1] = bad
+            with pytest.raises(StateError, match=f"non-finite {name}"):
+                ekf.step(args["c_kin"], args["p_ft"], True, args["a_imu"], args["p_cmd"])
+    with pytest.raises(StateError, match="non-finite z_ground"):
+        ekf.step(good["c_kin"], good["p_ft"], True, good["a_imu"], good["p_cmd"], z_ground=np.float64(np.nan))

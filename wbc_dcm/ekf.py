@@ -262,11 +262,19 @@ class DcmEkf:
         """
         # Same arithmetic as process_jacobian / f / measurement_jacobian / h and the matrix update
         # below (results are bit-identical), with the small-vector parts in Python floats.
-        ck = _finite_list("c_kin", c_kin, 3)
-        ai = _finite_list("a_imu", a_imu, 3)
-        pc = _finite_list("p_cmd", p_cmd, 2)
-        if p_ft_valid:
-            pf = _finite_list("p_ft", p_ft, 2)
+        try:  # usual case: (n,) arrays, all finite (one test); otherwise the per-input checks
+            ck, ai, pc = c_kin.tolist(), a_imu.tolist(), p_cmd.tolist()
+            pf = p_ft.tolist() if p_ft_valid else pc
+            fast = (len(ck) == 3 and len(ai) == 3 and len(pc) == 2 and len(pf) == 2
+                    and all(map(math.isfinite, ck + ai + pc + pf)))
+        except (AttributeError, TypeError):
+            fast = False
+        if not fast:
+            ck = _finite_list("c_kin", c_kin, 3)
+            ai = _finite_list("a_imu", a_imu, 3)
+            pc = _finite_list("p_cmd", p_cmd, 2)
+            if p_ft_valid:
+                pf = _finite_list("p_ft", p_ft, 2)
         if z_ground is not None:
             if not (math.isfinite(z_ground) if type(z_ground) is float else np.isfinite(z_ground)):
                 raise StateError(f"ekf: non-finite z_ground {z_ground}")
