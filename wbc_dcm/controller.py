@@ -102,6 +102,8 @@ class WalkingController:
     SWING_RETARGET_SPEED = 3.0  # m/s, fastest motion of the landing target when adaptation moves it
     LEG_ODOMETRY = False  # anchor on the more loaded sole (its believed pose) instead of the planned stance:
     #                      measured: terrain 3/3 vs 2/3 seeds, but pushes +25/+40 N s 1/3 and 0/3 vs 3/3
+    SETTLE_TIME = 0.15  # s after a touchdown during which the landed sole's position is re-measured
+    DSP_HYSTERESIS = 0.3  # in double support, switch the anchor when the other sole carries this much more
     ANCHOR_HYSTERESIS = 0.2  # share of m g by which the other sole must be more loaded to anchor on it
     SKIP_INWARD = False
     INWARD_KEEP_TIMING = False
@@ -165,6 +167,8 @@ class WalkingController:
         self.swing_goal = None  # rate-limited landing target the swing trajectory aims at
         self._xi_last = None
         self._first_trigger = None
+        self._settle = None
+        self._settle_moved = False
         self.ground_f = 0.0
         self.late = 0.0  # how far a late swing has descended below its target
         self._poly_cache: dict = {}
@@ -308,12 +312,18 @@ class WalkingController:
         else:  # the planned stance sole in single support, the more loaded one in double support
             if in_swing:
                 self.anchor = "left" if sw["side"] == "right" else "right"
+            elif self._settle is not None:  # measure the landing foot from the other sole
+                self.anchor = "left" if self._settle[1] == "right" else "right"
             else:
-                self.anchor = "left" if m_fz["left"] >= m_fz["right"] else "right"
+                o = "left" if self.anchor == "right" else "right"
+                if m_fz[o] > m_fz[self.anchor] + self.DSP_HYSTERESIS * self.mass * GRAVITY:
+                    self.anchor = o
             other = "left" if self.anchor == "right" else "right"
             anchor = self.foot_T(self.current[self.anchor])
         pr = self.proc.process(meas, SIDE_FRAME[self.anchor], anchor)
         self.belief[other] = pr.feet[SIDE_FRAME[other]]
+        if self._settle is not None and self.SETTLE_TIME > 0:
+            self._settle_landing(t, pr)
         # --- 2. state estimate (the robot starts standing still)
         if self.tick == 0:
             self.est.reset(pr.com, com_vel0=np.zeros(3), cop0=pr.cop if pr.cop_valid else self.cop_cmd,
@@ -501,3 +511,22 @@ class WalkingController:
         self._footsteps_changed()
         self.belief[sw["side"]] = self.foot_T(dst)  # snap height and tilt to the footstep
         self._replan(t)
+        # the foot may still slide to rest after first contact: keep measuring it from the stance
+        # sole for a while (a retargeted swing landed ~5 cm before where it came to rest)
+        self._settle = (t + self.SETTLE_TIME, sw["side"], dst)
+
+    def _settle_landing(self, t: float, pr) -> None:
+        """During the settle window after a touchdown: follow the landed sole's measured position."""
+        t_end, side, dst = self._settle
+        err = pr.feet[SIDE_FRAME[side]][:2, 3] - self.fs_pos[dst, :2]
+        if float(err @ err) > 1e-6:  # > 1 mm
+            self.fs_pos[dst:, :2] += err
+            self._fit_terrain(dst)
+            self._footsteps_changed()
+            self.belief[side] = self.foot_T(dst)
+            self._settle_moved = True
+        if t >= t_end:
+            self._settle = None
+            if self._settle_moved:
+                self._replan(t)
+            self._settle_moved = False
