@@ -131,8 +131,8 @@ class TerrainConfig:
     amplitude: float = _f(0.05, 0.0, 0.5, doc="m, heights span [-amplitude, +amplitude]")
     correlation: float = _f(0.4, 0.01, 10.0, doc="m, correlation length of the roughness")
     cell: float = _f(0.02, 0.001, 1.0, lo_open=True, doc="m, heightfield cell size")
-    size: tuple = (4.0, 1.6)
-    origin: tuple = (-0.8, -0.8)
+    size: tuple = (3.6, 1.0)
+    origin: tuple = (-0.6, -0.5)
     flat_radius: float = _f(0.3, 0.0, 10.0, doc="m, flat patch under the start stance")
     file: str = ""
     known: bool = True

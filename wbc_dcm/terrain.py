@@ -77,8 +77,10 @@ def random_terrain(
     origin: tuple[float, float],
     flat_radius: float,
     flat_center: tuple[float, float] = (0.0, 0.0),
+    walk_halfwidth: float = 0.25,
 ) -> Terrain:
-    """Seeded rough ground: heights span [-amplitude, +amplitude], flat near ``flat_center``."""
+    """Seeded rough ground, flat near ``flat_center``; heights span exactly [-amplitude, +amplitude]
+    over the walked band (``walk_halfwidth`` either side of the start's y) and stay within it elsewhere."""
     nx = int(round(size[0] / cell)) + 1
     ny = int(round(size[1] / cell)) + 1
     pad = int(math.ceil(3 * correlation / cell))
@@ -98,12 +100,11 @@ def random_terrain(
     r = np.hypot(X - flat_center[0], Y - flat_center[1])
     blend = np.clip((r - flat_radius) / max(correlation, 1e-6), 0.0, 1.0)
     blend = blend * blend * (3 - 2 * blend)  # smoothstep from the flat disc to full roughness
-    h = (h - h.mean()) * blend
-    lo, hi = h.min(), h.max()
-    scale = amplitude / max(abs(lo), abs(hi), 1e-12)
-    h = h * scale
-    # stretch each sign to reach the full span (+amplitude and -amplitude both attained)
-    h = np.where(h > 0, h * amplitude / max(h.max(), 1e-12), h * amplitude / max(-h.min(), 1e-12))
+    walked = np.abs(Y - flat_center[1]) <= walk_halfwidth  # the band the feet cover
+    h = (h - h[walked].mean()) * blend
+    # scale each sign so the walked band spans exactly [-amplitude, +amplitude]; clip the rest
+    hi, lo = max(h[walked].max(), 1e-12), max(-h[walked].min(), 1e-12)
+    h = np.clip(np.where(h > 0, h * amplitude / hi, h * amplitude / lo), -amplitude, amplitude)
     return Terrain(h, cell, (float(origin[0]), float(origin[1])))
 
 

@@ -1,0 +1,128 @@
+"""Short forms of the push and terrain scenarios, and the terrain maps themselves."""
+
+import numpy as np
+import pytest
+
+from wbc_dcm.config import load_scenario
+from wbc_dcm.robot import load_robot
+from wbc_dcm.sim import simulate
+from wbc_dcm.terrain import Terrain, make_terrain
+
+# swing 4 (left foot) of the shipped gait lasts 3.9-4.5 s: 4.2 s is mid right single support
+SHORT_PUSH = ["gait.n_steps=9", "push.time=4.2", "duration=7.5"]
+
+
+@pytest.fixture(scope="module")
+def biped():
+    return load_robot("biped12")
+
+
+@pytest.mark.parametrize("impulse", [15.0, -15.0])
+def test_lateral_push_is_recovered_with_adaptation(biped, impulse):
+    sc = load_scenario("push", SHORT_PUSH + [f"push.force=[0, {impulse / 0.01}, 0]"])
+    res = simulate(sc, biped)
+    s = res.summary
+    assert not s["fell"] and s["error"] is None, (s["fall_reason"], s["error"])
+    assert s["push"]["impulse"] == pytest.approx(abs(impulse))
+    assert s["push"]["body"] == "right_hip_roll_link" and s["push"]["time"] == 4.2
+    assert s["steps"] >= 6
+    log = res.log
+    assert log["push_active"].sum() >= 2  # the 10 ms push was applied and logged
+    # walking on: the CoM keeps advancing after the push
+    t = log["t"]
+    assert log["com"][t > 7.0, 0].mean() > log["com"][np.abs(t - 4.2) < 0.05, 0].mean() + 0.15
+
+
+def test_outward_push_makes_the_step_wider_and_earlier(biped):
+    """+y 25 N s mid right support: the left swing lands wider than planned and earlier."""
+    sc = load_scenario("push", SHORT_PUSH + ["push.force=[0, 2500, 0]"])
+    res = simulate(sc, biped)
+    ctrl = res.extras["controller"]
+    assert not res.summary["fell"]
+    adapted = [a for a in ctrl.adaptations if a[1] == 3]  # swing index 3 = the 4th swing, under way at 4.2 s
+    assert adapted, "step adaptation did not fire for the pushed swing"
+    nominal = res.log["footsteps_nominal"]
+    k = ctrl.swings[3]["dst"]
+    td = [x for x in ctrl.touchdowns if x[1] == "left" and 4.2 < x[0] < 4.8]
+    assert td, "no left touchdown after the push"
+    t_td, _, landed = td[0]
+    assert landed[1] - nominal[k, 2] > 0.04  # at least 4 cm wider than the nominal footstep
+    assert t_td < 4.5 - 1e-3  # earlier than the nominal touchdown
+
+
+def test_adaptation_off_keeps_the_nominal_steps(biped):
+    sc = load_scenario("push", SHORT_PUSH + ["push.force=[0, 1500, 0]", "controller.step_adaptation=false"])
+    res = simulate(sc, biped)
+    ctrl = res.extras["controller"]
+    assert ctrl.adaptations == [] and ctrl.adapter is None
+    nominal = [(w.t_lift, w.t_land) for w in ctrl.gait.swings]
+    assert [(w["t_lift"], w["t_land"]) for w in ctrl.swings] == nominal
+
+
+def test_terrain_map_properties():
+    sc = load_scenario("terrain", ["seed=2"])
+    ter = make_terrain(sc.terrain, sc.seed)
+    assert ter.heights.min() == pytest.approx(-0.05) and ter.heights.max() == pytest.approx(0.05)
+    # flat under the start stance, rough at the scale of a step
+    for x, y in ((0.0, 0.07), (0.0, -0.07), (0.1, 0.0), (-0.1, 0.0)):
+        assert abs(float(ter.height_at(x, y))) < 1e-3
+    xs = np.linspace(0.5, 2.3, 200)
+    h = ter.height_at(xs, np.zeros_like(xs))
+    assert np.ptp(h) > 0.03  # it really varies along the walk
+    assert ter.max_slope_deg() < 13.0
+    again = make_terrain(sc.terrain, sc.seed)
+    assert np.array_equal(ter.heights, again.heights)
+    other = make_terrain(sc.terrain, 3)
+    assert not np.array_equal(ter.heights, other.heights)
+
+
+def test_terrain_heights_agree_with_mujoco(biped):
+    import mujoco
+
+    from wbc_dcm.mujoco_model import build_model
+
+    ter = make_terrain(load_scenario("terrain").terrain, 1)
+    r = build_model(biped, ter)
+    d = mujoco.MjData(r.model)
+    d.qpos[0] = 50.0  # robot out of the way of the rays
+    mujoco.mj_forward(r.model, d)
+    rng = np.random.default_rng(0)
+    x0, x1, y0, y1 = ter.extent
+    gid = np.array([-1], dtype=np.int32)
+    for x, y in zip(rng.uniform(x0 + 0.05, x1 - 0.05, 100), rng.uniform(y0 + 0.05, y1 - 0.05, 100)):
+        dist = mujoco.mj_ray(r.model, d, np.array([x, y, 1.0]), np.array([0, 0, -1.0]), None, 1, -1, gid)
+        assert abs((1.0 - dist) - float(ter.height_at(x, y))) < 1e-6
+
+
+def test_terrain_from_file(tmp_path):
+    h = np.random.default_rng(1).uniform(-0.02, 0.02, (30, 50))
+    p = tmp_path / "ground.npy"
+    np.save(p, h)
+    sc = load_scenario("terrain", ["terrain.kind=\"file\"", f"terrain.file=\"{p}\"", "terrain.cell=0.05",
+                                   "terrain.origin=[-0.5, -0.7]"])
+    ter = make_terrain(sc.terrain, sc.seed)
+    assert isinstance(ter, Terrain) and np.array_equal(ter.heights, h)
+    assert float(ter.height_at(-0.5 + 3 * 0.05, -0.7 + 2 * 0.05)) == pytest.approx(h[2, 3])
+    from wbc_dcm.errors import ConfigError
+
+    bad = tmp_path / "bad.npy"
+    np.save(bad, np.zeros(5))
+    with pytest.raises(ConfigError, match="terrain.file"):
+        make_terrain(load_scenario("terrain", ["terrain.kind=\"file\"", f"terrain.file=\"{bad}\""]).terrain, 0)
+
+
+def test_short_terrain_walk_known_heights(biped):
+    sc = load_scenario("terrain", ["seed=2", "gait.n_steps=7"])
+    res = simulate(sc, biped)
+    s = res.summary
+    assert not s["fell"] and s["error"] is None, (s["fall_reason"], s["error"])
+    assert s["steps"] >= 7 and s["distance"] > 0.5
+    ter = res.terrain
+    ctrl = res.extras["controller"]
+    L, W = biped.sole_size
+    for i in range(2, len(ctrl.fs_pos)):  # footstep heights are the map's (known terrain)
+        z, n = ter.plane_under(ctrl.fs_pos[i, 0], ctrl.fs_pos[i, 1], ctrl.fs_yaw[i], L, W)
+        assert ctrl.fs_pos[i, 2] == pytest.approx(z, abs=1e-9)
+    # the true soles came down on the ground where the map says
+    for t, x, y, z in res.log["touchdowns"]:
+        assert abs(z - float(ter.height_at(x, y))) < 0.012
