@@ -104,3 +104,16 @@ def test_fall_is_detected_and_reported():
     s = simulate(sc, load_robot("biped12")).summary
     assert s["stop_time"] is not None and 2.5 <= s["stop_time"] < 5
     assert (s["fell"] and s["fall_reason"] and s["fall_time"] == s["stop_time"]) or s["error"]
+
+
+def test_weight_tuning_changes_the_mpc_weights_within_bounds():
+    """controller.weight_tuning = true runs the paper's EKF over (q, s) (eqs. 29-30) in the loop."""
+    sc = load_scenario("flat", ["duration=3.5", "controller.weight_tuning=true"])
+    res = simulate(sc, load_robot("biped12"))
+    ctrl = res.extras["controller"]
+    assert ctrl.tuner is not None
+    q, s = ctrl.tuner.weights
+    assert (q, s) != (sc.controller.mpc.q, sc.controller.mpc.s)
+    assert 0.1 <= q <= 100.0 and 0.01 <= s <= 10.0
+    assert (ctrl.mpc.q, ctrl.mpc.s) == (q, s)
+    assert not res.summary["fell"] and res.summary["error"] is None

@@ -36,6 +36,14 @@ class _Parser(argparse.ArgumentParser):
         self.exit(2, f"wbc-dcm: error: {message}\n")
 
 
+def _subcommand(sub, name: str, func, help: str, description: str, epilog: str | None = None):
+    """One subcommand with its help, description and examples (shown verbatim)."""
+    p = sub.add_parser(name, help=help, description=description, epilog=epilog,
+                       formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.set_defaults(func=func)
+    return p
+
+
 def _add_scenario_args(p: argparse.ArgumentParser, positional: bool = False) -> None:
     if positional:
         p.add_argument("scenario", help="shipped scenario name (flat, push, terrain) or path to a .toml")
@@ -201,34 +209,27 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=_Parser)
     sub.required = True
 
-    p = sub.add_parser(
-        "plan",
+    p = _subcommand(
+        sub, "plan", cmd_plan,
         help="plan footsteps and the DCM/CoP/CoM reference of a scenario (no robot motion)",
         description="Plan the footsteps and the DCM reference (paper eqs. 8-14) of a scenario; write an .npz.",
         epilog="example:\n  wbc-dcm plan --scenario flat --out plan.npz --plot plan.png",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     _add_scenario_args(p)
     p.add_argument("--out", "-o", default="plan.npz", help="output .npz (default plan.npz)")
     p.add_argument("--plot", help="also draw the plan into this image (png)")
     p.add_argument("--dt", type=float, default=0.005, help="sampling period of the export, s (default 0.005)")
-    p.set_defaults(func=cmd_plan)
 
-    p = sub.add_parser(
-        "robots",
-        help="list and validate the shipped robots",
-        description="List the robots (DoF, mass, leg segments, CoM height) and validate each robot.toml.",
-    )
-    p.set_defaults(func=cmd_robots)
+    _subcommand(sub, "robots", cmd_robots, help="list and validate the shipped robots",
+                description="List the robots (DoF, mass, leg segments, CoM height) and validate each robot.toml.")
 
-    p = sub.add_parser(
-        "run",
+    p = _subcommand(
+        sub, "run", cmd_run,
         help="run a scenario in closed loop (MuJoCo), headless by default; print a summary",
         description="Closed-loop walk: noisy sensors -> EKF -> DCM-MPC -> task stack -> MuJoCo. Writes log.npz, "
         "summary.json and plots.png into --out (default: a new folder under runs/).",
         epilog="examples:\n  wbc-dcm run flat\n  wbc-dcm run push --set \"push.force=[0, 2500, 0]\" --out runs/push25\n"
         "  wbc-dcm run flat --set controller.ekf=false --duration 8",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     _add_scenario_args(p, positional=True)
     p.add_argument("--duration", type=float, help="simulated seconds (default: the whole scenario)")
@@ -240,19 +241,16 @@ def build_parser() -> argparse.ArgumentParser:
         add_run_viz_args(p)
     except ImportError:
         pass
-    p.set_defaults(func=cmd_run)
 
-    p = sub.add_parser(
-        "ik",
+    p = _subcommand(
+        sub, "ik", cmd_ik,
         help="kinematic walk (task stack only, no physics): joint trajectories and tracking errors",
         description="Kinematic walking from the planner's CoM reference and swing-foot trajectories, no physics.",
         epilog="example:\n  wbc-dcm ik --scenario flat --robot talos --out ik.npz --plot ik.png",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     _add_scenario_args(p)
     p.add_argument("--out", "-o", default="ik.npz", help="output .npz (default ik.npz)")
     p.add_argument("--plot", help="also plot the tracking into this image (png)")
-    p.set_defaults(func=cmd_ik)
 
     for register in _EXTRA:
         register(sub)
@@ -262,18 +260,16 @@ def build_parser() -> argparse.ArgumentParser:
 def _register_bench(sub) -> None:
     from . import bench
 
-    p = sub.add_parser(
-        "bench",
+    p = _subcommand(
+        sub, "bench", bench.run,
         help="print timing figures (us per call, real-time factors)",
-        description="Timing figures of the planner and (when available) the closed loop. Printed, never asserted.",
+        description="Timing figures of the planner and the closed loop. Printed, never asserted.",
         epilog="examples:\n  wbc-dcm bench\n  wbc-dcm bench --only plan --json",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("--scenario", default="flat", help="scenario to time (default flat)")
     p.add_argument("--only", action="append", choices=["plan", "loop"], help="restrict to a part (repeatable)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--duration", type=float, default=6.0, help="simulated seconds of the loop benchmark (default 6)")
-    p.set_defaults(func=bench.run)
 
 
 def cmd_study(args) -> int:
@@ -304,18 +300,16 @@ def cmd_study(args) -> int:
 
 
 def _register_study(sub) -> None:
-    p = sub.add_parser(
-        "study",
+    p = _subcommand(
+        sub, "study", cmd_study,
         help="parameter studies: push-recovery map, EKF on/off, terrain seeds (many runs, in parallel)",
         description="Run a study of many closed-loop simulations and print / save its table.",
         epilog="examples:\n  wbc-dcm study push-map\n  wbc-dcm study ekf\n  wbc-dcm study terrain",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("name", choices=["push-map", "ekf", "terrain"])
     p.add_argument("--robot", help="robot (push-map only; default biped12)")
     p.add_argument("--out", default="runs/studies", help="folder for the JSON result (default runs/studies)")
     p.add_argument("--workers", type=int, help="parallel processes (default: one per core)")
-    p.set_defaults(func=cmd_study)
 
 
 def _register_replay(sub) -> None:
@@ -339,6 +333,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("wbc-dcm: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # output piped into e.g. `head`: stop quietly
+        import os
+
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
 
 
 if __name__ == "__main__":

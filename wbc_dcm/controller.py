@@ -3,24 +3,30 @@
 One :meth:`WalkingController.step` per control period (``controller.dt``):
 
 1. :class:`~wbc_dcm.sensors.SensorProcessor`: encoders + IMU + sole wrenches -> kinematic CoM
-   (anchored on the stance sole, whose world pose the controller keeps from its own footsteps and
-   measured touchdowns), measured CoP, trunk acceleration.
+   anchored on a sole whose world pose the controller believes (its own footsteps, corrected by
+   the measured landings), measured CoP, trunk acceleration.
 2. Estimator: :class:`~wbc_dcm.ekf.DcmEkf` (``controller.ekf = true``) or the raw estimator.
 3. :class:`~wbc_dcm.mpc.DcmMpc` tracks the DCM reference of :mod:`wbc_dcm.dcm_planner` over a
    receding horizon with the CoP constrained to the support polygon of each stage (SSP and DSP).
 4. CoP realisation. A kinematic task stack on position servos cannot command a CoP; the real CoP
-   follows from where the CoM reference sits relative to the body. We keep the nominal (stable)
-   LIPM CoM reference of the plan and shift it *away* from the requested CoP change:
-   ``c_cmd = c_ref - (p_mpc - p_ref) / kappa`` (``controller.cop_gain = kappa``, dimensionless).
-   Integrating the LIPM under the commanded CoP, or re-anchoring on the measured CoM, fell within
-   seconds in our measurements (``shared/notes/closed-loop-findings.md``); this mapping walks.
+   follows from where the CoM reference sits relative to the body, through a lightly damped servo
+   compliance. We keep the nominal (stable) LIPM CoM reference of the plan and command
+   ``c_cmd = c_ref - (p_mpc - p_ref) / kappa + k_ff (c_ref - p_ref)``: the first term realises the
+   MPC's CoP change (``controller.cop_gain = kappa``), the second pre-compensates the sway of the
+   compliance (``controller.compliance_ff``, about omega^2 / omega_servo^2). Integrating the LIPM
+   under the commanded CoP, or re-anchoring on the measured CoM, fell within seconds in our
+   measurements (``shared/notes/closed-loop-findings.md``).
 5. :class:`~wbc_dcm.task_stack.TaskStack` (PlaCo): CoM, both soles, trunk orientation, posture;
    its leg joint angles are the servo targets.
 
-Step timing: swing ``k`` follows the plan's lift-off/touchdown times, retimed by step adaptation
-(:mod:`wbc_dcm.step_adaptation`) when enabled; touchdown is declared from the sole force (the swing
-foot's normal force), not from the clock alone: an early contact ends the swing, a late one extends
-it (the foot keeps descending slowly).
+Gait events: swing ``k`` follows the plan's lift-off/touchdown times, retimed and retargeted by
+step adaptation (:mod:`wbc_dcm.step_adaptation`, outside a dead band of DCM error); the landing
+target then moves smoothly and the swing phase is integrated to reach 1 at the new touchdown time.
+Touchdown is declared from the swing sole's normal force (an early contact ends the swing; on
+known terrain a late one extends it while the foot keeps descending); the landed position is
+re-measured while it settles, and the rest of the plan continues from it. Every change of
+footsteps or timing rebuilds the support timeline (the MPC's polygons) and replans the DCM
+reference from the current one.
 
 Controller side: numpy, pinocchio/placo and proxsuite only; no MuJoCo, no Meshcat, no truth.
 """
@@ -34,7 +40,7 @@ import numpy as np
 
 from .config import Scenario
 from .dcm_planner import DcmPlan, end_of_step_dcm, plan_from_gait, replan
-from .ekf import DcmEkf, RawEstimator
+from .ekf import DcmEkf, RawEstimator, WeightTuner
 from .footsteps import GaitPlan, plan_footsteps
 from .lipm import GRAVITY, omega as lipm_omega, padded_halfspaces, support_polygon
 from .errors import SolverError
@@ -100,14 +106,10 @@ class WalkingController:
     EARLY_TOUCHDOWN_SHIFT = False  # measured: pulling the gait forward to early contacts made pushes worse
     MIN_SWING_LEFT = 0.15  # s of swing kept after a step adaptation (the foot must get there)
     SWING_RETARGET_SPEED = 3.0  # m/s, fastest motion of the landing target when adaptation moves it
-    LEG_ODOMETRY = False  # anchor on the more loaded sole (its believed pose) instead of the planned stance:
-    #                      measured: terrain 3/3 vs 2/3 seeds, but pushes +25/+40 N s 1/3 and 0/3 vs 3/3
     SETTLE_TIME = 0.15  # s after a touchdown during which the landed sole's position is re-measured
-    DSP_HYSTERESIS = 0.3  # in double support, switch the anchor when the other sole carries this much more
-    ANCHOR_HYSTERESIS = 0.2  # share of m g by which the other sole must be more loaded to anchor on it
-    SKIP_INWARD = False
-    INWARD_KEEP_TIMING = False
-    INWARD_LATE_PHASE = 0.3  # swing phase past which an inward error no longer adapts this swing
+    DSP_HYSTERESIS = 0.3  # share of m g by which the other sole must be more loaded to anchor on it (DSP)
+    INWARD_LATE_PHASE = 0.3  # a disturbance toward the stance side starting past this swing phase
+    #                          leaves the swing unadapted (the next one adapts)
     GROUND_TAU = 0.4  # s, low-pass of the support height the CoM height follows (terrain)
     LATE_DESCENT = 0.15  # m/s: a swing that found no ground on time keeps descending ...
     LATE_MAX = 0.06  # m ... at most this far below its target
@@ -146,6 +148,9 @@ class WalkingController:
         m = cfg.mpc
         self.mpc = DcmMpc(self.omega, m.dt, m.horizon, q=m.q, s=m.s)
         self.est = (DcmEkf if cfg.ekf else RawEstimator)(cfg.dt)
+        self.tuner = WeightTuner.for_mpc(self.mpc) if cfg.weight_tuning else None
+        self._tune_every = max(1, round(m.dt / cfg.dt))
+        self._tune_e0 = None
         self.kappa = cfg.cop_gain
         self.k_ff = cfg.compliance_ff
         st = cfg.step
@@ -177,7 +182,6 @@ class WalkingController:
         self.cop_cmd = self.plan.cops[0].copy()
         self.tick = 0
         self.touchdowns: list = []  # (t, side, measured landing position (3,))
-        self.belief = {"left": self.foot_T(0), "right": self.foot_T(1)}  # sole poses (leg odometry)
         self.anchor = "right" if sc.gait.first_swing == "left" else "left"
         yaw = sc.gait.direction
         self.R_trunk = np.array([[math.cos(yaw), -math.sin(yaw), 0.0], [math.sin(yaw), math.cos(yaw), 0.0], [0, 0, 1.0]])
@@ -301,28 +305,19 @@ class WalkingController:
             self._replan(t)
         in_swing = sw is not None and t >= sw["t_lift"]
         m_fz = {s: -float(meas.force[SIDE_FRAME[s]][2]) for s in ("left", "right")}  # sole normal load
-        # --- 1. leg odometry: the kinematics hang from the more loaded sole (with hysteresis), whose
-        #        world pose is believed; the other sole's pose follows from the kinematics. (Anchoring
-        #        on the planned stance foot failed when a retargeted swing foot took the load.)
-        if self.LEG_ODOMETRY:
-            other = "left" if self.anchor == "right" else "right"
-            if m_fz[other] > m_fz[self.anchor] + self.ANCHOR_HYSTERESIS * self.mass * GRAVITY:
-                self.anchor, other = other, self.anchor
-            anchor = self.belief[self.anchor]
-        else:  # the planned stance sole in single support, the more loaded one in double support
-            if in_swing:
-                self.anchor = "left" if sw["side"] == "right" else "right"
-            elif self._settle is not None:  # measure the landing foot from the other sole
-                self.anchor = "left" if self._settle[1] == "right" else "right"
-            else:
-                o = "left" if self.anchor == "right" else "right"
-                if m_fz[o] > m_fz[self.anchor] + self.DSP_HYSTERESIS * self.mass * GRAVITY:
-                    self.anchor = o
-            other = "left" if self.anchor == "right" else "right"
-            anchor = self.foot_T(self.current[self.anchor])
+        # --- 1. kinematics anchored on a sole whose world pose the controller believes: the stance
+        #        sole in single support and while a landing settles, else the clearly more loaded one
+        if in_swing:
+            self.anchor = "left" if sw["side"] == "right" else "right"
+        elif self._settle is not None:  # measure the landing foot from the other sole
+            self.anchor = "left" if self._settle[1] == "right" else "right"
+        else:  # double support: the clearly more loaded sole
+            o = "left" if self.anchor == "right" else "right"
+            if m_fz[o] > m_fz[self.anchor] + self.DSP_HYSTERESIS * self.mass * GRAVITY:
+                self.anchor = o
+        anchor = self.foot_T(self.current[self.anchor])
         pr = self.proc.process(meas, SIDE_FRAME[self.anchor], anchor)
-        self.belief[other] = pr.feet[SIDE_FRAME[other]]
-        if self._settle is not None and self.SETTLE_TIME > 0:
+        if self._settle is not None:
             self._settle_landing(t, pr)
         # --- 2. state estimate (the robot starts standing still)
         if self.tick == 0:
@@ -365,6 +360,13 @@ class WalkingController:
         tk = t + T * np.arange(N + 1)
         xi_ref, xid_ref = self.plan.dcm(tk)
         cop_ref = xi_ref - xid_ref / self.omega
+        if self.tuner is not None:  # paper eqs. 29-30: the EKF over (q, s), once per MPC period
+            e_now = xi - xi_ref[0]
+            if self.tick % self._tune_every == 0:
+                if self._tune_e0 is not None:
+                    q_w, s_w = self.tuner.update(self._tune_e0, e_now)
+                    self.mpc.set_weights(q=q_w, s=s_w)
+                self._tune_e0 = e_now
         seg = self._support_at(tk[:N])
         sol = self.mpc.solve(xi, xi_ref, cop_ref[:N], self._seg_A[seg], self._seg_b[seg])
         p_cmd = sol.cop[0]
@@ -442,7 +444,7 @@ class WalkingController:
         if self._first_trigger is None:
             self._first_trigger = (self.s_phase, inward)  # how this swing's disturbance began
         s0, inward0 = self._first_trigger
-        if inward and (self.SKIP_INWARD or (inward0 and s0 > self.INWARD_LATE_PHASE)):
+        if inward and inward0 and s0 > self.INWARD_LATE_PHASE:
             # the disturbance hit mid-swing toward the stance side: this swing cannot catch it (no
             # crossing), and shortening it would only hand the support to the far foot sooner;
             # the next swing (the other foot) adapts. Measured: -15 N s 1/3 -> 3/3 seeds.
@@ -465,8 +467,7 @@ class WalkingController:
             return
         if not res.changed:
             return
-        if not (inward and self.INWARD_KEEP_TIMING):
-            self._shift_events(sw["t_land"], t + res.T_remaining - b_end)
+        self._shift_events(sw["t_land"], t + res.T_remaining - b_end)
         self.fs_pos[dst:, :2] += res.u - u_nom
         self._fit_terrain(dst)
         self.adaptations.append((t, k, sw["t_land"], *self.fs_pos[dst, :2]))
@@ -509,7 +510,6 @@ class WalkingController:
         self.k += 1
         self.swing_started = False
         self._footsteps_changed()
-        self.belief[sw["side"]] = self.foot_T(dst)  # snap height and tilt to the footstep
         self._replan(t)
         # the foot may still slide to rest after first contact: keep measuring it from the stance
         # sole for a while (a retargeted swing landed ~5 cm before where it came to rest)
@@ -523,7 +523,6 @@ class WalkingController:
             self.fs_pos[dst:, :2] += err
             self._fit_terrain(dst)
             self._footsteps_changed()
-            self.belief[side] = self.foot_T(dst)
             self._settle_moved = True
         if t >= t_end:
             self._settle = None
