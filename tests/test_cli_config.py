@@ -14,7 +14,9 @@ def test_shipped_scenarios_have_the_papers_gait():
     for name in ("flat", "push", "terrain"):
         sc = load_scenario(name)
         g = sc.gait
-        assert (g.step_duration, g.step_length, g.step_width, g.swing_height) == (0.8, 0.10, 0.14, 0.025)
+        assert (g.step_duration, g.step_length, g.step_width) == (0.8, 0.10, 0.14)
+        # the paper's 2.5 cm swing apex; the terrain scenario doubles it to clear +-5 cm ground
+        assert g.swing_height == (0.05 if name == "terrain" else 0.025)
         assert g.n_steps >= 20
     push = load_scenario("push")
     assert push.push.enabled and push.push.time == 9.0 and push.push.duration == 0.01
