@@ -80,6 +80,12 @@ def test_unknown_scenario_and_bad_file(tmp_path):
     assert code == 2 and "no_such_robot" in err
 
 
+def test_scenario_name_beats_a_folder_of_that_name(tmp_path):
+    (tmp_path / "flat").mkdir()  # e.g. the output folder of an earlier run
+    code, _, err = run_cli("plan", "--scenario", "flat", "--out", str(tmp_path / "p.npz"), cwd=tmp_path)
+    assert code == 0, err
+
+
 def test_scenario_path_works(tmp_path):
     p = tmp_path / "mine.toml"
     p.write_text('robot = "biped12"\n[gait]\nn_steps = 3\nstep_length = 0.05\n')

@@ -269,12 +269,12 @@ def apply_overrides(data: dict, overrides: list[str]) -> dict:
 def find_scenario(name_or_path: str) -> Path:
     """A shipped scenario by name (``flat``, ``push``, ``terrain``) or a path to a TOML file."""
     p = Path(name_or_path)
-    if p.suffix == ".toml" or p.exists():
-        if not p.is_file():
-            raise ConfigError(f"scenario file {name_or_path}: not found")
+    if p.is_file():
         return p
+    if p.suffix == ".toml":
+        raise ConfigError(f"scenario file {name_or_path}: not found")
     shipped = data_dir("scenarios") / f"{name_or_path}.toml"
-    if shipped.is_file():
+    if shipped.is_file():  # a shipped name wins over a folder of that name (e.g. a run's output)
         return shipped
     names = ", ".join(sorted(s.stem for s in data_dir("scenarios").glob("*.toml")))
     raise ConfigError(f"scenario {name_or_path!r}: unknown; shipped scenarios: {names} (or give a .toml path)")
