@@ -114,13 +114,23 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
         mujoco.mj_step(plant.model, plant.data)
         plant.data.ctrl[:] = target
     bare = time.perf_counter() - t0
+    adapt = timers.get("step_adapt")
+    if ctrl.adapter is not None and (adapt is None or adapt.calls == 0):
+        # no adaptation fired on this walk: time the QP on a pushed state of the same gait instead
+        sw = ctrl.swings[3]
+        u = ctrl.fs_pos[sw["dst"], :2]
+        p = ctrl.fs_pos[sw["stance"], :2]
+        adapt = _Timer(ctrl.adapter, "solve")
+        for _ in range(200):
+            adapt(0.3, p + np.array([0.05, 0.12 if sw["side"] == "left" else -0.12]), p, 0.0, sw["side"], u, 0.4,
+                  np.array([0.0, 0.02]))
     out = {
         "ekf_us": timers["ekf"].us,
         "mpc_us": timers["mpc"].us,
         "wbc_us": timers["wbc"].us,
         "sensors_us": timers["sensors"].us,
         "physics_us": timers["physics_call"].us / n_sub,
-        "step_adapt_us": timers["step_adapt"].us if "step_adapt" in timers and timers["step_adapt"].calls else None,
+        "step_adapt_us": adapt.us if adapt is not None and adapt.calls else None,
         "loop_rtf": res.summary["real_time_factor"],
         "physics_rtf": sim_t / bare,
         "loop_over_physics": res.summary["wall_time"] / bare,

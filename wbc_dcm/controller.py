@@ -101,6 +101,7 @@ class WalkingController:
     Swing ``k`` (0-based here) is step ``k + 1`` of the DCM plan.
     """
 
+    EKF_SIGMA_ACC = 0.3  # m/s^2: 0.1 let a start-up jolt blow the estimate up; 1.0 noticed pushes too late
     HORIZON_STEPS = 12  # steps kept in a replan (the truncation error is ~exp(-omega 10 T))
     EARLY_LIFTOFF = True  # lift the next swing foot early when the DCM runs ahead of / behind the support
     EARLY_TOUCHDOWN_SHIFT = False  # measured: pulling the gait forward to early contacts made pushes worse
@@ -147,7 +148,9 @@ class WalkingController:
         self.mass = self.proc.mass
         m = cfg.mpc
         self.mpc = DcmMpc(self.omega, m.dt, m.horizon, q=m.q, s=m.s)
-        self.est = (DcmEkf if cfg.ekf else RawEstimator)(cfg.dt)
+        # the trunk IMU's acceleration is a poor proxy of the CoM's on stiff servos (joint-target
+        # jolts shake the trunk): a loose accelerometer noise keeps it from driving the estimate
+        self.est = DcmEkf(cfg.dt, sigma_acc=self.EKF_SIGMA_ACC) if cfg.ekf else RawEstimator(cfg.dt)
         self.tuner = WeightTuner.for_mpc(self.mpc) if cfg.weight_tuning else None
         self._tune_every = max(1, round(m.dt / cfg.dt))
         self._tune_e0 = None

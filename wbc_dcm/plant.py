@@ -109,6 +109,20 @@ class MujocoPlant:
         self.data.ctrl[:] = qpos[self.qadr]
         mujoco.mj_forward(self.model, self.data)
 
+    def settle(self, duration: float) -> None:
+        """Let the robot come to rest on its soles holding its posture, then restart the clock at 0.
+
+        Placed with the soles exactly on the ground, soft contacts let the robot sink a little and
+        bounce (both soles unloaded ~20 ms after the start, measured); the controller then starts
+        from a hop. Settling first gives it the standing robot the scenario describes.
+        """
+        ctrl = self.data.ctrl.copy()
+        for _ in range(int(round(duration / self.model.opt.timestep))):
+            self.data.ctrl[:] = ctrl
+            mujoco.mj_step(self.model, self.data)
+        self.data.time = 0.0
+        mujoco.mj_forward(self.model, self.data)
+
     @property
     def t(self) -> float:
         return float(self.data.time)

@@ -27,6 +27,7 @@ from .terrain import make_terrain
 
 FALL_TILT = math.radians(30.0)
 FALL_HEIGHT = 0.75
+SETTLE = 0.5  # s of physics, holding the standing posture, before t = 0 (see MujocoPlant.settle)
 
 
 @dataclass
@@ -79,6 +80,7 @@ def simulate(
     jm = plant.mj.joint_map(ctrl.robot.model)
     qpos0 = jm.pin_q_to_mj_qpos(ctrl.initial_q())
     plant.reset(qpos0)
+    plant.settle(SETTLE)
     T_end = duration if duration is not None else (sc.duration if sc.duration > 0 else ctrl.plan.t_end + sc.gait.final_settle)
     n_sub = int(round(sc.controller.dt / sc.sim.dt))
     truth0 = plant.truth()
