@@ -14,7 +14,7 @@ ROOT = Path(__file__).resolve().parents[1]
 def installed(tmp_path_factory):
     target = tmp_path_factory.mktemp("site")
     r = subprocess.run(
-        [sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation", "--quiet", "--target", str(target), str(ROOT)],
+        [sys.executable, "-m", "pip", "install", "--no-deps", "--quiet", "--target", str(target), str(ROOT)],
         capture_output=True,
         text=True,
     )
