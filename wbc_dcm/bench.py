@@ -42,6 +42,40 @@ def bench_plan(scenario: str = "flat") -> dict:
     }
 
 
+def bench_stack() -> dict:
+    """Task-stack solve (us) per robot on a moving CoM/foot target, and ``wbc-dcm ik``'s real-time factor."""
+    import numpy as np
+
+    from .config import load_scenario
+    from .kinematic_walk import run_ik
+    from .robot import build_placo, list_robots, load_robot
+    from .task_stack import TaskStack
+
+    out = {}
+    for name in list_robots():
+        spec = load_robot(name)
+        robot = build_placo(spec)
+        stack = TaskStack.from_toml("walking", robot, name=name)
+        c0 = robot.com_world().copy()
+        T0 = robot.get_T_world_frame("left_foot").copy()
+        k = [0]
+
+        def tick():
+            k[0] += 1
+            a = 0.02 * np.sin(0.01 * k[0])
+            T = T0.copy()
+            T[2, 3] += abs(a)
+            stack.set_targets(com=c0 + [a, a, 0.0], left_foot=T)
+            stack.solve(k[0])
+
+        out[f"wbc_{name}_us"] = _per_call_us(tick, 500)
+        sc = load_scenario("flat", [f'robot="{name}"'])
+        t0 = time.perf_counter()
+        res = run_ik(sc, spec)
+        out[f"ik_{name}_rtf"] = float(res["t"][-1]) / (time.perf_counter() - t0)
+    return out
+
+
 class _Timer:
     """Wraps a bound method and accumulates its wall time."""
 
@@ -144,6 +178,8 @@ def run(args) -> int:
     only = set(args.only or [])
     if not only or "plan" in only:
         results.update(bench_plan(args.scenario))
+    if not only or "stack" in only:
+        results.update(bench_stack())
     if not only or "loop" in only:
         results.update(bench_loop(args.scenario, args.duration))
     if args.json:
