@@ -86,6 +86,13 @@ def test_scenario_name_beats_a_folder_of_that_name(tmp_path):
     assert code == 0, err
 
 
+def test_robot_name_beats_a_folder_of_that_name(tmp_path):
+    (tmp_path / "talos").mkdir()  # e.g. a run's output folder
+    code, _, err = run_cli("plan", "--scenario", "flat", "--robot", "talos", "--out", str(tmp_path / "p.npz"),
+                           cwd=tmp_path)
+    assert code == 0, err
+
+
 def test_scenario_path_works(tmp_path):
     p = tmp_path / "mine.toml"
     p.write_text('robot = "biped12"\n[gait]\nn_steps = 3\nstep_length = 0.05\n')

@@ -133,7 +133,11 @@ def package_data_dir(package: str) -> Path:
 
 def _find_toml(name_or_path: str | Path) -> Path:
     p = Path(name_or_path)
-    if isinstance(name_or_path, Path) or p.suffix == ".toml" or len(p.parts) > 1 or p.exists():
+    shipped = data_dir("robots") / str(name_or_path) / "robot.toml"
+    bare_name = not isinstance(name_or_path, Path) and p.suffix != ".toml" and len(p.parts) == 1
+    if bare_name and shipped.is_file() and not (p / "robot.toml").is_file():
+        return shipped  # a shipped name wins over a folder of that name without a robot.toml
+    if not bare_name or p.exists():
         p = p / "robot.toml" if p.is_dir() else p
         if not p.is_file():
             raise ConfigError(f"robot file {p} not found")
