@@ -7,7 +7,6 @@ import pytest
 
 from conftest import run_cli
 from wbc_dcm.config import load_scenario
-from wbc_dcm.errors import ConfigError
 
 
 def test_shipped_scenarios_have_the_papers_gait():

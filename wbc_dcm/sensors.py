@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import StateError
-from .robot import RobotSpec, pin_model, wxyz_to_xyzw
+from .robot import RobotSpec, pin_model
 
 SIDES = ("left_foot", "right_foot")
 

@@ -19,7 +19,7 @@ from typing import Callable
 
 import numpy as np
 
-from .config import Scenario, to_dict
+from .config import Scenario
 from .controller import WalkingController
 from .errors import WbcError
 from .robot import RobotSpec
