@@ -147,7 +147,8 @@ class WalkingController:
         self.proc = SensorProcessor(spec)
         self.mass = self.proc.mass
         m = cfg.mpc
-        self.mpc = DcmMpc(self.omega, m.dt, m.horizon, q=m.q, s=m.s)
+        # solved every control tick (faster than its stage period): warm start unshifted
+        self.mpc = DcmMpc(self.omega, m.dt, m.horizon, q=m.q, s=m.s, warm_start_shift=1 if cfg.dt >= m.dt else 0)
         # the trunk IMU's acceleration is a poor proxy of the CoM's on stiff servos (joint-target
         # jolts shake the trunk): a loose accelerometer noise keeps it from driving the estimate
         self.est = DcmEkf(cfg.dt, sigma_acc=self.EKF_SIGMA_ACC) if cfg.ekf else RawEstimator(cfg.dt)
