@@ -272,6 +272,17 @@ class WalkingController:
         i[i < 0] = 0
         return i
 
+    def _steps_from(self, i: int) -> tuple[np.ndarray, np.ndarray, float]:
+        """CoP references, durations (the last one infinite) and start time of steps ``i ..`` over
+        the replanning horizon, from the current footsteps and timing."""
+        cops = self.step_cops()
+        t0s = np.concatenate([[0.0], self.bounds])
+        t1s = np.concatenate([self.bounds, [math.inf]])
+        sel = slice(i, min(i + self.HORIZON_STEPS, len(cops)))
+        dur = (t1s - t0s)[sel].copy()
+        dur[-1] = math.inf
+        return cops[sel], dur, float(t0s[i])
+
     def _replan(self, t: float, xi_from: np.ndarray | None = None) -> None:
         """Rebuild the DCM reference from ``t`` with the current footsteps and timing.
 
@@ -284,18 +295,12 @@ class WalkingController:
             j -= 1  # inside the DSP window straddling the start of step j: keep the previous one
         if j == 0:
             return  # still in the standing start: nothing has changed yet
-        cops = self.step_cops()
-        t0s = np.concatenate([[0.0], bounds])
-        t1s = np.concatenate([bounds, [math.inf]])
-        sel = slice(j, min(j + self.HORIZON_STEPS, len(cops)))
-        c = cops[sel]
-        d = (t1s - t0s)[sel].copy()
-        d[-1] = math.inf
+        c, d, t_first = self._steps_from(j)
         xi_old, _ = self.plan.dcm(t)
         c_old, _ = self.plan.com(t)
         if xi_from is not None:
             xi_old = xi_from
-        self.plan = replan(t, xi_old, c, d, self.omega, self.t_ds, self.split, t_first=float(t0s[j]), com=c_old)
+        self.plan = replan(t, xi_old, c, d, self.omega, self.t_ds, self.split, t_first=t_first, com=c_old)
 
     # ---------------------------------------------------------------------------------------
     def step(self, meas: Measurement) -> ControlOutput:
@@ -390,7 +395,7 @@ class WalkingController:
             n = float(np.linalg.norm(err))
             lim = self.SWING_RETARGET_SPEED * self.dt
             self.swing_goal = self.fs_pos[dst].copy() if n <= lim else self.swing_goal + err * (lim / n)
-            # retargeted far from where it lifted: lift higher to clear the ground on the way
+            # apex: the gait's swing height plus the known terrain's bump above the straight path
             p, _ = swing_state(self.lift_pos, self.swing_goal, self.sc.gait.swing_height + self._clearance, s, 1.0)
             p[2] -= self.late
             T_sw = self.foot_T(dst)
@@ -453,18 +458,13 @@ class WalkingController:
             # crossing), and shortening it would only hand the support to the far foot sooner;
             # the next swing (the other foot) adapts. Measured: -15 N s 1/3 -> 3/3 seeds.
             return
-        cops = self.step_cops()
-        t0s = np.concatenate([[0.0], self.bounds])
-        t1s = np.concatenate([self.bounds, [math.inf]])
-        sel = slice(i, min(i + self.HORIZON_STEPS, len(cops)))
-        dur = (t1s - t0s)[sel].copy()
-        dur[-1] = math.inf
-        xi_eos_nom = end_of_step_dcm(cops[sel], dur, self.omega)[0]
+        cops, dur, t_start = self._steps_from(i)
+        xi_eos_nom = end_of_step_dcm(cops, dur, self.omega)[0]
         dst = sw["dst"]
         u_nom = self.fs_pos[dst, :2].copy()
         b_end = float(self.bounds[i])
         try:
-            res = self.adapter.solve(t - float(t0s[i]), xi, cops[i], yaw, sw["side"], u_nom, b_end - t,
+            res = self.adapter.solve(t - t_start, xi, cops[0], yaw, sw["side"], u_nom, b_end - t,
                                      xi_eos_nom - u_nom, stance_foot=self.fs_pos[stance, :2])
         except SolverError as e:  # the step stays as planned; the failure is counted and reported
             self.adapt_failures.append((t, str(e)))
