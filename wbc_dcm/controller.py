@@ -180,7 +180,6 @@ class WalkingController:
         self._settle_moved = False
         self.ground_f = 0.0
         self.late = 0.0  # how far a late swing has descended below its target
-        self._poly_cache: dict = {}
         self._T_cache: dict = {}
         self._build_support_timeline()
         self.cop_cmd = self.plan.cops[0].copy()
@@ -247,30 +246,36 @@ class WalkingController:
         return np.array(cops)
 
     def _build_support_timeline(self) -> None:
-        """Support polygons between contact events of the footsteps, for vectorised look-up."""
+        """Support segments between contact events of the footsteps, for vectorised look-up.
+
+        Only the event times and the contact sets are computed here; a segment's polygon is built
+        when a look-up first reaches it (:meth:`_supports`), since a footstep change (every tick
+        while a landing settles) invalidates all later segments and most are never looked at
+        before the next change."""
         t0, t1 = self.fs_t0, self.fs_t1
         ev = np.unique(np.concatenate([t0, t1[np.isfinite(t1)]]))
-        rows = self.mpc.n_poly_rows
         self._seg_t = ev
+        self._seg_in = (t0[None, :] <= ev[:, None]) & (ev[:, None] < t1[None, :])  # (S, F) contacts
+        rows = self.mpc.n_poly_rows
         self._seg_A = np.empty((len(ev), rows, 2))
         self._seg_b = np.empty((len(ev), rows))
-        self._seg_v = []
-        for i, te in enumerate(ev):
-            contacts = tuple(np.nonzero((t0 <= te) & (te < t1))[0].tolist())
-            key = (contacts, tuple(self.fs_pos[list(contacts), :2].ravel().round(6).tolist()))
-            hit = self._poly_cache.get(key)
-            if hit is None:
-                feet = [(self.fs_pos[j], self.fs_yaw[j]) for j in contacts]
-                verts = support_polygon(feet, *self.spec.sole_size)
-                hit = (verts, *padded_halfspaces(verts, rows))
-                self._poly_cache[key] = hit
-            self._seg_v.append(hit[0])
-            self._seg_A[i], self._seg_b[i] = hit[1], hit[2]
+        self._seg_v: list = [None] * len(ev)
 
     def _support_at(self, tk: np.ndarray) -> np.ndarray:
+        """Segment index of each (sorted) time in ``tk``; the polygons of those segments are built."""
         i = np.searchsorted(self._seg_t, tk, side="right") - 1
         i[i < 0] = 0
+        for j in range(int(i[0]), int(i[-1]) + 1):
+            if self._seg_v[j] is None:
+                self._build_segment(j)
         return i
+
+    def _build_segment(self, j: int) -> None:
+        contacts = np.nonzero(self._seg_in[j])[0]
+        feet = [(self.fs_pos[c], self.fs_yaw[c]) for c in contacts]
+        verts = support_polygon(feet, *self.spec.sole_size)
+        self._seg_A[j], self._seg_b[j] = padded_halfspaces(verts, self.mpc.n_poly_rows)
+        self._seg_v[j] = verts
 
     def _steps_from(self, i: int) -> tuple[np.ndarray, np.ndarray, float]:
         """CoP references, durations (the last one infinite) and start time of steps ``i ..`` over
