@@ -182,6 +182,8 @@ class WalkingController:
         self.late = 0.0  # how far a late swing has descended below its target
         self._T_cache: dict = {}
         self._build_support_timeline()
+        self._fwd = np.array([math.cos(sc.gait.direction), math.sin(sc.gait.direction)])  # walking direction
+        self._tk_offsets = self.mpc.dt * np.arange(self.mpc.horizon + 1)  # MPC stage times from now
         self.cop_cmd = self.plan.cops[0].copy()
         self.tick = 0
         self.touchdowns: list = []  # (t, side, measured landing position (3,))
@@ -260,6 +262,7 @@ class WalkingController:
         self._seg_A = np.empty((len(ev), rows, 2))
         self._seg_b = np.empty((len(ev), rows))
         self._seg_v: list = [None] * len(ev)
+        self._horizon_cache = None
 
     def _support_at(self, tk: np.ndarray) -> np.ndarray:
         """Segment index of each (sorted) time in ``tk``; the polygons of those segments are built."""
@@ -269,6 +272,17 @@ class WalkingController:
             if self._seg_v[j] is None:
                 self._build_segment(j)
         return i
+
+    def _horizon_polygons(self, tk: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Segment indices and stacked polygons ``A`` (N, m, 2), ``b`` (N, m) of the stage times
+        ``tk``; the stacks are reused while neither the timeline nor the indices change (most
+        ticks: a stage crosses an event every 4th tick at most)."""
+        seg = self._support_at(tk)
+        key = seg.tobytes()
+        hit = self._horizon_cache
+        if hit is None or hit[0] != key:
+            hit = self._horizon_cache = (key, seg, self._seg_A[seg], self._seg_b[seg])
+        return hit[1], hit[2], hit[3]
 
     def _build_segment(self, j: int) -> None:
         contacts = np.nonzero(self._seg_in[j])[0]
@@ -354,7 +368,8 @@ class WalkingController:
             else:  # the phase reaches 1 exactly at the (possibly adapted) touchdown time
                 self.s_phase += self.dt * (1.0 - self.s_phase) / max(sw["t_land"] - t + self.dt, self.dt)
             s = min(self.s_phase, 1.0)
-            goal_reached = float(np.linalg.norm(self.fs_pos[sw["dst"]] - self.swing_goal)) < 0.01
+            gx, gy, gz = (self.fs_pos[sw["dst"]] - self.swing_goal).tolist()
+            goal_reached = gx * gx + gy * gy + gz * gz < 1e-4  # within 1 cm
             contact = m_fz[sw["side"]] > 0.25 * self.mass * GRAVITY
             waiting = s >= 1.0 - 1e-9 and self.terrain is not None and not contact and self.late < self.LATE_MAX
             if waiting:  # no contact yet on uneven ground: extend the single support, keep lowering
@@ -370,8 +385,8 @@ class WalkingController:
                 if self.adapter is not None and s < 0.8:
                     self._adapt(t, sw, xi)
         # --- 4. MPC over the horizon
-        N, T = self.mpc.horizon, self.mpc.dt
-        tk = t + T * np.arange(N + 1)
+        N = self.mpc.horizon
+        tk = self._tk_offsets + t
         xi_ref, xid_ref = self.plan.dcm(tk)
         cop_ref = xi_ref - xid_ref / self.omega
         if self.tuner is not None:  # paper eqs. 29-30: the EKF over (q, s), once per MPC period
@@ -381,23 +396,27 @@ class WalkingController:
                     q_w, s_w = self.tuner.update(self._tune_e0, e_now)
                     self.mpc.set_weights(q=q_w, s=s_w)
                 self._tune_e0 = e_now
-        seg = self._support_at(tk[:N])
-        sol = self.mpc.solve(xi, xi_ref, cop_ref[:N], self._seg_A[seg], self._seg_b[seg])
+        seg, A_h, b_h = self._horizon_polygons(tk[:N])
+        sol = self.mpc.solve(xi, xi_ref, cop_ref[:N], A_h, b_h)
         p_cmd = sol.cop[0]
         self.cop_cmd = p_cmd
         # --- 5. CoM reference with the CoP-realising offset
         c_ref, _ = self.plan.com(t)
-        com_xy = c_ref - (p_cmd - cop_ref[0]) / self.kappa + self.k_ff * (c_ref - cop_ref[0])
+        cx, cy = c_ref.tolist()
+        px, py = p_cmd.tolist()
+        rx, ry = cop_ref[0].tolist()
+        ka, kf = self.kappa, self.k_ff
         ground = 0.5 * (self.fs_pos[self.current["left"], 2] + self.fs_pos[self.current["right"], 2])
         self.ground_f += (ground - self.ground_f) * min(1.0, self.dt / self.GROUND_TAU)
-        com_target = np.array([com_xy[0], com_xy[1], self.ground_f + self.z_c])
+        com_target = np.array((cx - (px - rx) / ka + kf * (cx - rx), cy - (py - ry) / ka + kf * (cy - ry),
+                               self.ground_f + self.z_c))
         # --- 6. feet and task stack
         targets = {side: self.foot_T(self.current[side]) for side in ("left", "right")}
         if in_swing:
             dst = sw["dst"]
             # the landing target moves smoothly when step adaptation retargets it
             err = self.fs_pos[dst] - self.swing_goal
-            n = float(np.linalg.norm(err))
+            n = math.sqrt(float(err.dot(err)))
             lim = self.SWING_RETARGET_SPEED * self.dt
             self.swing_goal = self.fs_pos[dst].copy() if n <= lim else self.swing_goal + err * (lim / n)
             # apex: the gait's swing height plus the known terrain's bump above the straight path
@@ -428,12 +447,10 @@ class WalkingController:
         than the dead band, so waiting for the planned lift-off would let it run away."""
         if self.k == 0 or self._xi_last is None:
             return False
-        seg = int(self._support_at(np.array([t]))[0])
+        seg = int(self._support_at(np.array((t,)))[0])
         A, b = self._seg_A[seg], self._seg_b[seg]
-        yaw = self.sc.gait.direction
-        fwd = np.array([math.cos(yaw), math.sin(yaw)])
-        sagittal = np.abs(A @ fwd) > 0.9  # edges facing forward / backward
-        out = A @ self._xi_last - b
+        sagittal = np.abs(A.dot(self._fwd)) > 0.9  # edges facing forward / backward
+        out = A.dot(self._xi_last) - b
         return bool(np.any(out[sagittal] > self.dead_band[0] * 0.5))
 
     def _adapt(self, t: float, sw: dict, xi: np.ndarray) -> None:

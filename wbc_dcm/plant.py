@@ -44,7 +44,7 @@ def _cross(a, b) -> np.ndarray:
 
 def _small_rotation(v: np.ndarray) -> tuple:
     """Unit quaternion (w, x, y, z) of the rotation vector ``v`` (rad)."""
-    x, y, z = float(v[0]), float(v[1]), float(v[2])
+    x, y, z = v.tolist()
     a = math.sqrt(x * x + y * y + z * z)
     if a < 1e-15:
         return (1.0, 0.0, 0.0, 0.0)
@@ -53,15 +53,15 @@ def _small_rotation(v: np.ndarray) -> tuple:
 
 
 def _quat_mul(a, b) -> np.ndarray:
-    w1, x1, y1, z1 = (float(v) for v in a)
+    w1, x1, y1, z1 = a.tolist()
     w2, x2, y2, z2 = b
     return np.array(
-        [
+        (
             w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
             w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
             w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
             w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        ]
+        )
     )
 
 
@@ -101,6 +101,19 @@ class MujocoPlant:
         self._foot_or_world[0] = True
         self._foot_or_world[list(self.mj.all_foot_body_ids)] = True
         self._sole_bodies = {s: self.mj.frame_body_ids[s] for s in SIDES}
+        sa = self.mj.sensor_adr
+        self._ft_idx = np.concatenate([np.arange(sa[f"{s}_{k}"][0], sa[f"{s}_{k}"][0] + 3)
+                                       for s in SIDES for k in ("force", "torque")])
+        self._noise_scale = np.repeat([noise.encoder, noise.orientation, noise.gyro, noise.accel,
+                                       noise.force, noise.torque, noise.force, noise.torque],
+                                      [12, 3, 3, 3, 3, 3, 3, 3])
+        self._noise_scale = np.concatenate([self._noise_scale, np.zeros(3)])  # 3 spare draws a tick (the stream of earlier versions)
+        self._noise = np.empty((0, 36))
+        self._noise_i = 0
+        self._trunk_body = self.mj.frame_body_ids["trunk"]
+        self._sole_ids = [self.mj.frame_body_ids[s] for s in SIDES]
+        # geoms whose contact with the floor is a fall (every colliding geom not on a foot)
+        self._fall_geom = ~self._foot_or_world[self.model.geom_bodyid]
 
     # -- state ------------------------------------------------------------------------------
     def reset(self, qpos: np.ndarray) -> None:
@@ -158,18 +171,22 @@ class MujocoPlant:
     def measure(self) -> Measurement:
         d, nz = self.data, self.noise
         sd = d.sensordata
-        # one draw per tick: 12 encoders, 3 orientation, 3 gyro, 3 accel, 2 x (3 force + 3 torque)
-        e = self.rng.standard_normal(36)
-        q = d.qpos[self.qadr] + nz.encoder * e[:12]
-        quat = _quat_mul(sd[self._s["imu_quat"]], _small_rotation(nz.orientation * e[12:15]))
-        gyro = sd[self._s["imu_gyro"]] + self.gyro_bias + nz.gyro * e[15:18]
-        acc = sd[self._s["imu_acc"]] + self.acc_bias + nz.accel * e[18:21]
-        force, torque = {}, {}
-        for i, side in enumerate(SIDES):
-            o = 21 + 6 * i
-            force[side] = sd[self._s[f"{side}_force"]] + nz.force * e[o : o + 3]
-            torque[side] = sd[self._s[f"{side}_torque"]] + nz.torque * e[o + 3 : o + 6]
-        return Measurement(self.t, q, quat, gyro, acc, force, torque)
+        # 36 standard normals a tick: 12 encoders, 3 orientation, 3 gyro, 3 accel, 2 x (3 force +
+        # 3 torque), 3 spare; drawn 256 ticks at a time (the same stream as one draw a tick)
+        if self._noise_i >= len(self._noise):
+            self._noise = self.rng.standard_normal((256, 36)) * self._noise_scale
+            self._noise_i = 0
+        e = self._noise[self._noise_i]
+        self._noise_i += 1
+        q = d.qpos[self.qadr] + e[:12]
+        s = self._s
+        quat = _quat_mul(sd[s["imu_quat"]], _small_rotation(e[12:15]))
+        gyro = sd[s["imu_gyro"]] + self.gyro_bias + e[15:18]
+        acc = sd[s["imu_acc"]] + self.acc_bias + e[18:21]
+        ft = sd[self._ft_idx] + e[21:33]
+        force = {"left_foot": ft[0:3], "right_foot": ft[6:9]}
+        torque = {"left_foot": ft[3:6], "right_foot": ft[9:12]}
+        return Measurement(d.time, q, quat, gyro, acc, force, torque)
 
     # -- the truth, for the runner ----------------------------------------------------------
     def truth(self) -> Truth:
@@ -177,31 +194,33 @@ class MujocoPlant:
         com = d.subtree_com[1].copy()
         mujoco.mj_subtreeVel(m, d)
         cvel = d.subtree_linvel[1].copy()  # CoM velocity of the whole robot
-        R_trunk = d.xmat[self.mj.frame_body_ids["trunk"]].reshape(3, 3)
-        tilt = math.acos(max(-1.0, min(1.0, R_trunk[2, 2])))
+        tilt = math.acos(max(-1.0, min(1.0, float(d.xmat[self._trunk_body, 8]))))  # trunk z . world z
         feet, fz = {}, {}
-        F = np.zeros(3)
-        n = np.zeros(3)
-        zs = 0.0
-        sd = d.sensordata
-        for s in SIDES:
-            b = self.mj.frame_body_ids[s]
-            R = d.xmat[b].reshape(3, 3).copy()
+        # CoP of the true sole wrenches, on the plane of the loaded soles (Python floats: 3-vectors)
+        Fx = Fy = Fz = nx = ny = zsum = 0.0
+        ft = d.sensordata[self._ft_idx].tolist()
+        for i, (side, b) in enumerate(zip(SIDES, self._sole_ids)):
             o = d.xpos[b].copy()
-            feet[s] = (o, R)
-            f = -R @ sd[self._s[f"{s}_force"]]
-            tau = -R @ sd[self._s[f"{s}_torque"]]
-            fz[s] = max(float(f[2]), 0.0)
-            if fz[s] > 1.0:
-                F += f
-                n += _cross(o, f) + tau
-                zs += fz[s] * o[2]
-        if F[2] > 1.0:
-            z0 = zs / F[2]
-            cop = np.array([(z0 * F[0] - n[1]) / F[2], (n[0] + z0 * F[1]) / F[2]])
+            R = d.xmat[b].reshape(3, 3).copy()
+            feet[side] = (o, R)
+            r00, r01, r02, r10, r11, r12, r20, r21, r22 = d.xmat[b].tolist()
+            ox, oy, oz = o.tolist()
+            a0, a1, a2, t0, t1, t2 = ft[6 * i : 6 * i + 6]  # readings: minus the reaction, sole frame
+            f0 = -(r00 * a0 + r01 * a1 + r02 * a2)
+            f1 = -(r10 * a0 + r11 * a1 + r12 * a2)
+            f2 = -(r20 * a0 + r21 * a1 + r22 * a2)
+            fz[side] = max(f2, 0.0)
+            if f2 > 1.0:
+                Fx, Fy, Fz = Fx + f0, Fy + f1, Fz + f2
+                nx += (oy * f2 - oz * f1) - (r00 * t0 + r01 * t1 + r02 * t2)
+                ny += (oz * f0 - ox * f2) - (r10 * t0 + r11 * t1 + r12 * t2)
+                zsum += f2 * oz
+        if Fz > 1.0:
+            z0 = zsum / Fz
+            cop = np.array(((z0 * Fx - ny) / Fz, (nx + z0 * Fy) / Fz))
         else:
             cop = np.full(2, np.nan)
-        return Truth(self.t, d.qpos.copy(), com, cvel, cop, tilt, feet, fz, self.non_foot_contacts())
+        return Truth(d.time, d.qpos.copy(), com, cvel, cop, tilt, feet, fz, self.non_foot_contacts())
 
     def non_foot_contacts(self) -> list[int]:
         """Bodies other than the feet touching the ground (vectorised over the contact list)."""
@@ -209,6 +228,8 @@ class MujocoPlant:
         if n == 0:
             return []
         g = self.data.contact.geom[:n]
+        if not self._fall_geom[g].any():  # the usual case: feet only
+            return []
         b = self.model.geom_bodyid[g]
         bad = (g[:, ::-1] == self.mj.floor_geom_id) & ~self._foot_or_world[b]
         return sorted(set(b[bad].tolist()))

@@ -101,6 +101,11 @@ def simulate(
     push_body = plant.push_body
     sole = np.asarray(spec.sole_size, dtype=float)
     joint_names = np.array(plant.mj.joint_names)
+    nan_support = np.full((8, 2), np.nan)
+    dt_sim = sc.sim.dt
+    push_on = plant.push is not None
+    push_t0 = sc.push.time if push_on else 0.0
+    push_t1 = push_t0 + sc.push.duration if push_on else 0.0
     try:
         while plant.t < T_end - 1e-9:
             meas = plant.measure()
@@ -108,11 +113,13 @@ def simulate(
             plant.step(out.ctrl, n_sub)
             tr = plant.truth()
             dcm_true = tr.com[:2] + tr.com_vel[:2] / w
-            sup = np.full((8, 2), np.nan)
+            sup = nan_support.copy()
             sup[: len(out.support)] = out.support
-            feet_pos = np.array([tr.feet["left_foot"][0], tr.feet["right_foot"][0]])
-            feet_yaw = [math.atan2(tr.feet[s][1][1, 0], tr.feet[s][1][0, 0]) for s in ("left_foot", "right_foot")]
-            pushing = any(plant.push_active(tr.t - (j + 0.5) * sc.sim.dt) for j in range(n_sub))
+            (pl, Rl), (pr, Rr) = tr.feet["left_foot"], tr.feet["right_foot"]
+            feet_pos = np.array((pl, pr))
+            feet_yaw = [math.atan2(Rl[1, 0], Rl[0, 0]), math.atan2(Rr[1, 0], Rr[0, 0])]
+            # pushed during any physics step of this tick (steps at tr.t - (j + 1/2) dt, j < n_sub)
+            pushing = push_on and any(push_t0 <= tr.t - (j + 0.5) * dt_sim < push_t1 for j in range(n_sub))
             push_since_frame = push_since_frame or pushing
             row = {"t": tr.t, "qpos": tr.qpos, "com": tr.com, "com_vel": tr.com_vel, "dcm": dcm_true,
                    "dcm_est": out.dcm_est, "dcm_ref": out.dcm_ref, "cop": tr.cop, "cop_ref": out.cop_ref,
