@@ -52,10 +52,12 @@ def foot_corners(position: np.ndarray, yaw: float, length: float, width: float) 
 
 
 def convex_hull(points: np.ndarray) -> np.ndarray:
-    """Convex hull (H, 2) of 2-D points, counter-clockwise, collinear points dropped (monotone chain)."""
-    pts = np.unique(np.asarray(points, dtype=float).reshape(-1, 2), axis=0)
+    """Convex hull (H, 2) of 2-D points, counter-clockwise, collinear points dropped (monotone chain).
+
+    Plain Python floats: the support polygons have 8 points, where numpy's per-call cost dominates."""
+    pts = sorted(set(map(tuple, np.asarray(points, dtype=float).reshape(-1, 2).tolist())))
     if len(pts) < 3:
-        return pts
+        return np.array(pts, dtype=float).reshape(-1, 2)
 
     def cross(o, a, b):
         return (a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0])
@@ -66,7 +68,7 @@ def convex_hull(points: np.ndarray) -> np.ndarray:
             lower.pop()
         lower.append(p)
     upper: list = []
-    for p in pts[::-1]:
+    for p in reversed(pts):
         while len(upper) >= 2 and cross(upper[-2], upper[-1], p) <= 1e-12:
             upper.pop()
         upper.append(p)
@@ -75,12 +77,14 @@ def convex_hull(points: np.ndarray) -> np.ndarray:
 
 def halfspaces(vertices: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Half-spaces ``A p <= b`` (eq. 22) of a convex counter-clockwise polygon, unit-normal rows."""
-    v = np.asarray(vertices, dtype=float)
-    a, b = v, np.roll(v, -1, axis=0)
-    A = np.stack([b[:, 1] - a[:, 1], a[:, 0] - b[:, 0]], axis=1)
-    rhs = a[:, 0] * b[:, 1] - b[:, 0] * a[:, 1]
-    norm = np.linalg.norm(A, axis=1)
-    return A / norm[:, None], rhs / norm
+    v = np.asarray(vertices, dtype=float).reshape(-1, 2).tolist()
+    rows, rhs = [], []
+    for (ax, ay), (bx, by) in zip(v, v[1:] + v[:1]):
+        nx, ny = by - ay, ax - bx
+        n = math.sqrt(nx * nx + ny * ny)
+        rows.append((nx / n, ny / n))
+        rhs.append((ax * by - bx * ay) / n)
+    return np.array(rows).reshape(-1, 2), np.array(rhs)
 
 
 def support_polygon(feet: list[tuple[np.ndarray, float]], length: float, width: float) -> np.ndarray:

@@ -146,12 +146,15 @@ class MujocoPlant:
 
     def step(self, ctrl: np.ndarray, n: int = 1) -> None:
         """Hold the joint targets ``ctrl`` (12,) for ``n`` physics steps."""
-        if not np.all(np.isfinite(ctrl)):
+        ctrl = np.asarray(ctrl, dtype=float)
+        if not math.isfinite(sum(ctrl.tolist())) and not np.all(np.isfinite(ctrl)):  # (the sum: 1 us)
             raise StateError(f"t={self.t:.3f} s: non-finite joint command refused by the plant")
         self.data.ctrl[:] = ctrl
+        if self.push is None:
+            mujoco.mj_step(self.model, self.data, n)
+            return
         for _ in range(n):
-            if self.push is not None:
-                self._apply_push()
+            self._apply_push()
             mujoco.mj_step(self.model, self.data)
 
     def _apply_push(self) -> None:

@@ -87,7 +87,8 @@ def simulate(
     z0 = truth0.com[2]
     keys = ("t", "qpos", "com", "com_vel", "dcm", "dcm_est", "dcm_ref", "cop", "cop_ref", "cop_cmd", "cop_meas",
             "com_ref", "com_est", "tilt", "fz", "feet_pos", "feet_yaw", "support", "push_active", "push_point_world")
-    log: dict = {k: [] for k in keys}
+    rows: list = []
+    zero3 = np.zeros(3)
     touchdowns = []
     prev_contact = {s: truth0.fz[s] > 20.0 for s in truth0.fz}
     lift_t = {s: 0.0 for s in truth0.fz}
@@ -121,14 +122,11 @@ def simulate(
             # pushed during any physics step of this tick (steps at tr.t - (j + 1/2) dt, j < n_sub)
             pushing = push_on and any(push_t0 <= tr.t - (j + 0.5) * dt_sim < push_t1 for j in range(n_sub))
             push_since_frame = push_since_frame or pushing
-            row = {"t": tr.t, "qpos": tr.qpos, "com": tr.com, "com_vel": tr.com_vel, "dcm": dcm_true,
-                   "dcm_est": out.dcm_est, "dcm_ref": out.dcm_ref, "cop": tr.cop, "cop_ref": out.cop_ref,
-                   "cop_cmd": out.cop_cmd, "cop_meas": out.cop_meas, "com_ref": out.com_ref, "com_est": out.com_est,
-                   "tilt": tr.tilt, "fz": [tr.fz["left_foot"], tr.fz["right_foot"]], "feet_pos": feet_pos,
-                   "feet_yaw": feet_yaw, "support": sup, "push_active": pushing,
-                   "push_point_world": _push_point(plant, sc) if push_body >= 0 else np.zeros(3)}
-            for k in keys:
-                log[k].append(row[k])
+            row = (tr.t, tr.qpos, tr.com, tr.com_vel, dcm_true, out.dcm_est, out.dcm_ref, tr.cop, out.cop_ref,
+                   out.cop_cmd, out.cop_meas, out.com_ref, out.com_est, tr.tilt,
+                   (tr.fz["left_foot"], tr.fz["right_foot"]), feet_pos, feet_yaw, sup, pushing,
+                   _push_point(plant, sc) if push_body >= 0 else zero3)
+            rows.append(row)  # in the order of ``keys``; columns become the log arrays at the end
             for s in tr.fz:  # a touchdown: > 20 N after at least 0.1 s in the air (no bounce counted)
                 c = tr.fz[s] > 20.0
                 if not c and prev_contact[s]:
@@ -138,7 +136,7 @@ def simulate(
                 prev_contact[s] = c
             if on_frame is not None and tr.t >= next_frame:
                 next_frame += frame_period
-                frame = dict(row)
+                frame = dict(zip(keys, row))
                 frame["push_active"] = push_since_frame  # a 10 ms push falls between 30 Hz frames
                 push_since_frame = False
                 frame.update(
@@ -147,7 +145,7 @@ def simulate(
                     footsteps_planned=ctrl.footstep_table(),
                     footsteps_executed=_executed(ctrl),
                     push_force=np.asarray(sc.push.force, dtype=float) if frame["push_active"] else np.zeros(3),
-                    push_point=row["push_point_world"],
+                    push_point=frame["push_point_world"],
                     sole_size=sole,
                 )
                 on_frame(frame)
@@ -168,7 +166,7 @@ def simulate(
     finally:
         bar.close()
     wall = time.perf_counter() - wall0
-    arr = {k: np.array(v) for k, v in log.items()}
+    arr = {k: np.array([r[i] for r in rows]) for i, k in enumerate(keys)}
     arr["touchdowns"] = np.array(touchdowns).reshape(-1, 4)
     from .plan_export import footstep_array
 
