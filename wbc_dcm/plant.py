@@ -113,7 +113,7 @@ class MujocoPlant:
         self._trunk_body = self.mj.frame_body_ids["trunk"]
         self._sole_ids = [self.mj.frame_body_ids[s] for s in SIDES]
         # geoms whose contact with the floor is a fall (every colliding geom not on a foot)
-        self._fall_geom = ~self._foot_or_world[self.model.geom_bodyid]
+        self._fall_geoms = frozenset(np.nonzero(~self._foot_or_world[self.model.geom_bodyid])[0].tolist())
 
     # -- state ------------------------------------------------------------------------------
     def reset(self, qpos: np.ndarray) -> None:
@@ -230,9 +230,10 @@ class MujocoPlant:
         n = self.data.ncon
         if n == 0:
             return []
-        g = self.data.contact.geom[:n]
-        if not self._fall_geom[g].any():  # the usual case: feet only
-            return []
+        c = self.data.contact
+        if self._fall_geoms.isdisjoint(c.geom1.tolist()) and self._fall_geoms.isdisjoint(c.geom2.tolist()):
+            return []  # the usual case: feet only
+        g = c.geom[:n]
         b = self.model.geom_bodyid[g]
         bad = (g[:, ::-1] == self.mj.floor_geom_id) & ~self._foot_or_world[b]
         return sorted(set(b[bad].tolist()))

@@ -23,11 +23,12 @@ def swing_position(p0, p1, height: float, s: float) -> np.ndarray:
 def swing_state(p0, p1, height: float, s: float, duration: float) -> tuple[np.ndarray, np.ndarray]:
     """Position (3,) and velocity (3,) (m/s, for a swing of ``duration`` s) at phase ``s``."""
     s = min(max(float(s), 0.0), 1.0)
-    p0 = np.asarray(p0, float)
-    p1 = np.asarray(p1, float)
+    x0, y0, z0 = np.asarray(p0, float).tolist()  # Python floats: called every control tick
+    x1, y1, z1 = np.asarray(p1, float).tolist()
     sig, dsig = _sigma(s)
-    p = p0 + sig * (p1 - p0)
-    v = dsig * (p1 - p0)
-    p[2] += 16 * height * s * s * (1 - s) ** 2
-    v[2] += 16 * height * (2 * s * (1 - s) ** 2 - 2 * s * s * (1 - s))
+    dx, dy, dz = x1 - x0, y1 - y0, z1 - z0
+    lift = 16 * height * s * s * (1 - s) ** 2
+    dlift = 16 * height * (2 * s * (1 - s) ** 2 - 2 * s * s * (1 - s))
+    p = np.array((x0 + sig * dx, y0 + sig * dy, (z0 + sig * dz) + lift))
+    v = np.array((dsig * dx, dsig * dy, dsig * dz + dlift))
     return p, v / duration
