@@ -113,6 +113,7 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
 
     def ctrl_init(self, *a, **k):
         orig_ctrl_init(self, *a, **k)
+        timers["controller"] = _Timer(self, "step")
         timers["ekf"] = _Timer(self.est, "step")
         timers["mpc"] = _Timer(self.mpc, "solve")
         timers["wbc"] = _Timer(self.stack, "solve")
@@ -123,6 +124,8 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
     def plant_init(self, *a, **k):
         orig_plant_init(self, *a, **k)
         timers["physics_call"] = _Timer(self, "step")
+        timers["measure"] = _Timer(self, "measure")
+        timers["truth"] = _Timer(self, "truth")
 
     WalkingController.__init__, MujocoPlant.__init__ = ctrl_init, plant_init
     try:
@@ -164,6 +167,10 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
         "wbc_us": timers["wbc"].us,
         "sensors_us": timers["sensors"].us,
         "physics_us": timers["physics_call"].us / n_sub,
+        "controller_us": timers["controller"].us,  # a whole WalkingController.step (the above included)
+        "measure_us": timers["measure"].us,
+        "truth_us": timers["truth"].us,
+        "tick_us": res.summary["wall_time"] / max(timers["controller"].calls, 1) * 1e6,  # control period, all in
         "step_adapt_us": adapt.us if adapt is not None and adapt.calls else None,
         "loop_rtf": res.summary["real_time_factor"],
         "physics_rtf": sim_t / bare,
