@@ -35,6 +35,7 @@ Frames and units: world frame, x forward, y left; metres, seconds, radians (yaw 
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -69,10 +70,13 @@ def needs_adaptation(xi_meas, xi_ref, band_xy, yaw: float = 0.0) -> bool:
         band_xy: (forward, lateral) half-widths [m] in the stance-foot yaw frame, e.g. (0.08, 0.04).
         yaw: stance-foot yaw [rad].
     """
-    e = np.asarray(xi_meas, dtype=float).reshape(2) - np.asarray(xi_ref, dtype=float).reshape(2)
-    band = np.asarray(band_xy, dtype=float).reshape(2)
-    fwd, lat = _frame(yaw)
-    return bool(abs(fwd @ e) > band[0] or abs(lat @ e) > band[1])
+    # Python floats: called every control tick of a swing
+    mx, my = np.asarray(xi_meas, dtype=float).reshape(2).tolist()
+    rx, ry = np.asarray(xi_ref, dtype=float).reshape(2).tolist()
+    bf, bl = np.asarray(band_xy, dtype=float).reshape(2).tolist()
+    ex, ey = mx - rx, my - ry
+    c, s = math.cos(yaw), math.sin(yaw)
+    return abs(c * ex + s * ey) > bf or abs(-s * ex + c * ey) > bl
 
 
 class StepAdapter:
