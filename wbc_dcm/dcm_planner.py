@@ -39,6 +39,21 @@ import numpy as np
 
 from .errors import PlanError
 
+# np.einsum without its Python wrapper (~2 us of a few-us call; the grid path's general case)
+try:
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # pragma: no cover
+    try:
+        from numpy.core.multiarray import c_einsum as _einsum
+    except ImportError:
+        _einsum = np.einsum
+
+_F64 = np.dtype(np.float64)
+_XI, _XID = (slice(None), slice(0, 2)), (slice(None), slice(2, 4))  # columns of dcm_grid's result
+_WIDE = 4  # dcm_grid: a sorted grid spanning up to this many (refined) pieces takes one matmul
+_EXP_MAX = 700.0  # exp() overflows above ~709
+
+
 @dataclass
 class DcmPlan:
     """A DCM / CoP / CoM reference in closed form. Build it with :func:`plan_dcm` or :func:`replan`.
@@ -67,10 +82,10 @@ class DcmPlan:
 
     # -- evaluation ------------------------------------------------------------------------
     # dcm()/com() run every control tick (a 31-point horizon grid and a scalar), where numpy's
-    # per-call overhead dominates: the grid path is a handful of whole-array ops and one small
-    # matmul per piece spanned, the scalar paths are plain Python floats. Both use tables built on
-    # first use from the piece arrays (treated as immutable) and rebuilt when _K or _off is
-    # reassigned (replan sets them after construction).
+    # per-call overhead (~1 us a call) dominates: the grid path is a dozen whole-array ops and one
+    # small matmul, the scalar paths are plain Python floats. Both use tables built on first use
+    # from the piece arrays (treated as immutable) and rebuilt when _K or _off is reassigned
+    # (replan sets them after construction).
     def _piece(self, t: np.ndarray) -> np.ndarray:
         return np.clip(np.searchsorted(self._ts, t, side="right") - 1, 0, len(self._ts) - 1)
 
@@ -85,6 +100,9 @@ class DcmPlan:
         ev = self._ev
         if ev is None or ev.off is not self._off or ev.K is not self._K:
             ev = self._tables()
+        if type(t) is np.ndarray and t.ndim == 1 and t.dtype == _F64:  # the controller's horizon grid
+            out = ev.dcm_grid(t)
+            return out[_XI], out[_XID]
         if type(t) is float or type(t) is int:
             x, y, vx, vy = ev.dcm_scalar(float(t))
             return np.array((x, y)), np.array((vx, vy))
@@ -95,7 +113,7 @@ class DcmPlan:
         if ta.ndim != 1:
             ta = ta.ravel()  # (the result is (K, 2) for any non-scalar t, as before)
         out = ev.dcm_grid(ta)
-        return out[:, :2], out[:, 2:]
+        return out[_XI], out[_XID]
 
     def cop(self, t) -> np.ndarray:
         """CoP reference ``p = xi - xi_dot / omega`` (eq. 11)."""
@@ -185,59 +203,40 @@ class DcmPlan:
 class _EvalTables:
     """Evaluation tables of a :class:`DcmPlan` (see ``DcmPlan._tables``).
 
-    Grid path: per point the basis ``B = [1, E, tau, sv, tau^2, sv^2, tau^3, sv^3]`` (8, K), with
-    ``tau = t - ts[j]``, ``E = exp(omega (t - T[j]))`` and ``sv`` the clipped fade coordinate, times
-    the piece's (8, 4) coefficient matrix gives ``[xi_x, xi_y, xid_x, xid_y]``: the cubic, the
-    exponential and the fade ``h = 2 sv^3 - 3 sv^2 + 1``, ``h' = (6 sv^2 - 6 sv) / Tc`` (its constant
-    folded into the cubic's). Scalar paths: the original formulas in Python floats.
+    Scalar paths: the original formulas in Python floats, from per-piece tuples.
+
+    Grid path (tables built on its first use). The pieces are refined at the fade's start t0 and
+    end t0 + Tc, so that on each refined piece the fade ``h = 2 sv^3 - 3 sv^2 + 1``,
+    ``sv = (t - t0) / Tc``, is 1, 0 or a cubic, folded into the piece's cubic: a refined piece is
+    ``xi = P(t - ts) + d exp(omega (t - T))`` with ``ts``, ``T`` those of its original piece. A
+    sorted grid whose first point lies on refined piece g and which spans at most _WIDE pieces is
+    evaluated on the basis ``B = [1, E, u, u^2, u^3]`` (5, K), ``u = t - ts_g``,
+    ``E = exp(omega u)``, common to its points: pieces g, g+1, ... re-expanded about ``ts_g``
+    (cubic in ``u``, ``d exp(omega (ts_g - T))`` on ``E``) side by side in ``Cw[g]`` (5, 4 _WIDE),
+    one matmul, each point's 4 columns gathered. Other grids: the per-point basis (``u = t - ts``
+    of each point's piece) and an einsum with each point's (5, 4) matrix ``C[j]``. The matrices
+    are built when first needed (a plan lives a step or less; its grids visit a few pieces).
     """
 
-    __slots__ = ("off", "K", "w", "ts", "ts1", "T", "tsl", "Tl", "poly", "dd", "KK", "C", "C_plain",
-                 "fade", "t_fade_end", "bufs")
+    __slots__ = ("off", "K", "w", "tsl", "tsl1", "Tl", "poly", "dd", "KK", "fade", "grid", "refined", "bufs")
 
     def __init__(self, plan: "DcmPlan") -> None:
         self.off = plan._off
         self.K = plan._K
         w = self.w = float(plan.omega)
-        ts = np.ascontiguousarray(plan._ts, dtype=float)
-        self.ts = ts
-        self.ts1 = ts[1:].copy()  # searchsorted(ts1, t, "right") == clip(searchsorted(ts, t, "right") - 1, 0)
-        self.T = np.ascontiguousarray(plan._T, dtype=float)
-        self.tsl = ts.tolist()
-        self.Tl = self.T.tolist()
-        poly = np.asarray(plan._poly, dtype=float)
-        d = np.asarray(plan._d, dtype=float)
-        self.poly = [tuple(r) for r in poly.reshape(len(ts), 8).tolist()]  # a3x a3y a2x a2y a1x a1y a0x a0y
-        self.dd = [tuple(r) for r in d.tolist()]
-        self.KK = None if plan._K is None else [tuple(r) for r in np.asarray(plan._K, dtype=float).tolist()]
-        S = len(ts)
-        a3, a2, a1, a0 = poly[:, 0], poly[:, 1], poly[:, 2], poly[:, 3]
-        C = np.zeros((S, 8, 4))
-        C[:, 0, :2] = a0
-        C[:, 1, :2] = d
-        C[:, 2, :2] = a1
-        C[:, 4, :2] = a2
-        C[:, 6, :2] = a3
-        C[:, 0, 2:] = a1
-        C[:, 1, 2:] = w * d
-        C[:, 2, 2:] = 2 * a2
-        C[:, 4, 2:] = 3 * a3
-        self.C_plain = C
+        self.tsl = tsl = np.asarray(plan._ts, dtype=float).tolist()
+        self.tsl1 = tsl[1:]  # bisect_right(tsl1, t) == clip(bisect_right(tsl, t) - 1, 0)
+        self.Tl = np.asarray(plan._T, dtype=float).tolist()
+        flat = np.asarray(plan._poly, dtype=float).reshape(len(tsl), 8).tolist()
+        self.poly = list(map(tuple, flat))  # a3x a3y a2x a2y a1x a1y a0x a0y
+        self.dd = list(map(tuple, np.asarray(plan._d, dtype=float).tolist()))
+        self.KK = None if plan._K is None else list(map(tuple, np.asarray(plan._K, dtype=float).tolist()))
         if plan._off is None:
             self.fade = None
-            self.t_fade_end = -math.inf
-            self.C = C
         else:
             t0, Tc, delta = plan._off
             t0, Tc = float(t0), float(Tc)
-            delta = np.asarray(delta, dtype=float).reshape(2)
-            Cf = C.copy()
-            Cf[:, 0, :2] += delta  # h = 1 + ...
-            Cf[:, 5, :2] = -3.0 * delta
-            Cf[:, 7, :2] = 2.0 * delta
-            Cf[:, 3, 2:] = (-6.0 / Tc) * delta
-            Cf[:, 5, 2:] = (6.0 / Tc) * delta
-            self.C = Cf
+            dx, dy = np.asarray(delta, dtype=float).reshape(2).tolist()
             a = Tc * w
 
             def part(x):  # as DcmPlan._fade
@@ -245,10 +244,118 @@ class _EvalTables:
 
             g0 = part(0.0)
             gT = part(1.0) - g0 * math.exp(-w * Tc)
-            dx, dy = delta.tolist()
             self.fade = (t0, Tc, dx, dy, a, g0, gT)
-            self.t_fade_end = t0 + Tc
+        self.grid = self.refined = None
+        # grid path, built on first use: -n: basis buffers of n-point grids; g: the matrices of
+        # refined piece g's window; (n, g): those and the gather index; "per_point": (tsT, C)
         self.bufs = {}
+
+    def _grid_tables(self) -> tuple:
+        """(ts1, tsb, t_end, t_exp, w) of the refined pieces (G of them).
+
+        searchsorted(ts1, t, "right") is the refined piece g of t, ``tsb[g]`` the start of its
+        original piece, ``t_end[g]`` its end; the common basis about ``tsb[g]`` is finite below
+        ``t_exp[g]`` (exp overflow). tsb and w (omega) are 0-d arrays: a Python float operand
+        costs ~0.5 us more per ufunc call. The refined pieces' coefficients (fade folded in, Python
+        floats) are kept in ``self.refined`` for the matrices, built on first use (_window,
+        _per_point): a plan lasts a step or less, and its grids only visit a few of its pieces."""
+        w = self.w
+        tsl, tsl1, Tl, poly, dd = self.tsl, self.tsl1, self.Tl, self.poly, self.dd
+        f = self.fade
+        if f is None:
+            cuts = tsl1
+            refined = [(tsl[s], Tl[s], poly[s], dd[s]) for s in range(len(tsl))]
+        else:
+            t0, Tc, ox, oy = f[:4]
+            t1 = t0 + Tc
+            cuts = sorted(set(tsl1).union(c for c in (t0, t1) if math.isfinite(c)))
+            ends = [-math.inf] + cuts + [math.inf]
+            refined = []
+            for g in range(len(cuts) + 1):  # refined piece g covers [ends[g], ends[g + 1])
+                lo, hi = ends[g], ends[g + 1]
+                s = bisect_right(tsl1, lo) if g else 0
+                if lo > -math.inf:
+                    mid = 0.5 * (lo + hi) if hi < math.inf else lo + 1.0
+                else:
+                    mid = hi - 1.0 if hi < math.inf else 0.0
+                r = (mid - t0) / Tc  # sv before clipping, on one side of 0 and of 1 in the whole piece
+                if r != r:
+                    h = (math.nan,) * 4  # (t0 or Tc NaN)
+                elif r <= 0.0:
+                    h = (1.0, 0.0, 0.0, 0.0)  # sv = 0 (before the fade): the whole offset
+                elif r < 1.0:
+                    # h(sv), sv = (tau + c) / Tc, c = ts[s] - t0, as a cubic in tau = t - ts[s]
+                    c = tsl[s] - t0
+                    h = (2 * c**3 / Tc**3 - 3 * c**2 / Tc**2 + 1, 6 * c**2 / Tc**3 - 6 * c / Tc**2,
+                         6 * c / Tc**3 - 3 / Tc**2, 2 / Tc**3)
+                else:
+                    h = None  # sv = 1: faded out
+                a3x, a3y, a2x, a2y, a1x, a1y, a0x, a0y = poly[s]
+                if h is not None:
+                    h0, h1, h2, h3 = h
+                    a3x, a3y, a2x, a2y = a3x + h3 * ox, a3y + h3 * oy, a2x + h2 * ox, a2y + h2 * oy
+                    a1x, a1y, a0x, a0y = a1x + h1 * ox, a1y + h1 * oy, a0x + h0 * ox, a0y + h0 * oy
+                refined.append((tsl[s], Tl[s], (a3x, a3y, a2x, a2y, a1x, a1y, a0x, a0y), dd[s]))
+        self.refined = refined
+        tsb = [np.array(r[0]) for r in refined]  # (0-d arrays: see w)
+        t_exp = [r[0] + _EXP_MAX / w for r in refined]
+        self.grid = g = (np.array(cuts, dtype=float), tsb, cuts + [math.inf], t_exp, np.array(w))
+        return g
+
+    def _window(self, n: int, g: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(Cw, C1, idx) of n-point grids starting on refined piece g: pieces g, g+1, ... (_WIDE of
+        them, zero-padded) re-expanded about ts0 = tsb[g], side by side (5, 4 _WIDE), and the
+        first of them (5, 4): maps from [1, E, u, u^2, u^3], u = t - ts0, E = exp(omega u), to
+        [xi_x, xi_y, xid_x, xid_y]; idx = _WIDE arange(n) - g (the gather of dcm_grid)."""
+        win = self.bufs.get(g)
+        if win is not None:
+            win = self.bufs[n, g] = (*win, _WIDE * np.arange(n) - g)
+            return win
+        w = self.w
+        refined = self.refined
+        ts0 = refined[g][0]
+        rows = [[], [], [], [], []]
+        for p in range(g, g + _WIDE):
+            if p >= len(refined):
+                for r in rows:
+                    r += (0.0, 0.0, 0.0, 0.0)
+                continue
+            tsp, Tp, (a3x, a3y, a2x, a2y, a1x, a1y, a0x, a0y), (dx, dy) = refined[p]
+            c = tsp - ts0  # the cubic in tau = u - c, re-expanded in u
+            s0x = a0x - a1x * c + a2x * c * c - a3x * c**3
+            s0y = a0y - a1y * c + a2y * c * c - a3y * c**3
+            s1x = a1x - 2 * a2x * c + 3 * a3x * c * c
+            s1y = a1y - 2 * a2y * c + 3 * a3y * c * c
+            s2x, s2y = a2x - 3 * a3x * c, a2y - 3 * a3y * c
+            e = math.exp(w * (ts0 - Tp))  # d exp(omega (t - T)) = d e E  (T >= tsp >= ts0: e <= 1)
+            ex, ey = dx * e, dy * e
+            rows[0] += (s0x, s0y, s1x, s1y)
+            rows[1] += (ex, ey, w * ex, w * ey)
+            rows[2] += (s1x, s1y, 2 * s2x, 2 * s2y)
+            rows[3] += (s2x, s2y, 3 * a3x, 3 * a3y)
+            rows[4] += (a3x, a3y, 0.0, 0.0)
+        self.bufs[g] = (np.array(rows), np.array([r[:4] for r in rows]))
+        return self._window(n, g)
+
+    def _per_point(self) -> tuple[np.ndarray, np.ndarray]:
+        """(tsT, C): [T, ts] (2, G) and the matrices (G, 5, 4) of the refined pieces in
+        u = t - ts, E = exp(omega (t - T)) (the grids the common basis does not take)."""
+        refined = self.refined
+        a = np.array([r[2] for r in refined]).reshape(-1, 4, 2)  # a3, a2, a1, a0
+        d = np.array([r[3] for r in refined])
+        C = np.zeros((len(refined), 5, 4))
+        C[:, 0, :2] = a[:, 3]
+        C[:, 1, :2] = d
+        C[:, 2, :2] = a[:, 2]
+        C[:, 3, :2] = a[:, 1]
+        C[:, 4, :2] = a[:, 0]
+        C[:, 0, 2:] = a[:, 2]
+        C[:, 1, 2:] = self.w * d
+        C[:, 2, 2:] = 2 * a[:, 1]
+        C[:, 3, 2:] = 3 * a[:, 0]
+        tsT = np.array([[r[1] for r in refined], [r[0] for r in refined]])
+        pp = self.bufs["per_point"] = (tsT, C)
+        return pp
 
     # -- grid ------------------------------------------------------------------------------
     def dcm_grid(self, tt: np.ndarray) -> np.ndarray:
@@ -256,54 +363,42 @@ class _EvalTables:
         n = tt.shape[0]
         if n == 0:
             return np.empty((0, 4))
-        B = self.bufs.get(n)
-        if B is None:
-            B = self.bufs[n] = np.zeros((8, n))
+        ts1, tsb, t_end, t_exp, w = self.grid or self._grid_tables()
+        bufs = self.bufs
+        basis = bufs.get(-n)
+        if basis is None:
+            B = np.empty((5, n))
             B[0] = 1.0
-        j = self.ts1.searchsorted(tt, "right")
+            basis = bufs[-n] = (B, B[1], B[2], B[3], B[4], B.T)  # (views made once)
+        B, E, u, u2, u3, BT = basis
+        j = ts1.searchsorted(tt, "right")
         jl = j.tolist()
-        mono = jl == sorted(jl)  # pieces in order: each piece's points are one run
         j0, j1 = jl[0], jl[-1]
-        Z = B[2:4]
-        np.subtract(tt, self.ts[j], out=B[2])
-        e = B[1]
-        np.subtract(tt, self.T[j], out=e)
-        np.multiply(e, self.w, out=e)
-        np.exp(e, out=e)
-        fade = self.fade
-        sv = B[3]
-        if fade is None or (mono and j0 > 0 and self.tsl[j0] >= self.t_fade_end):
-            C = self.C_plain  # the fade is over (or absent) at every point: h = h' = 0
-            sv.fill(0.0)
-        else:
-            C = self.C
-            np.subtract(tt, fade[0], out=sv)
-            np.divide(sv, fade[1], out=sv)
-            np.maximum(sv, 0.0, out=sv)
-            np.minimum(sv, 1.0, out=sv)
-        np.multiply(Z, Z, out=B[4:6])
-        np.multiply(B[4:6], Z, out=B[6:8])
-        if not mono:
-            return np.einsum("bk,kbc->kc", B, C[j])
-        if j0 == j1:
-            return B.T @ C[j0]
-        out = np.empty((n, 4))
-        BT = B.T
-        a = 0
-        for s in range(j0, j1 + 1):
-            b = bisect_right(jl, s, a)
-            if b > a:
-                np.matmul(BT[a:b], C[s], out=out[a:b])
-                a = b
-        return out
+        if j1 - j0 < _WIDE and jl == sorted(jl) and (t_end[j1] < t_exp[j0] or tt.max() < t_exp[j0]):
+            np.subtract(tt, tsb[j0], out=u)
+            np.multiply(u, w, out=E)
+            np.exp(E, out=E)
+            np.multiply(u, u, out=u2)
+            np.multiply(u2, u, out=u3)
+            Cw, C1, idx = bufs.get((n, j0)) or self._window(n, j0)
+            if j0 == j1:
+                return BT.dot(C1)  # (ndarray.dot: BLAS, ~1 us less than the matmul operator here)
+            # R.reshape(n _WIDE, 4) row _WIDE k + j - j0: point k on piece j (one matmul per piece
+            # costs ~2 us each here)
+            R = BT.dot(Cw)
+            np.add(j, idx, out=j)
+            return R.reshape(n * _WIDE, 4).take(j, axis=0)
+        tsT, C = bufs.get("per_point") or self._per_point()
+        np.subtract(tt, tsT.take(j, axis=1), out=B[1:3])  # t - T[j], u = t - ts[j]
+        np.multiply(E, w, out=E)
+        np.exp(E, out=E)
+        np.multiply(u, u, out=u2)
+        np.multiply(u2, u, out=u3)
+        return _einsum("bk,kbc->kc", B, C[j])
 
     # -- scalars ---------------------------------------------------------------------------
-    def _piece(self, t: float) -> int:
-        s = bisect_right(self.tsl, t) - 1
-        return s if s > 0 else 0
-
     def dcm_scalar(self, t: float) -> tuple[float, float, float, float]:
-        s = self._piece(t)
+        s = bisect_right(self.tsl1, t)
         a3x, a3y, a2x, a2y, a1x, a1y, a0x, a0y = self.poly[s]
         tau = t - self.tsl[s]
         w = self.w
@@ -330,35 +425,42 @@ class _EvalTables:
         return x, y, vx, vy
 
     def com_scalar(self, t: float) -> tuple[float, float, float, float]:
-        s = self._piece(t)
+        """CoM and its velocity; the DCM position it needs is computed alongside (same formulas as
+        dcm_scalar, sharing the piece look-up and the polynomial)."""
+        s = bisect_right(self.tsl1, t)
         a3x, a3y, a2x, a2y, a1x, a1y, a0x, a0y = self.poly[s]
         tau = t - self.tsl[s]
         w = self.w
-        w2, w3 = w**2, w**3
         ee = math.exp(w * (t - self.Tl[s]))
         dx, dy = self.dd[s]
         kx, ky = self.KK[s]
         ek = math.exp(-w * tau)
-        cx = (((a3x * tau + a2x) * tau + a1x) * tau + a0x - ((3 * a3x * tau + 2 * a2x) * tau + a1x) / w
-              + (6 * a3x * tau + 2 * a2x) / w2 - 6 * a3x / w3 + 0.5 * (ee * dx)) + ek * kx
-        cy = (((a3y * tau + a2y) * tau + a1y) * tau + a0y - ((3 * a3y * tau + 2 * a2y) * tau + a1y) / w
-              + (6 * a3y * tau + 2 * a2y) / w2 - 6 * a3y / w3 + 0.5 * (ee * dy)) + ek * ky
+        ex, ey = ee * dx, ee * dy
+        px = ((a3x * tau + a2x) * tau + a1x) * tau + a0x
+        py = ((a3y * tau + a2y) * tau + a1y) * tau + a0y
+        x, y = px + ex, py + ey
+        w2, w3 = w * w, w**3
+        cx = (px - ((3 * a3x * tau + 2 * a2x) * tau + a1x) / w
+              + (6 * a3x * tau + 2 * a2x) / w2 - 6 * a3x / w3 + 0.5 * ex) + ek * kx
+        cy = (py - ((3 * a3y * tau + 2 * a2y) * tau + a1y) / w
+              + (6 * a3y * tau + 2 * a2y) / w2 - 6 * a3y / w3 + 0.5 * ey) + ek * ky
         f = self.fade
         if f is not None:
             t0, Tc, ox, oy, a, g0, gT = f
             u = t - t0
             if not u > 0.0:
                 u = 0.0 if u <= 0.0 else u
+            sv = u / Tc
+            if sv > 1.0:
+                sv = 1.0
+            h = (2 * sv - 3) * sv * sv + 1
+            x, y = x + h * ox, y + h * oy
             if u < Tc:
-                x = u / Tc
-                if x > 1.0:
-                    x = 1.0
-                g = (2 * x - 3) * x * x + 1 - (6 * x * x - 6 * x) / a + (12 * x - 6) / a**2 - 12 / a**3
+                g = (2 * sv - 3) * sv * sv + 1 - (6 * sv * sv - 6 * sv) / a + (12 * sv - 6) / a**2 - 12 / a**3
                 g = g - g0 * math.exp(-w * u)
             else:
                 g = gT * math.exp(-w * (u - Tc))
             cx, cy = cx + g * ox, cy + g * oy
-        x, y, _, _ = self.dcm_scalar(t)
         return cx, cy, w * (x - cx), w * (y - cy)
 
 

@@ -46,6 +46,16 @@ from proxsuite import proxqp
 from .errors import ConfigError, SolverError
 
 _INF = 1e20  # proxsuite treats |bound| >= 1e20 as unbounded
+# np.einsum's Python wrapper costs ~2 us of the ~6 us of the call in the hot path of DcmMpc.solve
+# (the C function, numpy.core.multiarray.c_einsum before numpy 2; np.einsum if neither is found).
+try:
+    from numpy._core.multiarray import c_einsum as _einsum
+except ImportError:  # pragma: no cover
+    try:
+        from numpy.core.multiarray import c_einsum as _einsum
+    except ImportError:
+        _einsum = np.einsum
+_F64 = np.dtype(np.float64)  # a float64 array is used as is (np.asarray costs more)
 
 
 @dataclass(frozen=True)
@@ -58,6 +68,11 @@ class MpcSolution:
     status: ``"PROXQP_SOLVED"``, or ``"UNCONSTRAINED_OPTIMAL"`` when no constraint binds and the
         closed form was returned without calling proxsuite (see ``skip_qp_when_inactive``).
     cost: value of J at the solution (constant terms included).
+
+    :meth:`DcmMpc.solve` runs every control tick, and the controller reads only ``cop``: it creates
+    its solutions without the dataclass ``__init__`` (frozen: ~3 us) and with ``xi_pred`` and
+    ``cost`` pending, computed on first access from a snapshot of what they depend on (the same
+    values as computed eagerly). Copies and pickles carry the computed values.
     """
 
     cop: np.ndarray
@@ -65,6 +80,63 @@ class MpcSolution:
     iterations: int
     status: str
     cost: float
+
+    @classmethod
+    def _with_pending(cls, cop: np.ndarray, iterations: int, status: str, pending: tuple) -> "MpcSolution":
+        """A solution with xi_pred, cost = pending[0](*pending[1:]) computed on first access."""
+        sol = object.__new__(cls)
+        d = sol.__dict__
+        d["cop"] = cop
+        d["iterations"] = iterations
+        d["status"] = status
+        d["_pending"] = pending
+        return sol
+
+    def __getattr__(self, name: str):
+        # Only called for attributes the instance lacks: xi_pred and cost of a solution from
+        # DcmMpc.solve before their first read.
+        if name == "xi_pred" or name == "cost":
+            d = self.__dict__
+            pending = d.pop("_pending", None)
+            if pending is not None:
+                d["xi_pred"], d["cost"] = pending[0](*pending[1:])
+                return d[name]
+        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+
+    def __reduce__(self):
+        return (type(self), (self.cop, self.xi_pred, self.iterations, self.status, self.cost))
+
+
+def _cost_value(q, s, r, xi, xi_ref, cop, cop_ref, cop_prev) -> float:
+    """J (constant terms included) of a CoP sequence cop (N, 2) with prediction xi_1..N (N, 2)."""
+    j = q * np.sum((xi - xi_ref) ** 2) + s * np.sum((cop - cop_ref) ** 2)
+    if r > 0:
+        d = np.diff(cop, axis=0)
+        j += r * np.sum(d**2)
+        if cop_prev is not None:
+            j += r * np.sum((cop[0] - cop_prev) ** 2)
+    return float(j)
+
+
+def _qp_prediction_and_cost(Px, Hx, q, s, r, xi0, xi_ref, cop_ref, cop, cop_prev) -> tuple[np.ndarray, float]:
+    """xi_pred and J of a proxsuite solution (DcmMpc.predict and DcmMpc._cost, from copies)."""
+    xi_pred = np.empty((len(cop) + 1, 2))
+    xi_pred[0] = xi0
+    xi_pred[1:] = Px[:, None] * xi0[None, :] + Hx @ cop
+    return xi_pred, _cost_value(q, s, r, xi_pred[1:], xi_ref, cop, cop_ref, cop_prev)
+
+
+def _shortcut_prediction_and_cost(gain, n_, q, s, r, zz, cop_prev) -> tuple[np.ndarray, float]:
+    """xi_pred and J of a shortcut solution: the full linear map of ``DcmMpc._build_gains`` applied
+    to the stacked inputs zz = [xi0, xi_ref_1..N, cop_ref_0..N-1(, cop_prev)] (the solve's copy)."""
+    sol = gain.dot(zz)
+    cop, xi_pred = sol[:n_], sol[n_:]
+    xi_ref, cop_ref = zz[1 : n_ + 1], zz[n_ + 1 : 2 * n_ + 1]
+    if r > 0:
+        return xi_pred, _cost_value(q, s, r, xi_pred[1:], xi_ref, cop, cop_ref, cop_prev)
+    e = (xi_pred[1:] - xi_ref).ravel()
+    f = (cop - cop_ref).ravel()
+    return xi_pred, float(q * e.dot(e) + s * f.dot(f))
 
 
 def dcm_zoh(omega: float, dt: float) -> tuple[float, float]:
@@ -106,10 +178,13 @@ def pad_polygons(A: np.ndarray, b: np.ndarray, m: int) -> tuple[np.ndarray, np.n
         pad = m - A.shape[1]
         A = np.concatenate([A, np.zeros((n_, pad, 2))], axis=1)
         b = np.concatenate([b, np.ones((n_, pad))], axis=1)
-    zero = ~A.any(axis=2)
+    zero = A[:, :, 0] == 0.0
+    zero &= A[:, :, 1] == 0.0
     if zero.any():
         if (b[zero] < 0.0).any():
             raise SolverError("polygon: a zero row with a negative bound (0 <= b < 0) makes the QP infeasible")
+        if not zero[:, 0].any():  # (the usual layout: real rows first; fewer numpy calls)
+            return np.where(zero[:, :, None], A[:, :1], A), np.where(zero, b[:, :1] + 1.0, b)
         real = ~zero
         if not real.any(axis=1).all():
             raise SolverError("polygon: a stage has no support-polygon rows")
@@ -137,7 +212,7 @@ class DcmMpc:
         skip_qp_when_inactive: if the unconstrained minimiser (eq. 25 generalised) already satisfies
             all polygon constraints it is returned as is (it is then the exact QP optimum, status
             ``"UNCONSTRAINED_OPTIMAL"``, 0 iterations) and proxsuite is not called. proxsuite costs
-            300-3000 us per solve here even at one iteration, the shortcut about 50 us.
+            300-3000 us per solve here even at one iteration, the shortcut about 20 us.
         warm_start_shift: stages the previous solution is shifted by for the warm start: 1 when
             solve() is called once per MPC period dt, 0 when it is called faster than that.
     """
@@ -193,7 +268,11 @@ class DcmMpc:
         self._hessian_dirty = True
         self._x_prev: np.ndarray | None = None
         self._z_prev: np.ndarray | None = None
-        self._ones: dict = {}
+        self._z_zero = np.zeros(self._n_in)  # the shortcut's dual warm start (shared, read-only)
+        self._z_zero.flags.writeable = False
+        # solve()'s hot path: the shapes and polygon dtypes of the controller's call
+        N = self.horizon
+        self._hot = ((2,), (N + 1, 2), (N, 2), (N, m, 2), (N, m), _F64, _F64)
         self.omega = float(omega)
         self.q = float(q)
         self.s = float(s)
@@ -262,7 +341,13 @@ class DcmMpc:
             out.append(np.vstack([G, x0, X]))
         self._gain_free = np.ascontiguousarray(out[0][:, : 2 * n_ + 1])
         self._gain_prev = np.ascontiguousarray(out[1])
-        self._z = np.zeros((2 * n_ + 2, 2))
+        # The shortcut itself needs only the CoP rows (a third of the flops; the prediction is
+        # computed on demand, see MpcSolution).
+        self._cop_gain_free = self._gain_free[:n_].copy()
+        self._cop_gain_prev = self._gain_prev[:n_].copy()
+        # what a shortcut solution computes xi_pred and cost from, besides its inputs
+        self._pending_free = (self._gain_free, n_, q, s, r)
+        self._pending_prev = (self._gain_prev, n_, q, s, r)
 
     def set_weights(self, q: float | None = None, s: float | None = None, r_rate: float | None = None) -> None:
         """Change the cost weights (e.g. from :class:`wbc_dcm.ekf.WeightTuner`); rebuilds H."""
@@ -300,12 +385,15 @@ class DcmMpc:
 
     def _refs(self, xi_ref: np.ndarray, cop_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n_ = self.horizon
-        xi_ref = np.asarray(xi_ref, dtype=float)
-        if xi_ref.shape == (n_ + 1, 2):
+        if type(xi_ref) is not np.ndarray or xi_ref.dtype != _F64:
+            xi_ref = np.asarray(xi_ref, dtype=float)
+        shape = xi_ref.shape
+        if shape == (n_ + 1, 2):
             xi_ref = xi_ref[1:]
-        elif xi_ref.shape != (n_, 2):
-            raise SolverError(f"mpc: xi_ref must have shape ({n_ + 1}, 2) or ({n_}, 2), got {xi_ref.shape}")
-        cop_ref = np.asarray(cop_ref, dtype=float)
+        elif shape != (n_, 2):
+            raise SolverError(f"mpc: xi_ref must have shape ({n_ + 1}, 2) or ({n_}, 2), got {shape}")
+        if type(cop_ref) is not np.ndarray or cop_ref.dtype != _F64:
+            cop_ref = np.asarray(cop_ref, dtype=float)
         if cop_ref.shape != (n_, 2):
             raise SolverError(f"mpc: cop_ref must have shape ({n_}, 2), got {cop_ref.shape}")
         return xi_ref, cop_ref
@@ -348,6 +436,50 @@ class DcmMpc:
     def _pad(self, A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         return pad_polygons(A, b, self.n_poly_rows)
 
+    def _shortcut(self, xi0, xi_ref, cop_ref, A, b, cp) -> MpcSolution | None:
+        """The unconstrained minimiser if it satisfies every A_k p_k <= b_k, else None.
+
+        Exact: it is then the QP optimum (KKT holds with zero multipliers). cop = G z (one matmul),
+        z = [xi0, xi_ref_1..N, cop_ref_0..N-1(, cop_prev)] (see _build_gains); z is a fresh array,
+        the snapshot the solution's pending xi_pred and cost are computed from. xi_ref is
+        (N+1, 2) or (N, 2); cp is given only if the rate term uses it. Every numpy call costs
+        ~1 us here, the dozen below are the whole cost of a tick's solve.
+
+        None also when an input is non-finite: the checks of solve() then raise. The inputs' sum of
+        squares is tested first (finite iff they are; unlike a plain sum no floating-point warning
+        for +inf and -inf), so the products below raise no warnings; then the slack v = A p - b is
+        all finite and <= 0 iff its largest entry is <= 0 and its smallest > -inf (argmax/argmin
+        return the first NaN; einsum raises no warnings either; ndarray.max costs 2 us here).
+        """
+        n_ = self.horizon
+        if cp is None:
+            z = np.empty((2 * n_ + 1, 2))
+            cop_gain, pending = self._cop_gain_free, self._pending_free
+        else:
+            z = np.empty((2 * n_ + 2, 2))
+            z[2 * n_ + 1] = cp
+            cop_gain, pending = self._cop_gain_prev, self._pending_prev
+        if xi_ref.shape[0] == n_:
+            z[1 : n_ + 1] = xi_ref
+        else:
+            z[: n_ + 1] = xi_ref  # (xi_ref_0 is overwritten by xi0)
+        z[0] = xi0
+        z[n_ + 1 : 2 * n_ + 1] = cop_ref
+        zf = z.ravel()
+        if not math.isfinite(zf.dot(zf)):
+            return None
+        cop = cop_gain.dot(z)
+        v = _einsum("kmi,ki->km", A, cop)
+        v -= b
+        if not (v.item(v.argmax()) <= 0.0 and v.item(v.argmin()) > -math.inf):
+            return None
+        # warm start for a later proxsuite solve: cop itself (shared with the solution, as x is on
+        # the proxsuite path) and zero multipliers
+        self._x_prev = cop
+        self._z_prev = self._z_zero
+        pending = (_shortcut_prediction_and_cost, *pending, z, cp)
+        return MpcSolution._with_pending(cop, 0, "UNCONSTRAINED_OPTIMAL", pending)
+
     # ------------------------------------------------------------------ solve
     def solve(self, xi0, xi_ref, cop_ref, A, b, cop_prev=None) -> MpcSolution:
         """Solve one MPC tick.
@@ -363,6 +495,16 @@ class DcmMpc:
         Raises SolverError if the inputs are non-finite, the QP is infeasible or unsolved, or the
         result is non-finite or violates the constraints.
         """
+        skip = self.skip_qp_when_inactive
+        hot = (skip and cop_prev is None
+               and type(xi0) is type(xi_ref) is type(cop_ref) is type(A) is type(b) is np.ndarray
+               and (xi0.shape, xi_ref.shape, cop_ref.shape, A.shape, b.shape, A.dtype, b.dtype) == self._hot)
+        if hot:
+            # the controller's call, every tick: straight to the shortcut (the assignments into z
+            # convert xi0 and the references as np.asarray(dtype=float) would)
+            sol = self._shortcut(xi0, xi_ref, cop_ref, A, b, None)
+            if sol is not None:
+                return sol
         xi0 = np.asarray(xi0, dtype=float).reshape(2)
         xi_ref, cop_ref = self._refs(xi_ref, cop_ref)
         cp = None if cop_prev is None else np.asarray(cop_prev, dtype=float).reshape(2)
@@ -370,41 +512,12 @@ class DcmMpc:
         n_ = self.horizon
         A = np.asarray(A, dtype=float)
         b = np.asarray(b, dtype=float)
-        if (self.skip_qp_when_inactive and A.ndim == 3 and A.shape[0] == n_ and A.shape[2] == 2
-                and b.shape == A.shape[:2] and A.shape[1] <= self.n_poly_rows):
-            # Exact shortcut: the unconstrained minimiser, if it satisfies every A_k p_k <= b_k, is
-            # the QP optimum (KKT holds with zero multipliers). proxsuite is called otherwise.
-            # One matmul gives it and its prediction. Finiteness: a sum over the inputs first (no
-            # floating-point warnings from the products below), then the slack v = A p - b, finite
-            # only if A and b are; when either test fails (or a constraint binds) the checks below
-            # run and raise as before.
-            z = self._z
-            z[0] = xi0
-            z[1 : n_ + 1] = xi_ref
-            z[n_ + 1 : 2 * n_ + 1] = cop_ref
-            if use_prev_h:
-                z[2 * n_ + 1] = cp
-                zz, gain = z, self._gain_prev
-            else:
-                zz, gain = z[: 2 * n_ + 1], self._gain_free
-            ok = math.isfinite(zz.ravel().dot(self._ones_v(zz.size)))
-            if ok:
-                sol = gain.dot(zz)
-                cop = sol[:n_]
-                v = np.einsum("kmi,ki->km", A, cop)
-                v -= b
-                ok = v.max() <= 0.0 and math.isfinite(v.ravel().dot(self._ones_v(v.size)))
-            if ok:
-                xi_pred = sol[n_:]
-                self._x_prev = cop.ravel().copy()
-                self._z_prev = np.zeros(self._n_in)
-                if self.r_rate > 0:
-                    cost = self._cost(xi0, xi_ref, cop_ref, cop, cp)
-                else:
-                    e = (xi_pred[1:] - xi_ref).ravel()
-                    f = (cop - cop_ref).ravel()
-                    cost = float(self.q * e.dot(e) + self.s * f.dot(f))
-                return MpcSolution(cop, xi_pred, 0, "UNCONSTRAINED_OPTIMAL", cost)
+        sa = A.shape
+        if (skip and not hot and len(sa) == 3 and sa[0] == n_ and sa[2] == 2
+                and sa[1] <= self.n_poly_rows and b.shape == sa[:2]):
+            sol = self._shortcut(xi0, xi_ref, cop_ref, A, b, cp if use_prev_h else None)
+            if sol is not None:
+                return sol
         if not (np.isfinite(xi0).all() and np.isfinite(xi_ref).all() and np.isfinite(cop_ref).all()):
             raise SolverError("mpc: non-finite DCM state or reference")
         if cp is not None and not np.isfinite(cp).all():
@@ -446,45 +559,33 @@ class DcmMpc:
         if not np.isfinite(x).all():
             self.reset()
             raise SolverError("mpc: proxsuite returned a non-finite CoP")
-        viol = float(np.max(self._C @ x - u))
+        cop = x.reshape(n_, 2)
+        v = _einsum("kmi,ki->km", A, cop)  # (= C x, without the zeros of the block-diagonal C)
+        v -= b
+        viol = v.item(v.argmax())
         if viol > self.constraint_tol:
             self.reset()
             raise SolverError(f"mpc: solution violates the support polygon by {viol:.2e} m")
         self._x_prev = x
         self._z_prev = np.asarray(qp.results.z, dtype=float).copy()
-        cop = x.reshape(self.horizon, 2)
-        return MpcSolution(
-            cop=cop,
-            xi_pred=self.predict(xi0, cop),
-            iterations=int(info.iter),
-            status=status.name,
-            cost=self._cost(xi0, xi_ref, cop_ref, cop, cp),
-        )
-
-    def _ones_v(self, n: int) -> np.ndarray:
-        o = self._ones.get(n)
-        if o is None:
-            o = self._ones[n] = np.ones(n)
-        return o
+        # xi_pred and cost on first access (~40 us), from copies of what they depend on
+        pending = (_qp_prediction_and_cost, self.Px, self.Hx, self.q, self.s, self.r_rate, xi0.copy(),
+                   xi_ref.copy(), cop_ref.copy(), cop.copy(), None if cp is None else cp.copy())
+        return MpcSolution._with_pending(cop, int(info.iter), status.name, pending)
 
     def _cost(self, xi0, xi_ref, cop_ref, cop, cop_prev) -> float:
         xi = self.Px[:, None] * xi0[None, :] + self.Hx @ cop
-        j = self.q * np.sum((xi - xi_ref) ** 2) + self.s * np.sum((cop - cop_ref) ** 2)
-        if self.r_rate > 0:
-            d = np.diff(cop, axis=0)
-            j += self.r_rate * np.sum(d**2)
-            if cop_prev is not None:
-                j += self.r_rate * np.sum((cop[0] - cop_prev) ** 2)
-        return float(j)
+        return _cost_value(self.q, self.s, self.r_rate, xi, xi_ref, cop, cop_ref, cop_prev)
 
     def _warm_start(self) -> tuple[np.ndarray | None, np.ndarray | None]:
         """Previous solution shifted by ``warm_start_shift`` stages (last stage repeated)."""
         if self._x_prev is None:
             return None, None
         k = self.warm_start_shift
+        x_prev = self._x_prev.reshape(-1)  # (the shortcut stores its (N, 2) CoP)
         if k == 0:
-            return self._x_prev, self._z_prev
+            return x_prev, self._z_prev
         m = self.n_poly_rows
-        x = np.concatenate([self._x_prev[2 * k:], np.tile(self._x_prev[-2:], k)])
+        x = np.concatenate([x_prev[2 * k:], np.tile(x_prev[-2:], k)])
         z = np.concatenate([self._z_prev[m * k:], np.tile(self._z_prev[-m:], k)])
         return x, z
