@@ -23,7 +23,9 @@ measurements. Measurements (eq. 27's update), all in the world frame:
     a_xy  = g (c_xy - p) / (c_z - z_ground)     (2)  IMU trunk acceleration (minus gravity)
 
 Jacobians A_k = df/dx, H_k = dh/dx are analytic (tested against finite differences); the covariance
-update uses the Joseph form. The DCM (eq. 6) is xi = c_xy + cdot_xy / omega.
+update is P - K S K^T, which equals the Joseph form (I - K H) P (I - K H)^T + K R K^T at the optimal
+gain K (``step`` computes it with a few block-matrix products, see ``_UpdateBuffers``). The DCM
+(eq. 6) is xi = c_xy + cdot_xy / omega.
 
 RawEstimator
 ------------
@@ -56,7 +58,9 @@ import numpy as np
 try:  # the gufunc behind np.linalg.solve, without its ~10 us of Python wrapping (S is SPD here)
     from numpy.linalg._umath_linalg import solve as _gu_solve
 except ImportError:  # pragma: no cover - other numpy layouts
-    _gu_solve = np.linalg.solve
+    def _gu_solve(a, b, out):
+        out[...] = np.linalg.solve(a, b)
+        return out
 
 from .errors import ConfigError, StateError
 
@@ -81,6 +85,18 @@ class Estimate:
     P: np.ndarray | None
 
 
+_new_object = object.__new__
+
+
+def _estimate(com, com_vel, dcm, cop, omega, P) -> Estimate:
+    """``Estimate(com, com_vel, dcm, cop, omega, P)`` without the frozen dataclass ``__init__``
+    (one ``object.__setattr__`` call per field, ~1 us): fills the instance dict directly."""
+    e = _new_object(Estimate)
+    d = e.__dict__
+    d["com"], d["com_vel"], d["dcm"], d["cop"], d["omega"], d["P"] = com, com_vel, dcm, cop, omega, P
+    return e
+
+
 def _finite_list(name: str, v, n: int) -> list:
     """``_check_finite(name, v, n).tolist()``, faster for the usual (n,) float arrays."""
     a = np.asarray(v, dtype=float)
@@ -99,6 +115,65 @@ def _check_finite(name: str, v: np.ndarray, n: int) -> np.ndarray:
     if not np.isfinite(a).all():
         raise StateError(f"estimator: non-finite {name} {a.tolist()}")
     return a
+
+
+class _UpdateBuffers:
+    """The preallocated block matrices of ``DcmEkf.step`` for m measurement rows.
+
+    At this size a numpy call costs ~1-2 us of overhead, far more than its arithmetic, so the
+    predict + update is arranged as six products of block matrices and one solve (n = 8 states,
+    m measurements; g = -2 (z - h(x_pred)), the scaled innovation):
+
+        Bp      = [P A^T ; Q]                            (P A^T written into the top rows)
+        F       = [A | I] Bp [I | H^T] = [Pp | Pp H^T]   Pp = A P A^T + Q, the prediction
+        S'      = [0 | -2H | I] [g ; F_H ; -2R] = -2 S   S = H Pp H^T + R   (F_H = Pp H^T)
+        X       = S'^-1 F_H^T = -K^T / 2                 K = Pp H^T S^-1, the gain
+        [dx; Y] = [0, g ; Pp, F_H] [I / 2 ; X]           dx = K (z - h) = g X, Y = (Pp - K S K^T) / 2
+        P+      = [Y ; 0 ; I]^T [I ; dx ; Y] = Y + Y^T   (one product, exactly symmetric)
+
+    P+ = Pp - K S K^T is the Joseph form (I - K H) Pp (I - K H)^T + K R K^T at the optimal gain
+    (they agree to rounding, ~1e-14 relative), with fewer products; the -2 and 1/2 scalings are
+    exact in floating point. The state-dependent entries (12 of A, 6 of H in two places, g) are
+    written with one fancy-index assignment into ``base``, which holds those matrices.
+    """
+
+    def __init__(self, A: np.ndarray, Q: np.ndarray, H: np.ndarray, r: np.ndarray) -> None:
+        n, m = N_STATE, len(r)
+        shapes = {"Ax": (n, 2 * n), "Jx": (n, n + m), "H2x": (m, 1 + n + m), "Fx": (1 + n + m, n + m)}
+        offset, o = {}, 0
+        for key, shape in shapes.items():
+            offset[key] = o
+            o += shape[0] * shape[1]
+        base = np.zeros(o)
+        Ax, Jx, H2x, Fx = (base[offset[k]:offset[k] + s[0] * s[1]].reshape(s) for k, s in shapes.items())
+        Ax[:, :n], Ax[:, n:] = A, np.eye(n)  # [A | I]
+        Jx[:, :n], Jx[:, n:] = np.eye(n), H.T  # [I | H^T]
+        H2x[:, 1:n + 1], H2x[:, n + 1:] = -2.0 * H, np.eye(m)  # [0 | -2H | I]
+        Fx[n + 1:, n:] = -2.0 * np.diag(r)  # rows [g ; F (written by a product) ; -2R] (columns n: )
+        Bp = np.zeros((2 * n, n))
+        Bp[n:] = Q  # [P A^T (written by a product) ; Q]
+        C = np.zeros((n + m, n))
+        C[:n] = 0.5 * np.eye(n)  # [I / 2 ; X (written by the solve)]
+        Z = np.zeros((3 * n + 2, n))
+        Z[:n] = Z[2 * n + 2:] = np.eye(n)  # rows [I ; dx ; Y (both written by a product) ; 0 ; I]
+
+        def flat(key, i, j):
+            return offset[key] + i * shapes[key][1] + j
+
+        # flat indices of the state-dependent entries, in the order step() lists their values
+        a_rows, a_cols = (0, 1, 0, 1, 0, 1, 3, 4, 3, 4, 3, 4), (0, 1, 2, 2, 6, 7, 0, 1, 2, 2, 6, 7)
+        h_rows, h_cols = (m - 2, m - 1, m - 2, m - 1, m - 2, m - 1), (0, 1, 6, 7, 2, 2)  # the a_xy rows
+        idx = [flat("Ax", i, j) for i, j in zip(a_rows, a_cols)]
+        idx += [flat("Jx", j, n + i) for i, j in zip(h_rows, h_cols)]
+        idx += [flat("H2x", i, 1 + j) for i, j in zip(h_rows, h_cols)]
+        idx += [flat("Fx", 0, n + i) for i in range(m)]
+        # what step() unpacks, in this order (views into the buffers above)
+        self.views = (base, np.array(idx),
+                      Ax[:, :n].T, Bp[:n],  # A^T, and where P A^T goes
+                      Ax, Bp, Jx, Fx[1:n + 1],  # [A | I], Bp, [I | H^T], and where F goes
+                      H2x, Fx[:, n:], Fx[1:n + 1, n:].T, C[n:],  # S' = H2x [g ; F_H ; -2R]; F_H^T; where X goes
+                      Fx[:n + 1], C, Z[n:2 * n + 1],  # [0, g ; F], [I / 2 ; X], and where [dx ; Y] goes
+                      Z[n + 1:].T, Z[:2 * n + 1], Z[n])  # [Y ; 0 ; I]^T, [I ; dx ; Y], dx
 
 
 class DcmEkf:
@@ -161,24 +236,31 @@ class DcmEkf:
         self.x = np.zeros(N_STATE)
         self.P = np.diag(self._p0)
         self._initialised = False
-        self._eye = np.eye(N_STATE)
-        # step(): constant parts of A (process_jacobian) and H (measurement_jacobian, all 7 rows or
-        # the 5 without p_ft); the state-dependent entries are written into these buffers each tick.
-        self._A = np.eye(N_STATE)
-        self._A[0, 3] = self._A[1, 4] = self._A[2, 5] = self.dt
-        self._A[6, 6] = self._A[7, 7] = 1.0 - self.alpha
-        self._A_idx = np.ravel_multi_index(
-            ([0, 1, 0, 1, 0, 1, 3, 4, 3, 4, 3, 4], [0, 1, 2, 2, 6, 7, 0, 1, 2, 2, 6, 7]), (N_STATE, N_STATE))
-        self._H7 = np.zeros((7, N_STATE))
-        self._H7[[0, 1, 2, 3, 4], [0, 1, 2, 6, 7]] = 1.0
-        self._H5 = self._H7[[0, 1, 2, 5, 6]].copy()
-        self._H7_idx = np.ravel_multi_index(([5, 6, 5, 6, 5, 6], [0, 1, 6, 7, 2, 2]), (7, N_STATE))
-        self._H5_idx = np.ravel_multi_index(([3, 4, 3, 4, 3, 4], [0, 1, 6, 7, 2, 2]), (5, N_STATE))
-        self._r7 = np.array([self._r_c] * 3 + [self._r_p] * 2 + [self._r_a] * 2)
-        self._r5 = self._r7[[0, 1, 2, 5, 6]].copy()
-        self._R7 = np.diag(self._r7)
-        self._R5 = np.diag(self._r5)
         self._ones64 = np.ones(N_STATE * N_STATE)
+        self._make_buffers()
+
+    def _make_buffers(self) -> None:
+        """step()'s preallocated block matrices, one set per measurement count (7 rows, or the 5
+        without p_ft); see _UpdateBuffers. Scratch space only (nothing carries over between
+        ticks), so copies and pickles leave them out and rebuild them (they hold views)."""
+        A = np.eye(N_STATE)  # process_jacobian's constant part
+        A[0, 3] = A[1, 4] = A[2, 5] = self.dt
+        A[6, 6] = A[7, 7] = 1.0 - self.alpha
+        H7 = np.zeros((7, N_STATE))  # measurement_jacobian's constant part
+        H7[[0, 1, 2, 3, 4], [0, 1, 2, 6, 7]] = 1.0
+        r7 = np.array([self._r_c] * 3 + [self._r_p] * 2 + [self._r_a] * 2)
+        rows5 = [0, 1, 2, 5, 6]
+        self._buf7 = _UpdateBuffers(A, self.Q, H7, r7).views
+        self._buf5 = _UpdateBuffers(A, self.Q, H7[rows5], r7[rows5]).views
+
+    def __getstate__(self) -> dict:
+        state = self.__dict__.copy()
+        del state["_buf7"], state["_buf5"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        self.__dict__.update(state)
+        self._make_buffers()
 
     # ------------------------------------------------------------------ model
     def omega2(self, c_z: float, z_ground: float | None = None) -> float:
@@ -260,21 +342,22 @@ class DcmEkf:
             z_ground: optional new support height [m].
         Raises StateError on non-finite inputs or state, or a CoM too close to the ground.
         """
-        # Same arithmetic as process_jacobian / f / measurement_jacobian / h and the matrix update
-        # below (results are bit-identical), with the small-vector parts in Python floats.
-        try:  # usual case: (n,) arrays, all finite (one test); otherwise the per-input checks
-            ck, ai, pc = c_kin.tolist(), a_imu.tolist(), p_cmd.tolist()
-            pf = p_ft.tolist() if p_ft_valid else pc
-            fast = (len(ck) == 3 and len(ai) == 3 and len(pc) == 2 and len(pf) == 2
-                    and all(map(math.isfinite, ck + ai + pc + pf)))
-        except (AttributeError, TypeError):
+        # f / process_jacobian / h / measurement_jacobian and the matrix update inlined: the small
+        # vectors in Python floats, the matrices as the block products of _UpdateBuffers.
+        try:  # usual case: (n,) float arrays, all finite (one sum); otherwise the per-input checks
+            k0, k1, k2 = c_kin.tolist()
+            a0, a1, a2 = a_imu.tolist()
+            q0, q1 = p_cmd.tolist()
+            f0, f1 = p_ft.tolist() if p_ft_valid else (q0, q1)
+            fast = math.isfinite(k0 + k1 + k2 + a0 + a1 + a2 + q0 + q1 + f0 + f1)
+        except (AttributeError, TypeError, ValueError):
             fast = False
         if not fast:
-            ck = _finite_list("c_kin", c_kin, 3)
-            ai = _finite_list("a_imu", a_imu, 3)
-            pc = _finite_list("p_cmd", p_cmd, 2)
+            k0, k1, k2 = _finite_list("c_kin", c_kin, 3)
+            a0, a1, a2 = _finite_list("a_imu", a_imu, 3)
+            q0, q1 = _finite_list("p_cmd", p_cmd, 2)
             if p_ft_valid:
-                pf = _finite_list("p_ft", p_ft, 2)
+                f0, f1 = _finite_list("p_ft", p_ft, 2)
         if z_ground is not None:
             if not (math.isfinite(z_ground) if type(z_ground) is float else np.isfinite(z_ground)):
                 raise StateError(f"ekf: non-finite z_ground {z_ground}")
@@ -293,16 +376,13 @@ class DcmEkf:
         dzx, dzy = k * dx, k * dy
         c2 = 0.5 * dt * dt
         nw2 = -w2
-        A = self._A
-        A.put(self._A_idx, [1.0 + c2 * w2, 1.0 + c2 * w2, c2 * dzx, c2 * dzy, c2 * nw2, c2 * nw2,
-                            dt * w2, dt * w2, dt * dzx, dt * dzy, dt * nw2, dt * nw2])
-        ax, ay, az = w2 * dx, w2 * dy, ai[2]
+        vals = [1.0 + c2 * w2, 1.0 + c2 * w2, c2 * dzx, c2 * dzy, c2 * nw2, c2 * nw2,  # A (_UpdateBuffers)
+                dt * w2, dt * w2, dt * dzx, dt * dzy, dt * nw2, dt * nw2]
+        ax, ay, az = w2 * dx, w2 * dy, a2
         alpha = self.alpha
         cx, cy, cz, vx, vy, vz, px, py = (
             cx + vx * dt + 0.5 * ax * dt * dt, cy + vy * dt + 0.5 * ay * dt * dt, cz + vz * dt + 0.5 * az * dt * dt,
-            vx + ax * dt, vy + ay * dt, vz + az * dt, px + alpha * (pc[0] - px), py + alpha * (pc[1] - py))
-        P = A.dot(self.P).dot(A.T)  # .dot: the same BLAS product as @, less dispatch
-        P += self.Q
+            vx + ax * dt, vy + ay * dt, vz + az * dt, px + alpha * (q0 - px), py + alpha * (q1 - py))
         # update (eq. 27): H and h at the prediction
         h = cz - zg
         if not h > _MIN_HEIGHT:
@@ -310,40 +390,41 @@ class DcmEkf:
         w2 = g / h
         dx, dy = cx - px, cy - py
         k = -w2 / h
-        hx, hy = w2 * dx, w2 * dy
+        kx, ky = k * dx, k * dy
+        w2m = -2.0 * w2
+        vals += [w2, w2, -w2, -w2, kx, ky, w2m, w2m, -w2m, -w2m, -2.0 * kx, -2.0 * ky,  # H, -2H
+                 -2.0 * (k0 - cx), -2.0 * (k1 - cy), -2.0 * (k2 - cz)]  # g = -2 (z - h(x)): c_kin
         if p_ft_valid:
-            H, r, R = self._H7, self._r7, self._R7
-            H.put(self._H7_idx, [w2, w2, -w2, -w2, k * dx, k * dy])
-            innov = np.array((ck[0] - cx, ck[1] - cy, ck[2] - cz, pf[0] - px, pf[1] - py, ai[0] - hx, ai[1] - hy))
+            vals += [-2.0 * (f0 - px), -2.0 * (f1 - py)]  # p_ft
+            bufs = self._buf7
         else:
-            H, r, R = self._H5, self._r5, self._R5
-            H.put(self._H5_idx, [w2, w2, -w2, -w2, k * dx, k * dy])
-            innov = np.array((ck[0] - cx, ck[1] - cy, ck[2] - cz, ai[0] - hx, ai[1] - hy))
-        PHt = P.dot(H.T)
-        S = H.dot(PHt)
-        S += R
-        Kt = _gu_solve(S, PHt.T)  # K^T (m, 8)
-        K = Kt.T
-        xl = [a + b for a, b in zip((cx, cy, cz, vx, vy, vz, px, py), innov.dot(Kt).tolist())]
-        IKH = self._eye - K.dot(H)
-        P = IKH.dot(P).dot(IKH.T) + (K * r).dot(K.T)
-        P = 0.5 * (P + P.T)
-        x = np.array(xl)
-        # (one dot product is non-finite if any entry is, or on overflow: then the exact test)
-        if not (all(map(math.isfinite, xl)) and math.isfinite(P.ravel().dot(self._ones64))) and not (
-                np.isfinite(x).all() and np.isfinite(P).all()):
+            bufs = self._buf5
+        vals += [-2.0 * (a0 - w2 * dx), -2.0 * (a1 - w2 * dy)]  # a_xy
+        base, idx, AT, Bp_top, Ax, Bp, Jx, F, H2x, Fs, FHt, X, Fy, C, Y, Zt, Zb, dxr = bufs
+        base[idx] = vals
+        self.P.dot(AT, out=Bp_top)  # (ndarray.dot(out=): less dispatch than np.dot or @)
+        Ax.dot(Bp).dot(Jx, out=F)
+        _gu_solve(H2x.dot(Fs), FHt, out=X)
+        Fy.dot(C, out=Y)
+        P = Zt.dot(Zb)
+        d0, d1, d2, d3, d4, d5, d6, d7 = dxr.tolist()
+        cx, cy, cz, vx, vy, vz, px, py = xl = [cx + d0, cy + d1, cz + d2, vx + d3, vy + d4, vz + d5, px + d6, py + d7]
+        # (one sum is non-finite if any entry is, or on overflow: then the exact test)
+        if not math.isfinite(cx + cy + cz + vx + vy + vz + px + py + P.ravel().dot(self._ones64)) and not (
+                np.isfinite(xl).all() and np.isfinite(P).all()):
             raise StateError("ekf: state or covariance became non-finite")
-        self.x = x
-        self.P = P
         # estimate()
-        cx, cy, cz, vx, vy, vz, px, py = xl
         h = cz - zg
         if not h > _MIN_HEIGHT:
+            self.x, self.P = np.array(xl), P
             raise StateError(f"ekf: CoM height above ground {h:.3f} m is not a walking state")
         omega = math.sqrt(g / h)
-        # one buffer, four disjoint views (one allocation instead of four)
-        out = np.array((cx, cy, cz, vx, vy, vz, cx + vx / omega, cy + vy / omega, px, py))
-        return Estimate(out[0:3], out[3:6], out[6:8], out[8:10], omega, P.copy())
+        # one buffer: the state and the four estimate vectors as disjoint views (one allocation)
+        out = np.array((cx, cy, cz, vx, vy, vz, px, py,
+                        cx, cy, cz, vx, vy, vz, cx + vx / omega, cy + vy / omega, px, py))
+        self.x = out[0:8]
+        self.P = P
+        return _estimate(out[8:11], out[11:14], out[14:16], out[16:18], omega, P.copy())
 
     def estimate(self) -> Estimate:
         x = self.x
@@ -373,38 +454,46 @@ class RawEstimator:
         self.g = float(g)
         self.z_ground = float(z_ground)
         self.beta = float(1.0 - np.exp(-dt / tau_vel))
-        self._c_prev: np.ndarray | None = None
-        self._v = np.zeros(3)
+        self._c_prev: tuple | None = None  # previous c_kin and the velocity, as Python floats
+        self._v = (0.0, 0.0, 0.0)
 
     def reset(self, c0, com_vel0=None, cop0=None, z_ground: float | None = None) -> None:
         if z_ground is not None:
             self.z_ground = float(z_ground)
-        self._c_prev = _check_finite("c0", c0, 3).copy()
-        self._v = np.zeros(3) if com_vel0 is None else _check_finite("com_vel0", com_vel0, 3).copy()
+        self._c_prev = tuple(_check_finite("c0", c0, 3).tolist())
+        self._v = (0.0, 0.0, 0.0) if com_vel0 is None else tuple(_check_finite("com_vel0", com_vel0, 3).tolist())
 
     def step(self, c_kin, p_ft, p_ft_valid: bool, a_imu, p_cmd, z_ground: float | None = None) -> Estimate:
-        cx, cy, cz = ck = _finite_list("c_kin", c_kin, 3)
-        pc = _finite_list("p_cmd", p_cmd, 2)
-        p0, p1 = _finite_list("p_ft", p_ft, 2) if p_ft_valid else pc
+        try:  # usual case: (n,) float arrays, all finite (one sum); otherwise the per-input checks
+            cx, cy, cz = c_kin.tolist()
+            q0, q1 = p_cmd.tolist()
+            p0, p1 = p_ft.tolist() if p_ft_valid else (q0, q1)
+            fast = math.isfinite(cx + cy + cz + q0 + q1 + p0 + p1)
+        except (AttributeError, TypeError, ValueError):
+            fast = False
+        if not fast:
+            cx, cy, cz = _finite_list("c_kin", c_kin, 3)
+            q0, q1 = _finite_list("p_cmd", p_cmd, 2)
+            p0, p1 = _finite_list("p_ft", p_ft, 2) if p_ft_valid else (q0, q1)
         if z_ground is not None:
             if not (math.isfinite(z_ground) if type(z_ground) is float else np.isfinite(z_ground)):
                 raise StateError(f"raw estimator: non-finite z_ground {z_ground}")
             self.z_ground = float(z_ground)
-        vx, vy, vz = self._v.tolist()
+        vx, vy, vz = self._v
         if self._c_prev is not None:  # v += beta ((c - c_prev) / dt - v)
-            qx, qy, qz = self._c_prev.tolist()
+            qx, qy, qz = self._c_prev
             dt, beta = self.dt, self.beta
             vx = vx + beta * ((cx - qx) / dt - vx)
             vy = vy + beta * ((cy - qy) / dt - vy)
             vz = vz + beta * ((cz - qz) / dt - vz)
-            self._v = np.array((vx, vy, vz))
-        self._c_prev = np.array(ck)
+            self._v = (vx, vy, vz)
+        self._c_prev = (cx, cy, cz)
         h = cz - self.z_ground
         if not h > _MIN_HEIGHT:
             raise StateError(f"raw estimator: CoM height above ground {h:.3f} m is not a walking state")
         omega = math.sqrt(self.g / h)
         out = np.array((cx, cy, cz, vx, vy, vz, cx + vx / omega, cy + vy / omega, p0, p1))
-        return Estimate(out[0:3], out[3:6], out[6:8], out[8:10], omega, None)
+        return _estimate(out[0:3], out[3:6], out[6:8], out[8:10], omega, None)
 
 
 class WeightTuner:

@@ -41,12 +41,13 @@ class Measurement:
 
     def check(self) -> None:
         # Fast path: one Python sum over every reading is finite iff all are (or on overflow, when
-        # the per-sensor tests below decide, as they do to name the failing sensor).
+        # the per-sensor tests below decide, as they do to name the failing sensor). Nested sums
+        # (each the start value of the next) save the additions of separate sums.
         try:
-            total = sum(self.q.tolist()) + sum(self.imu_quat.tolist()) + sum(self.gyro.tolist()) + sum(self.acc.tolist())
-            for s in SIDES:
-                total += sum(self.force[s].tolist()) + sum(self.torque[s].tolist())
-            if math.isfinite(total):
+            f, t = self.force, self.torque
+            if math.isfinite(sum(self.q.tolist(), sum(self.imu_quat.tolist(), sum(self.gyro.tolist(), sum(
+                    self.acc.tolist(), sum(f["left_foot"].tolist(), sum(f["right_foot"].tolist(), sum(
+                        t["left_foot"].tolist(), sum(t["right_foot"].tolist()))))))))):
                 return
         except (AttributeError, TypeError):  # not float arrays: the general tests below
             pass
@@ -94,6 +95,9 @@ class SensorProcessor:
         self.data = self.model.createData()
         self.q = pin.neutral(self.model)
         self.idx_q = np.array([self.model.joints[self.model.getJointId(n)].idx_q for n in spec.leg_joints])
+        n_ff = 7  # free flyer: position, quaternion (x y z w)
+        # process() writes the encoders with a slice when they fill the rest of q in order (the usual case)
+        self._q_leg = slice(n_ff, None) if self.idx_q.tolist() == list(range(n_ff, self.model.nq)) else self.idx_q
         self.frame_ids = {f: self.model.getFrameId(f) for f in ("trunk", *SIDES)}
         self._fid_t, self._fid_l, self._fid_r = (self.frame_ids[f] for f in ("trunk", *SIDES))
         self._kin_pos = pin.KinematicLevel.POSITION
@@ -102,72 +106,92 @@ class SensorProcessor:
 
     def process(self, m: Measurement, stance: str, stance_pose: np.ndarray) -> Processed:
         """``stance``: the side whose world sole pose ``stance_pose`` (4x4) is taken as known."""
+        # Small vectors in Python floats and as few numpy/Pinocchio calls as possible: at this size
+        # each costs ~1 us of overhead, far more than its arithmetic.
         pin = self.pin
         model, data = self.model, self.data
         q = self.q
-        q[:3] = 0.0
-        qw, qx, qy, qz = np.asarray(m.imu_quat, float).tolist()
-        q[3:7] = (qx, qy, qz, qw)  # wxyz_to_xyzw
-        q[self.idx_q] = m.q
+        try:  # (n,) arrays; else any array-like, as float
+            qw, qx, qy, qz = m.imu_quat.tolist()
+            b0, b1, b2 = m.acc.tolist()
+        except AttributeError:
+            qw, qx, qy, qz = np.asarray(m.imu_quat, float).tolist()
+            b0, b1, b2 = np.asarray(m.acc, float).tolist()
+        # free flyer at the origin, orientation wxyz_to_xyzw (scalar stores: cheaper than q[:7] = (...))
+        q[0] = q[1] = q[2] = 0.0
+        q[3], q[4], q[5], q[6] = qx, qy, qz, qw
+        q[self._q_leg] = m.q
         pin.forwardKinematics(model, data, q)
         com = pin.centerOfMass(model, data, self._kin_pos, False)  # on the kinematics just computed
-        # only the three frames used (updateFramePlacements would do all of them)
+        # only the three frames used (updateFramePlacements would do all of them); .homogeneous is a
+        # fresh array, the output
         Tl = pin.updateFramePlacement(model, data, self._fid_l).homogeneous
         Tr = pin.updateFramePlacement(model, data, self._fid_r).homogeneous
         trunk = pin.updateFramePlacement(model, data, self._fid_t).homogeneous
+        (l00, l01, l02, lx), (l10, l11, l12, ly), (l20, l21, l22, lz), _ = Tl.tolist()
+        (r00, r01, r02, rx), (r10, r11, r12, ry), (r20, r21, r22, rz), _ = Tr.tolist()
+        tx, ty, tz = trunk.item(3), trunk.item(7), trunk.item(11)
         # the trunk's orientation is the IMU's; its position follows from the stance sole: translate
         # the whole kinematic picture so the stance sole lands on its known position (the sole's
         # measured orientation keeps its own tilt: we trust the IMU for orientation)
-        Ts = {"left_foot": Tl, "right_foot": Tr, "trunk": trunk}[stance]
-        px, py, pz = stance_pose[:3, 3].tolist()
-        ux, uy, uz = Ts[:3, 3].tolist()
-        sx, sy, sz = px - ux, py - uy, pz - uz
-        feet = {}
-        # sole wrenches -> CoP on the plane of the loaded soles (Python floats: 3-vectors)
-        Fx = Fy = Fz = 0.0
-        nx = ny = nz = 0.0
-        fz = {}
-        zsum = 0.0
-        for side, T in (("left_foot", Tl), ("right_foot", Tr)):
-            (r00, r01, r02, ox), (r10, r11, r12, oy), (r20, r21, r22, oz), _ = T.tolist()
-            ox, oy, oz = ox + sx, oy + sy, oz + sz
-            T[:3, 3] = (ox, oy, oz)
-            feet[side] = T
-            a0, a1, a2 = m.force[side].tolist()
-            f0 = -(r00 * a0 + r01 * a1 + r02 * a2)
-            f1 = -(r10 * a0 + r11 * a1 + r12 * a2)
-            f2 = -(r20 * a0 + r21 * a1 + r22 * a2)
-            a0, a1, a2 = m.torque[side].tolist()
-            t0 = -(r00 * a0 + r01 * a1 + r02 * a2)
-            t1 = -(r10 * a0 + r11 * a1 + r12 * a2)
-            t2 = -(r20 * a0 + r21 * a1 + r22 * a2)
-            fzs = max(f2, 0.0)
-            fz[side] = fzs
-            if fzs > 0:
-                Fx, Fy, Fz = Fx + f0, Fy + f1, Fz + f2
-                nx = nx + ((oy * f2 - oz * f1) + t0)
-                ny = ny + ((oz * f0 - ox * f2) + t1)
-                nz = nz + ((ox * f1 - oy * f0) + t2)
-                zsum += fzs * oz
-        ux, uy, uz = trunk[:3, 3].tolist()
-        trunk[:3, 3] = (ux + sx, uy + sy, uz + sz)
+        if stance == "left_foot":
+            ux, uy, uz = lx, ly, lz
+        elif stance == "right_foot":
+            ux, uy, uz = rx, ry, rz
+        elif stance == "trunk":
+            ux, uy, uz = tx, ty, tz
+        else:
+            raise KeyError(stance)
+        sx, sy, sz = stance_pose.item(3) - ux, stance_pose.item(7) - uy, stance_pose.item(11) - uz
+        lx, ly, lz, rx, ry, rz = lx + sx, ly + sy, lz + sz, rx + sx, ry + sy, rz + sz
+        # (scalar stores: cheaper than one T[:3, 3] = (...) slice assignment)
+        Tl[0, 3], Tl[1, 3], Tl[2, 3] = lx, ly, lz
+        Tr[0, 3], Tr[1, 3], Tr[2, 3] = rx, ry, rz
+        trunk[0, 3], trunk[1, 3], trunk[2, 3] = tx + sx, ty + sy, tz + sz
+        # sole wrenches -> CoP on the plane of the loaded soles; the ground reaction is minus the
+        # reading, rotated to the world (f = -R f_s, tau = -R tau_s; Python floats, both soles
+        # written out), its moment about the world origin n = o x f + tau
+        a0, a1, a2 = m.force["left_foot"].tolist()
+        t0, t1, t2 = m.torque["left_foot"].tolist()
+        f0 = -(l00 * a0 + l01 * a1 + l02 * a2)
+        f1 = -(l10 * a0 + l11 * a1 + l12 * a2)
+        f2 = -(l20 * a0 + l21 * a1 + l22 * a2)
+        fz_l = 0.0 if f2 < 0.0 else f2  # max(f2, 0.0)
+        if fz_l > 0:  # (x - y below is x + (-y): the same rounding as adding tau = -R tau_s)
+            Fx, Fy, Fz = f0, f1, f2
+            nx = (ly * f2 - lz * f1) - (l00 * t0 + l01 * t1 + l02 * t2)
+            ny = (lz * f0 - lx * f2) - (l10 * t0 + l11 * t1 + l12 * t2)
+            zsum = fz_l * lz
+        else:
+            Fx = Fy = Fz = nx = ny = zsum = 0.0
+        a0, a1, a2 = m.force["right_foot"].tolist()
+        t0, t1, t2 = m.torque["right_foot"].tolist()
+        f0 = -(r00 * a0 + r01 * a1 + r02 * a2)
+        f1 = -(r10 * a0 + r11 * a1 + r12 * a2)
+        f2 = -(r20 * a0 + r21 * a1 + r22 * a2)
+        fz_r = 0.0 if f2 < 0.0 else f2
+        if fz_r > 0:
+            Fx, Fy, Fz = Fx + f0, Fy + f1, Fz + f2
+            nx = nx + ((ry * f2 - rz * f1) - (r00 * t0 + r01 * t1 + r02 * t2))
+            ny = ny + ((rz * f0 - rx * f2) - (r10 * t0 + r11 * t1 + r12 * t2))
+            zsum += fz_r * rz
         valid = Fz > self.min_force
         if valid:
             z0 = zsum / Fz
-            cop = np.array(((z0 * Fx - ny) / Fz, (nx + z0 * Fy) / Fz))
+            cop_x, cop_y = (z0 * Fx - ny) / Fz, (nx + z0 * Fy) / Fz
         else:
-            cop = np.full(2, np.nan)
+            cop_x = cop_y = math.nan
         # trunk acceleration in the world (quat_wxyz_to_R, inlined)
         nrm = math.sqrt(qw * qw + qx * qx + qy * qy + qz * qz)
         w, x, y, z = qw / nrm, qx / nrm, qy / nrm, qz / nrm
-        b0, b1, b2 = np.asarray(m.acc, float).tolist()
-        acc_world = np.array((
-            (1 - 2 * (y * y + z * z)) * b0 + 2 * (x * y - w * z) * b1 + 2 * (x * z + w * y) * b2,
-            2 * (x * y + w * z) * b0 + (1 - 2 * (x * x + z * z)) * b1 + 2 * (y * z - w * x) * b2,
-            2 * (x * z - w * y) * b0 + 2 * (y * z + w * x) * b1 + (1 - 2 * (x * x + y * y)) * b2 - 9.81,
-        ))
         cx, cy, cz = com.tolist()
         cx, cy, cz = cx + sx, cy + sy, cz + sz
         if not (math.isfinite(cx) and math.isfinite(cy) and math.isfinite(cz)):
             raise StateError(f"t={m.t:.3f} s: kinematic CoM is not finite")
-        return Processed(np.array((cx, cy, cz)), feet, trunk, fz, cop, bool(valid), acc_world)
+        # one buffer, three disjoint views: CoM, CoP, acceleration (one allocation instead of three)
+        out = np.array((cx, cy, cz, cop_x, cop_y,
+                        (1 - 2 * (y * y + z * z)) * b0 + 2 * (x * y - w * z) * b1 + 2 * (x * z + w * y) * b2,
+                        2 * (x * y + w * z) * b0 + (1 - 2 * (x * x + z * z)) * b1 + 2 * (y * z - w * x) * b2,
+                        2 * (x * z - w * y) * b0 + 2 * (y * z + w * x) * b1 + (1 - 2 * (x * x + y * y)) * b2 - 9.81))
+        return Processed(out[0:3], {"left_foot": Tl, "right_foot": Tr}, trunk, {"left_foot": fz_l, "right_foot": fz_r},
+                         out[3:5], bool(valid), out[5:8])
