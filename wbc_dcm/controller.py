@@ -34,6 +34,7 @@ Controller side: numpy, pinocchio/placo and proxsuite only; no MuJoCo, no Meshca
 from __future__ import annotations
 
 import math
+from bisect import bisect_right
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -257,6 +258,7 @@ class WalkingController:
         t0, t1 = self.fs_t0, self.fs_t1
         ev = np.unique(np.concatenate([t0, t1[np.isfinite(t1)]]))
         self._seg_t = ev
+        self._seg_tl = ev.tolist()
         self._seg_in = (t0[None, :] <= ev[:, None]) & (ev[:, None] < t1[None, :])  # (S, F) contacts
         rows = self.mpc.n_poly_rows
         self._seg_A = np.empty((len(ev), rows, 2))
@@ -266,12 +268,22 @@ class WalkingController:
 
     def _support_at(self, tk: np.ndarray) -> np.ndarray:
         """Segment index of each (sorted) time in ``tk``; the polygons of those segments are built."""
-        i = np.searchsorted(self._seg_t, tk, side="right") - 1
-        i[i < 0] = 0
+        i = self._seg_t.searchsorted(tk, "right")
+        i -= 1
+        if i[0] < 0:
+            np.maximum(i, 0, out=i)
+        v = self._seg_v
         for j in range(int(i[0]), int(i[-1]) + 1):
-            if self._seg_v[j] is None:
+            if v[j] is None:
                 self._build_segment(j)
         return i
+
+    def _support_index(self, t: float) -> int:
+        """Segment index at one time ``t`` (polygon built); the scalar form of :meth:`_support_at`."""
+        j = max(bisect_right(self._seg_tl, t) - 1, 0)
+        if self._seg_v[j] is None:
+            self._build_segment(j)
+        return j
 
     def _horizon_polygons(self, tk: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """Segment indices and stacked polygons ``A`` (N, m, 2), ``b`` (N, m) of the stage times
@@ -447,7 +459,7 @@ class WalkingController:
         than the dead band, so waiting for the planned lift-off would let it run away."""
         if self.k == 0 or self._xi_last is None:
             return False
-        seg = int(self._support_at(np.array((t,)))[0])
+        seg = self._support_index(t)
         A, b = self._seg_A[seg], self._seg_b[seg]
         sagittal = np.abs(A.dot(self._fwd)) > 0.9  # edges facing forward / backward
         out = A.dot(self._xi_last) - b
