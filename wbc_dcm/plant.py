@@ -111,6 +111,11 @@ class MujocoPlant:
         self._noise = np.empty((0, 36))
         self._noise_i = 0
         self._trunk_body = self.mj.frame_body_ids["trunk"]
+        self._zero3 = np.zeros(3)
+        self._ft_adr = sa["left_foot_force"][0]  # the four sole sensors are one block of 12
+        if not np.array_equal(self._ft_idx, np.arange(self._ft_adr, self._ft_adr + 12)):
+            raise ConfigError(f"{spec.name}: sole force/torque sensors are not contiguous in sensordata")
+        self._push_point = np.asarray(self.push.point, dtype=float) if self.push is not None else None
         self._sole_ids = [self.mj.frame_body_ids[s] for s in SIDES]
         # geoms whose contact with the floor is a fall (every colliding geom not on a foot)
         self._fall_geoms = frozenset(np.nonzero(~self._foot_or_world[self.model.geom_bodyid])[0].tolist())
@@ -149,13 +154,24 @@ class MujocoPlant:
         ctrl = np.asarray(ctrl, dtype=float)
         if not math.isfinite(sum(ctrl.tolist())) and not np.all(np.isfinite(ctrl)):  # (the sum: 1 us)
             raise StateError(f"t={self.t:.3f} s: non-finite joint command refused by the plant")
-        self.data.ctrl[:] = ctrl
-        if self.push is None:
-            mujoco.mj_step(self.model, self.data, n)
-            return
-        for _ in range(n):
+        m, d = self.model, self.data
+        d.ctrl[:] = ctrl
+        # sensors are read after the last step only: MuJoCo skips them in the others (7 % of a step)
+        flags = m.opt.disableflags
+        m.opt.disableflags = flags | mujoco.mjtDisableBit.mjDSBL_SENSOR
+        try:
+            if self.push is None:
+                if n > 1:
+                    mujoco.mj_step(m, d, n - 1)
+            else:
+                for _ in range(n - 1):
+                    self._apply_push()
+                    mujoco.mj_step(m, d)
+        finally:
+            m.opt.disableflags = flags
+        if self.push is not None:
             self._apply_push()
-            mujoco.mj_step(self.model, self.data)
+        mujoco.mj_step(m, d)
 
     def _apply_push(self) -> None:
         b = self.push_body
@@ -192,38 +208,69 @@ class MujocoPlant:
         return Measurement(d.time, q, quat, gyro, acc, force, torque)
 
     # -- the truth, for the runner ----------------------------------------------------------
+    # Per control tick the runner keeps only :meth:`sample` (copies of the MuJoCo arrays the truth
+    # is made of) and tests :meth:`fall_state`; :meth:`truth_series` turns the samples of a whole
+    # run into CoM, feet, CoP ... arrays at once, :meth:`truth` one sample (the viewer's frames).
+    # Kinematic quantities are those of the last physics step's forward pass (MuJoCo computes them
+    # before integrating), as the sole force-torque readings are.
+    def sample(self) -> np.ndarray:
+        """One flat row (see :meth:`truth_series` for its fields): t, qpos, CoM, CoM velocity, sole
+        positions and rotations, the true sole force-torque readings, the trunk's z.z, the push
+        point."""
+        d = self.data
+        mujoco.mj_subtreeVel(self.model, d)
+        (l, r), a = self._sole_ids, self._ft_adr
+        push_p = self._zero3
+        if self.push is not None:
+            b = self.push_body
+            push_p = d.xpos[b] + d.xmat[b].reshape(3, 3).dot(self._push_point)
+        return np.concatenate(((d.time,), d.qpos, d.subtree_com[1], d.subtree_linvel[1], d.xpos[l], d.xpos[r],
+                               d.xmat[l], d.xmat[r], d.sensordata[a : a + 12], d.xmat[self._trunk_body, 8:],
+                               push_p))
+
+    def fall_state(self, row: np.ndarray) -> tuple[float, float, list[int]]:
+        """Trunk tilt (rad, trunk z against world z) and CoM height (m) of a :meth:`sample` row, and
+        the bodies other than the feet touching the ground now."""
+        nq = self.model.nq
+        return (math.acos(max(-1.0, min(1.0, float(row[nq + 43])))), float(row[nq + 3]),
+                self.non_foot_contacts())
+
+    def truth_series(self, rows) -> dict:
+        """The truth of K :meth:`sample` rows: ``t`` (K,), ``qpos`` (K, nq), ``com``, ``com_vel``
+        (K, 3); ``feet_pos`` (K, 2, 3) and ``feet_R`` (K, 2, 3, 3) of the left and right sole frames;
+        ``tilt`` (K,) of the trunk; ``fz`` (K, 2) normal forces (N, >= 0); ``cop`` (K, 2) of the
+        true sole wrenches on the plane of the loaded soles (nan when no sole carries 1 N);
+        ``push_point`` (K, 3), where the push applies (zeros without one)."""
+        X = np.asarray(rows, dtype=float).reshape(len(rows), -1)
+        K, nq = len(X), self.model.nq
+        o = 1 + nq
+        com, vel = X[:, o : o + 3], X[:, o + 3 : o + 6]
+        pos = X[:, o + 6 : o + 12].reshape(K, 2, 3)
+        R = X[:, o + 12 : o + 30].reshape(K, 2, 3, 3)
+        ft = X[:, o + 30 : o + 42].reshape(K, 2, 6)  # per sole: force, torque (sole frame, minus the reaction)
+        f = -np.einsum("ksij,ksj->ksi", R, ft[:, :, :3])  # the ground's reaction on each sole, world
+        tau = -np.einsum("ksij,ksj->ksi", R, ft[:, :, 3:])
+        loaded = f[:, :, 2] > 1.0
+        F = np.where(loaded[:, :, None], f, 0.0).sum(axis=1)
+        n = np.where(loaded[:, :, None], np.cross(pos, f) + tau, 0.0).sum(axis=1)
+        zs = np.where(loaded, f[:, :, 2] * pos[:, :, 2], 0.0).sum(axis=1)
+        ok = F[:, 2] > 1.0
+        Fz = np.where(ok, F[:, 2], 1.0)
+        z0 = zs / Fz
+        cop = np.stack([(z0 * F[:, 0] - n[:, 1]) / Fz, (n[:, 0] + z0 * F[:, 1]) / Fz], axis=1)
+        cop[~ok] = np.nan
+        return {"t": X[:, 0], "qpos": X[:, 1:o], "com": com, "com_vel": vel, "feet_pos": pos, "feet_R": R,
+                "tilt": np.arccos(np.clip(X[:, o + 42], -1.0, 1.0)), "fz": np.maximum(f[:, :, 2], 0.0),
+                "cop": cop, "push_point": X[:, o + 43 : o + 46]}
+
     def truth(self) -> Truth:
-        m, d = self.model, self.data
-        com = d.subtree_com[1].copy()
-        mujoco.mj_subtreeVel(m, d)
-        cvel = d.subtree_linvel[1].copy()  # CoM velocity of the whole robot
-        tilt = math.acos(max(-1.0, min(1.0, float(d.xmat[self._trunk_body, 8]))))  # trunk z . world z
-        feet, fz = {}, {}
-        # CoP of the true sole wrenches, on the plane of the loaded soles (Python floats: 3-vectors)
-        Fx = Fy = Fz = nx = ny = zsum = 0.0
-        ft = d.sensordata[self._ft_idx].tolist()
-        for i, (side, b) in enumerate(zip(SIDES, self._sole_ids)):
-            o = d.xpos[b].copy()
-            R = d.xmat[b].reshape(3, 3).copy()
-            feet[side] = (o, R)
-            r00, r01, r02, r10, r11, r12, r20, r21, r22 = d.xmat[b].tolist()
-            ox, oy, oz = o.tolist()
-            a0, a1, a2, t0, t1, t2 = ft[6 * i : 6 * i + 6]  # readings: minus the reaction, sole frame
-            f0 = -(r00 * a0 + r01 * a1 + r02 * a2)
-            f1 = -(r10 * a0 + r11 * a1 + r12 * a2)
-            f2 = -(r20 * a0 + r21 * a1 + r22 * a2)
-            fz[side] = max(f2, 0.0)
-            if f2 > 1.0:
-                Fx, Fy, Fz = Fx + f0, Fy + f1, Fz + f2
-                nx += (oy * f2 - oz * f1) - (r00 * t0 + r01 * t1 + r02 * t2)
-                ny += (oz * f0 - ox * f2) - (r10 * t0 + r11 * t1 + r12 * t2)
-                zsum += f2 * oz
-        if Fz > 1.0:
-            z0 = zsum / Fz
-            cop = np.array(((z0 * Fx - ny) / Fz, (nx + z0 * Fy) / Fz))
-        else:
-            cop = np.full(2, np.nan)
-        return Truth(d.time, d.qpos.copy(), com, cvel, cop, tilt, feet, fz, self.non_foot_contacts())
+        """The truth now: one :meth:`sample` through :meth:`truth_series`, and the fall state."""
+        row = self.sample()
+        s = {k: a[0] for k, a in self.truth_series([row]).items()}
+        tilt, _, touching = self.fall_state(row)
+        feet = {side: (s["feet_pos"][i], s["feet_R"][i]) for i, side in enumerate(SIDES)}
+        fz = {side: float(s["fz"][i]) for i, side in enumerate(SIDES)}
+        return Truth(float(s["t"]), s["qpos"], s["com"], s["com_vel"], s["cop"], tilt, feet, fz, touching)
 
     def non_foot_contacts(self) -> list[int]:
         """Bodies other than the feet touching the ground (vectorised over the contact list)."""

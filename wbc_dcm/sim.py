@@ -85,13 +85,10 @@ def simulate(
     n_sub = int(round(sc.controller.dt / sc.sim.dt))
     truth0 = plant.truth()
     z0 = truth0.com[2]
-    keys = ("t", "qpos", "com", "com_vel", "dcm", "dcm_est", "dcm_ref", "cop", "cop_ref", "cop_cmd", "cop_meas",
-            "com_ref", "com_est", "tilt", "fz", "feet_pos", "feet_yaw", "support", "push_active", "push_point_world")
-    rows: list = []
-    zero3 = np.zeros(3)
-    touchdowns = []
-    prev_contact = {s: truth0.fz[s] > 20.0 for s in truth0.fz}
-    lift_t = {s: 0.0 for s in truth0.fz}
+    # per tick: the plant's state sample (the truth is rebuilt from it after the run: see
+    # MujocoPlant.truth_series) and what the controller decided
+    samples: list = []
+    decided: list = []
     bar = Progress(T_end, progress)
     fell, fall_time, fall_reason = False, None, ""
     error, stop_time = None, None
@@ -99,7 +96,6 @@ def simulate(
     next_frame = 0.0
     push_since_frame = False
     w = ctrl.omega
-    push_body = plant.push_body
     sole = np.asarray(spec.sole_size, dtype=float)
     joint_names = np.array(plant.mj.joint_names)
     nan_support = np.full((8, 2), np.nan)
@@ -112,62 +108,40 @@ def simulate(
             meas = plant.measure()
             out = ctrl.step(meas)
             plant.step(out.ctrl, n_sub)
-            tr = plant.truth()
-            dcm_true = tr.com[:2] + tr.com_vel[:2] / w
+            smp = plant.sample()
+            t = float(smp[0])
+            samples.append(smp)  # the truth (CoM, feet, CoP, ...) is made of these after the run
             sup = nan_support.copy()
             sup[: len(out.support)] = out.support
-            (pl, Rl), (pr, Rr) = tr.feet["left_foot"], tr.feet["right_foot"]
-            feet_pos = np.array((pl, pr))
-            feet_yaw = [math.atan2(Rl[1, 0], Rl[0, 0]), math.atan2(Rr[1, 0], Rr[0, 0])]
-            # pushed during any physics step of this tick (steps at tr.t - (j + 1/2) dt, j < n_sub)
-            pushing = push_on and any(push_t0 <= tr.t - (j + 0.5) * dt_sim < push_t1 for j in range(n_sub))
+            # pushed during any physics step of this tick (steps at t - (j + 1/2) dt, j < n_sub)
+            pushing = push_on and any(push_t0 <= t - (j + 0.5) * dt_sim < push_t1 for j in range(n_sub))
             push_since_frame = push_since_frame or pushing
-            row = (tr.t, tr.qpos, tr.com, tr.com_vel, dcm_true, out.dcm_est, out.dcm_ref, tr.cop, out.cop_ref,
-                   out.cop_cmd, out.cop_meas, out.com_ref, out.com_est, tr.tilt,
-                   (tr.fz["left_foot"], tr.fz["right_foot"]), feet_pos, feet_yaw, sup, pushing,
-                   _push_point(plant, sc) if push_body >= 0 else zero3)
-            rows.append(row)  # in the order of ``keys``; columns become the log arrays at the end
-            for s in tr.fz:  # a touchdown: > 20 N after at least 0.1 s in the air (no bounce counted)
-                c = tr.fz[s] > 20.0
-                if not c and prev_contact[s]:
-                    lift_t[s] = tr.t
-                if c and not prev_contact[s] and tr.t - lift_t[s] >= 0.1:
-                    touchdowns.append([tr.t, *tr.feet[s][0]])
-                prev_contact[s] = c
-            if on_frame is not None and tr.t >= next_frame:
+            if on_frame is not None and t >= next_frame:
                 next_frame += frame_period
-                frame = dict(zip(keys, row))
-                frame["push_active"] = push_since_frame  # a 10 ms push falls between 30 Hz frames
+                on_frame(_frame(plant.truth(), smp[-3:], out, w, push_since_frame, sc, ctrl, joint_names, sole))
                 push_since_frame = False
-                frame.update(
-                    joint_names=joint_names,
-                    support=np.asarray(out.support),
-                    footsteps_planned=ctrl.footstep_table(),
-                    footsteps_executed=_executed(ctrl),
-                    push_force=np.asarray(sc.push.force, dtype=float) if frame["push_active"] else np.zeros(3),
-                    push_point=frame["push_point_world"],
-                    sole_size=sole,
-                )
-                on_frame(frame)
+            tilt, com_z, touching = plant.fall_state(smp)
+            decided.append((out.dcm_est, out.dcm_ref, out.cop_ref, out.cop_cmd, out.cop_meas, out.com_ref,
+                            out.com_est, sup, pushing))
             reason = ""
-            if tr.tilt > FALL_TILT:
-                reason = f"trunk tilt {math.degrees(tr.tilt):.0f} deg"
-            elif tr.com[2] < FALL_HEIGHT * z0:
-                reason = f"CoM height {tr.com[2]:.2f} m < 75 % of {z0:.2f} m"
-            elif tr.non_foot_contacts:
-                reason = f"body {plant.model.body(tr.non_foot_contacts[0]).name} touched the ground"
+            if tilt > FALL_TILT:
+                reason = f"trunk tilt {math.degrees(tilt):.0f} deg"
+            elif com_z < FALL_HEIGHT * z0:
+                reason = f"CoM height {com_z:.2f} m < 75 % of {z0:.2f} m"
+            elif touching:
+                reason = f"body {plant.model.body(touching[0]).name} touched the ground"
             if reason:
-                fell, fall_time, fall_reason, stop_time = True, tr.t, reason, tr.t
+                fell, fall_time, fall_reason, stop_time = True, t, reason, t
                 break
-            bar.update(tr.t, f"steps {len(touchdowns)}")
+            bar.update(t, f"steps {len(ctrl.touchdowns)}")
     except WbcError as e:
         error = f"t={plant.t:.3f} s: {e}"
         stop_time = plant.t
     finally:
         bar.close()
-    wall = time.perf_counter() - wall0
-    arr = {k: np.array([r[i] for r in rows]) for i, k in enumerate(keys)}
-    arr["touchdowns"] = np.array(touchdowns).reshape(-1, 4)
+    arr = _log_arrays(plant, samples, decided, w)
+    wall = time.perf_counter() - wall0  # the truth's reconstruction included
+    arr["touchdowns"] = _touchdowns(arr, {s: truth0.fz[s] > 20.0 for s in ("left_foot", "right_foot")})
     from .plan_export import footstep_array
 
     arr["footsteps_nominal"] = footstep_array(ctrl.gait)
@@ -195,16 +169,73 @@ def simulate(
     return RunResult(arr, summary, gait=ctrl.gait, terrain=terrain, extras={"controller": ctrl})
 
 
+_DECIDED = ("dcm_est", "dcm_ref", "cop_ref", "cop_cmd", "cop_meas", "com_ref", "com_est", "support", "push_active")
+
+
+def _log_arrays(plant, samples: list, decided: list, w: float) -> dict:
+    """The per-tick log: the plant's samples turned into the truth, beside the controller's outputs."""
+    if samples:
+        tr = plant.truth_series(samples)
+    else:
+        nq = plant.model.nq
+        tr = {"t": np.empty(0), "qpos": np.empty((0, nq)), "com": np.empty((0, 3)), "com_vel": np.empty((0, 3)),
+              "feet_pos": np.empty((0, 2, 3)), "feet_R": np.empty((0, 2, 3, 3)), "fz": np.empty((0, 2)),
+              "tilt": np.empty(0),
+              "cop": np.empty((0, 2)), "push_point": np.empty((0, 3))}
+    arr = {k: tr[k] for k in ("t", "qpos", "com", "com_vel", "cop", "tilt", "fz", "feet_pos")}
+    arr.update(dcm=tr["com"][:, :2] + tr["com_vel"][:, :2] / w,
+               feet_yaw=np.arctan2(tr["feet_R"][:, :, 1, 0], tr["feet_R"][:, :, 0, 0]),
+               push_point_world=tr["push_point"])
+    for i, k in enumerate(_DECIDED):
+        arr[k] = np.array([row[i] for row in decided])
+    return arr
+
+
+def _touchdowns(log: dict, contact0: dict) -> np.ndarray:
+    """(N, 4): time and the true sole-centre x, y, z of each touchdown: a sole over 20 N after at
+    least 0.1 s under it (no bounce counted); ``contact0``: side -> in contact at t = 0."""
+    out = []
+    for i, side in enumerate(("left_foot", "right_foot")):
+        prev, lift = contact0[side], 0.0
+        for t, fz, p in zip(log["t"].tolist(), log["fz"][:, i].tolist(), log["feet_pos"][:, i]):
+            c = fz > 20.0
+            if not c and prev:
+                lift = t
+            if c and not prev and t - lift >= 0.1:
+                out.append([t, *p.tolist()])
+            prev = c
+    out.sort()
+    return np.array(out, dtype=float).reshape(-1, 4)
+
+
+def _frame(tr, push_point, out, w: float, pushed: bool, sc, ctrl, joint_names, sole) -> dict:
+    """One viewer frame: the truth now and what the controller decided (see viz.viewer)."""
+    sup = np.full((8, 2), np.nan)
+    sup[: len(out.support)] = out.support
+    feet_pos = np.array([tr.feet[s][0] for s in ("left_foot", "right_foot")])
+    feet_yaw = [math.atan2(R[1, 0], R[0, 0]) for R in (tr.feet[s][1] for s in ("left_foot", "right_foot"))]
+    frame = {"t": tr.t, "qpos": tr.qpos, "com": tr.com, "com_vel": tr.com_vel, "dcm": tr.com[:2] + tr.com_vel[:2] / w,
+             "dcm_est": out.dcm_est, "dcm_ref": out.dcm_ref, "cop": tr.cop, "cop_ref": out.cop_ref,
+             "cop_cmd": out.cop_cmd, "cop_meas": out.cop_meas, "com_ref": out.com_ref, "com_est": out.com_est,
+             "tilt": tr.tilt, "fz": [tr.fz["left_foot"], tr.fz["right_foot"]], "feet_pos": feet_pos,
+             "feet_yaw": feet_yaw, "support": np.asarray(out.support),
+             # a 10 ms push falls between 30 Hz frames: pushed at any tick since the last frame
+             "push_active": pushed, "push_point_world": push_point}
+    frame.update(
+        joint_names=joint_names,
+        footsteps_planned=ctrl.footstep_table(),
+        footsteps_executed=_executed(ctrl),
+        push_force=np.asarray(sc.push.force, dtype=float) if pushed else np.zeros(3),
+        push_point=push_point,
+        sole_size=sole,
+    )
+    return frame
+
+
 def _executed(ctrl) -> np.ndarray:
     """(n, 5): side (0 left, 1 right), time, x, y, z of each touchdown as the controller measured it."""
     rows = [[0.0 if s == "left" else 1.0, t, *p] for t, s, p in ctrl.touchdowns]
     return np.array(rows, dtype=float).reshape(-1, 5)
-
-
-def _push_point(plant, sc) -> np.ndarray:
-    d = plant.data
-    b = plant.push_body
-    return d.xpos[b] + d.xmat[b].reshape(3, 3) @ np.asarray(sc.push.point, dtype=float)
 
 
 def cop_metrics(log: dict, sole_size) -> tuple[float, float]:
