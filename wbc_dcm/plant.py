@@ -108,7 +108,9 @@ class MujocoPlant:
                                        noise.force, noise.torque, noise.force, noise.torque],
                                       [12, 3, 3, 3, 3, 3, 3, 3])
         self._noise_scale = np.concatenate([self._noise_scale, np.zeros(3)])  # 3 spare draws a tick (the stream of earlier versions)
-        self._noise = np.empty((0, 36))
+        self._noise = np.empty((0, 30))
+        self._add_idx = np.r_[0:12, 15:33]  # the additive noises of a 36-draw (see measure)
+        self._bias = np.concatenate((np.zeros(12), self.gyro_bias, self.acc_bias, np.zeros(12)))
         self._noise_i = 0
         self._trunk_body = self.mj.frame_body_ids["trunk"]
         self._zero3 = np.zeros(3)
@@ -188,24 +190,27 @@ class MujocoPlant:
 
     # -- what the controller sees ----------------------------------------------------------
     def measure(self) -> Measurement:
-        d, nz = self.data, self.noise
+        d = self.data
         sd = d.sensordata
         # 36 standard normals a tick: 12 encoders, 3 orientation, 3 gyro, 3 accel, 2 x (3 force +
-        # 3 torque), 3 spare; drawn 256 ticks at a time (the same stream as one draw a tick)
+        # 3 torque), 3 spare; drawn 256 ticks at a time (the same stream as one draw a tick). The
+        # additive ones are reordered once per block to match the reading vector below.
         if self._noise_i >= len(self._noise):
-            self._noise = self.rng.standard_normal((256, 36)) * self._noise_scale
+            block = self.rng.standard_normal((256, 36)) * self._noise_scale
+            self._noise = block[:, self._add_idx]
+            self._noise_rot = block[:, 12:15]
             self._noise_i = 0
-        e = self._noise[self._noise_i]
+        i = self._noise_i
         self._noise_i += 1
-        q = d.qpos[self.qadr] + e[:12]
         s = self._s
-        quat = _quat_mul(sd[s["imu_quat"]], _small_rotation(e[12:15]))
-        gyro = sd[s["imu_gyro"]] + self.gyro_bias + e[15:18]
-        acc = sd[s["imu_acc"]] + self.acc_bias + e[18:21]
-        ft = sd[self._ft_idx] + e[21:33]
-        force = {"left_foot": ft[0:3], "right_foot": ft[6:9]}
-        torque = {"left_foot": ft[3:6], "right_foot": ft[9:12]}
-        return Measurement(d.time, q, quat, gyro, acc, force, torque)
+        # readings: 12 encoders, gyro, accelerometer, 2 x (sole force, torque); biases then noise
+        v = np.concatenate((d.qpos[self.qadr], sd[s["imu_gyro"]], sd[s["imu_acc"]], sd[self._ft_adr : self._ft_adr + 12]))
+        v += self._bias
+        v += self._noise[i]
+        quat = _quat_mul(sd[s["imu_quat"]], _small_rotation(self._noise_rot[i]))
+        force = {"left_foot": v[18:21], "right_foot": v[24:27]}
+        torque = {"left_foot": v[21:24], "right_foot": v[27:30]}
+        return Measurement(d.time, v[:12], quat, v[12:15], v[15:18], force, torque)
 
     # -- the truth, for the runner ----------------------------------------------------------
     # Per control tick the runner keeps only :meth:`sample` (copies of the MuJoCo arrays the truth
