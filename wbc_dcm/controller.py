@@ -214,9 +214,15 @@ class WalkingController:
             self._T_cache[i] = T
         return T.copy()
 
-    def _footsteps_changed(self) -> None:
+    def _footsteps_changed(self, timing: bool = True) -> None:
+        """Footsteps moved (and, with ``timing``, their contact times changed): drop the cached
+        poses and polygons. Without a timing change the events and contact sets stay."""
         self._T_cache.clear()
-        self._build_support_timeline()
+        if timing:
+            self._build_support_timeline()
+        else:
+            self._seg_v = [None] * len(self._seg_t)
+            self._horizon_cache = None
 
     def _fit_terrain(self, first: int) -> None:
         """Known terrain: height and sole tilt of footsteps ``first ..`` from the map (the only truth
@@ -560,7 +566,7 @@ class WalkingController:
         if float(err @ err) > 1e-6:  # > 1 mm
             self.fs_pos[dst:, :2] += err
             self._fit_terrain(dst)
-            self._footsteps_changed()
+            self._footsteps_changed(timing=False)
             self._settle_moved = True
         if t >= t_end:
             self._settle = None
