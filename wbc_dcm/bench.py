@@ -125,7 +125,7 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
         orig_plant_init(self, *a, **k)
         timers["physics_call"] = _Timer(self, "step")
         timers["measure"] = _Timer(self, "measure")
-        timers["truth"] = _Timer(self, "truth")
+        timers["sample"] = _Timer(self, "sample")  # the runner's per-tick state row (the truth is built after the run)
 
     WalkingController.__init__, MujocoPlant.__init__ = ctrl_init, plant_init
     try:
@@ -169,7 +169,7 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
         "physics_us": timers["physics_call"].us / n_sub,
         "controller_us": timers["controller"].us,  # a whole WalkingController.step (the above included)
         "measure_us": timers["measure"].us,
-        "truth_us": timers["truth"].us,
+        "sample_us": timers["sample"].us,
         "tick_us": res.summary["wall_time"] / max(timers["controller"].calls, 1) * 1e6,  # control period, all in
         "step_adapt_us": adapt.us if adapt is not None and adapt.calls else None,
         "loop_rtf": res.summary["real_time_factor"],
