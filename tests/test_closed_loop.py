@@ -117,3 +117,53 @@ def test_weight_tuning_changes_the_mpc_weights_within_bounds():
     assert 0.1 <= q <= 100.0 and 0.01 <= s <= 10.0
     assert (ctrl.mpc.q, ctrl.mpc.s) == (q, s)
     assert not res.summary["fell"] and res.summary["error"] is None
+
+
+def test_true_cop_matches_the_contact_forces():
+    """The logged true CoP (sole force-torque sensors, MujocoPlant.truth_series) equals the CoP of
+    MuJoCo's contact forces on the flat floor, in double and in single support."""
+    import mujoco
+
+    from wbc_dcm.controller import WalkingController
+    from wbc_dcm.plant import MujocoPlant
+
+    sc = load_scenario("flat")
+    spec = load_robot("biped12")
+    ctrl = WalkingController(sc, spec)
+    plant = MujocoPlant(spec, sc.noise, np.random.default_rng(0))
+    plant.reset(plant.mj.joint_map(ctrl.robot.model).pin_q_to_mj_qpos(ctrl.initial_q()))
+    plant.settle(0.3)
+    checked = 0
+    for k in range(400):  # standing, then the first weight shift and lift-off under the controller
+        out = ctrl.step(plant.measure())
+        plant.step(out.ctrl, 5)
+        if k % 40:
+            continue
+        m, d = plant.model, plant.data
+        fn, pos = [], []
+        f6 = np.zeros(6)
+        for i in range(d.ncon):
+            mujoco.mj_contactForce(m, d, i, f6)
+            fn.append(f6[0])
+            pos.append(d.contact.pos[i][:2])
+        ref = np.average(np.array(pos), axis=0, weights=np.array(fn))
+        cop = plant.truth_series([plant.sample()])["cop"][0]
+        assert np.linalg.norm(cop - ref) < 2e-3, (k, cop, ref)
+        checked += 1
+    assert checked == 10
+
+
+def test_zmp_mpc_baseline_runs_in_the_same_loop():
+    """controller.mpc.kind = "zmp" swaps the DCM-MPC for the cart-table ZMP MPC (paper Fig. 10)."""
+    base = ["gait.n_steps=4", "duration=5"]
+    z = simulate(load_scenario("flat", base + ['controller.mpc.kind="zmp"']), load_robot("biped12"))
+    d = simulate(load_scenario("flat", base), load_robot("biped12"))
+    assert not z.summary["fell"], z.summary["fall_reason"]
+    ctrl = z.extras["controller"]
+    assert ctrl.zmp is not None and d.extras["controller"].zmp is None
+    assert z.summary["max_dcm_error"] < 0.08
+    # its own command, continuous between its solves (every 4th tick, state integrated between)
+    assert not np.allclose(z.log["cop_cmd"], d.log["cop_cmd"], atol=1e-4)
+    assert np.abs(np.diff(z.log["cop_cmd"], axis=0)).max() < 0.02
+    code, _, err = run_cli("run", "flat", "--set", 'controller.mpc.kind="lqr"', "--duration", "1")
+    assert code == 2 and "controller.mpc.kind" in err

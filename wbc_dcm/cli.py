@@ -285,6 +285,17 @@ def cmd_study(args) -> int:
         for r in data["table"]:
             print(f"{r['direction']:>4} {r['phase']:5.2f} {r['with_adaptation']:6.0f} {r['without_adaptation']:6.0f} "
                   f"{r['lipm_zero_step']:11.1f} {r['lipm_one_step']:11.1f}")
+    elif args.name == "mpc":
+        data = studies.mpc_comparison(workers=args.workers)
+        print(f"DCM-MPC against the ZMP MPC baseline (flat: mean over seeds {data['seeds']}; push map: mid right support)")
+        print(f"{'mpc':>4} {'flat max DCM err':>16} {'rms':>6} {'CoP centre-line':>15} {'falls':>5} {'RTF':>5}   "
+              "push map adapt / fixed (N s): +y -y +x -x")
+        for k in ("dcm", "zmp"):
+            f = data[k]["flat"]
+            pm = {r["direction"]: r for r in data[k]["push_map"]}
+            cells = "  ".join(f"{pm[d]['with_adaptation']:.0f}/{pm[d]['without_adaptation']:.0f}" for d in ("+y", "-y", "+x", "-x"))
+            print(f"{k:>4} {f['max_dcm_error'] * 100:13.1f} cm {f['rms_dcm_error'] * 100:3.1f} cm "
+                  f"{f['cop_centerline_dev'] * 1000:12.1f} mm {f['fell']:5d} {f['real_time_factor']:5.1f}   {cells}")
     elif args.name == "ekf":
         data = studies.ekf_comparison(workers=args.workers)
         for k in ("ekf", "raw"):
@@ -302,11 +313,11 @@ def cmd_study(args) -> int:
 def _register_study(sub) -> None:
     p = _subcommand(
         sub, "study", cmd_study,
-        help="parameter studies: push-recovery map, EKF on/off, terrain seeds (many runs, in parallel)",
+        help="parameter studies: push-recovery map, EKF on/off, DCM- vs ZMP-MPC, terrain seeds (many runs, in parallel)",
         description="Run a study of many closed-loop simulations and print / save its table.",
-        epilog="examples:\n  wbc-dcm study push-map\n  wbc-dcm study ekf\n  wbc-dcm study terrain",
+        epilog="examples:\n  wbc-dcm study push-map\n  wbc-dcm study ekf\n  wbc-dcm study mpc\n  wbc-dcm study terrain",
     )
-    p.add_argument("name", choices=["push-map", "ekf", "terrain"])
+    p.add_argument("name", choices=["push-map", "ekf", "mpc", "terrain"])
     p.add_argument("--robot", help="robot (push-map only; default biped12)")
     p.add_argument("--out", default="runs/studies", help="folder for the JSON result (default runs/studies)")
     p.add_argument("--workers", type=int, help="parallel processes (default: one per core)")

@@ -8,6 +8,8 @@ One :meth:`WalkingController.step` per control period (``controller.dt``):
 2. Estimator: :class:`~wbc_dcm.ekf.DcmEkf` (``controller.ekf = true``) or the raw estimator.
 3. :class:`~wbc_dcm.mpc.DcmMpc` tracks the DCM reference of :mod:`wbc_dcm.dcm_planner` over a
    receding horizon with the CoP constrained to the support polygon of each stage (SSP and DSP).
+   ``controller.mpc.kind = "zmp"`` puts the paper's baseline, the cart-table ZMP MPC of
+   :mod:`wbc_dcm.zmp_mpc`, in its place (:meth:`WalkingController._zmp_cop`).
 4. CoP realisation. A kinematic task stack on position servos cannot command a CoP; the real CoP
    follows from where the CoM reference sits relative to the body, through a lightly damped servo
    compliance. We keep the nominal (stable) LIPM CoM reference of the plan and command
@@ -46,6 +48,7 @@ from .footsteps import GaitPlan, plan_footsteps
 from .lipm import GRAVITY, omega as lipm_omega, padded_halfspaces, support_polygon
 from .errors import SolverError
 from .mpc import DcmMpc
+from .zmp_mpc import ZmpMpc
 from .step_adaptation import StepAdapter, needs_adaptation
 from .robot import RobotSpec, build_placo
 from .sensors import Measurement, SensorProcessor
@@ -150,6 +153,12 @@ class WalkingController:
         m = cfg.mpc
         # solved every control tick (faster than its stage period): warm start unshifted
         self.mpc = DcmMpc(self.omega, m.dt, m.horizon, q=m.q, s=m.s, warm_start_shift=1 if cfg.dt >= m.dt else 0)
+        # the baseline of the paper's Figure 10: a cart-table ZMP MPC in the DCM-MPC's place
+        self.zmp = ZmpMpc(self.omega, m.dt, m.zmp_horizon) if m.kind == "zmp" else None
+        self._zmp_every = max(1, round(m.dt / cfg.dt))  # solved once per stage, integrated in between
+        self._zmp_state = None  # (t0, s0 (3, 2), first jerk (2,)) of the last ZMP MPC solve
+        if self.zmp is not None:
+            self._tk_zmp = m.dt * np.arange(1, m.zmp_horizon + 1)
         # the trunk IMU's acceleration is a poor proxy of the CoM's on stiff servos (joint-target
         # jolts shake the trunk): a loose accelerometer noise keeps it from driving the estimate
         self.est = DcmEkf(cfg.dt, sigma_acc=self.EKF_SIGMA_ACC) if cfg.ekf else RawEstimator(cfg.dt)
@@ -415,8 +424,11 @@ class WalkingController:
                     self.mpc.set_weights(q=q_w, s=s_w)
                 self._tune_e0 = e_now
         seg, A_h, b_h = self._horizon_polygons(tk[:N])
-        sol = self.mpc.solve(xi, xi_ref, cop_ref[:N], A_h, b_h)
-        p_cmd = sol.cop[0]
+        if self.zmp is None:
+            sol = self.mpc.solve(xi, xi_ref, cop_ref[:N], A_h, b_h)
+            p_cmd, status = sol.cop[0], sol.status
+        else:
+            p_cmd, status = self._zmp_cop(t, e)
         self.cop_cmd = p_cmd
         # --- 5. CoM reference with the CoP-realising offset
         c_ref, _ = self.plan.com(t)
@@ -457,8 +469,44 @@ class WalkingController:
             com_est=e.com.copy(),
             support=self._seg_v[int(seg[0])],
             swing_side=swing_side,
-            mpc_status=sol.status,
+            mpc_status=status,
         )
+
+    def _zmp_cop(self, t: float, e) -> tuple[np.ndarray, str]:
+        """The ZMP baseline's CoP command now (``controller.mpc.kind = "zmp"``).
+
+        Once per stage the cart-table MPC (:mod:`wbc_dcm.zmp_mpc`) is solved from the estimated CoM
+        position and velocity and its own CoM acceleration (preview control keeps the acceleration
+        as internal state), tracking the plan's CoP over ``zmp_horizon`` stages within the same
+        support polygons; in between its state is integrated under the first jerk. The command is
+        the cart-table ZMP ``c - c_ddot / omega^2`` of that state, realised like the DCM-MPC's CoP.
+        """
+        w2 = self.omega**2
+        st = self._zmp_state
+        if st is None or self.tick % self._zmp_every == 0:
+            c, v = e.com[:2], e.com_vel[:2]
+            if st is None:
+                a = w2 * (c - self.cop_cmd)  # the LIPM acceleration under the last CoP
+            else:
+                a = self._zmp_integrate(t)[2]
+            tz = self._tk_zmp + t
+            xi_z, xid_z = self.plan.dcm(tz)
+            ref = xi_z - xid_z / self.omega
+            seg = self._support_at(tz)  # z_{k+1}, at t + (k + 1) T, in the polygon of that time
+            A, b = self._seg_A[seg], self._seg_b[seg]
+            s0 = np.array([c, v, a])
+            sol = self.zmp.solve(s0, ref, A, b)
+            self._zmp_state = st = (t, s0, sol.first_jerk)
+            self._zmp_status = sol.status
+        c, _, a = self._zmp_integrate(t)
+        return c - a / w2, self._zmp_status
+
+    def _zmp_integrate(self, t: float) -> np.ndarray:
+        """(c, cdot, cddot) (3, 2) of the last ZMP MPC solve's state at ``t`` under its first jerk."""
+        t0, s0, j = self._zmp_state
+        h = t - t0
+        c, v, a = s0
+        return np.array([c + v * h + a * (h * h / 2) + j * (h**3 / 6), v + a * h + j * (h * h / 2), a + j * h])
 
     def _dcm_escaping(self, t: float) -> bool:
         """In double support after a swing: the estimated DCM has left the support polygon by more

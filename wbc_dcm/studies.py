@@ -1,4 +1,5 @@
-"""Parameter studies behind the paper's comparisons: push-recovery map, EKF on/off, terrain seeds.
+"""Parameter studies behind the paper's comparisons: push-recovery map, EKF on/off, DCM-MPC against
+the ZMP MPC baseline, terrain seeds.
 
 Each study runs many closed-loop simulations (in parallel processes, one core each) and returns
 plain dicts; ``wbc-dcm study NAME`` prints them and writes ``study.json`` (+ a plot).
@@ -92,8 +93,9 @@ def capturability(robot, direction: tuple, phase: float, sc=None) -> dict:
 
 
 def push_map(robot_name: str = "biped12", phases=(0.25, 0.5, 0.75), directions=None, ladder=LADDER,
-             settle: float = 4.0, workers: int | None = None) -> dict:
-    """Largest recovered impulse per direction, phase and adaptation setting (see module docstring)."""
+             settle: float = 4.0, workers: int | None = None, overrides=()) -> dict:
+    """Largest recovered impulse per direction, phase and adaptation setting (see module docstring);
+    ``overrides``: extra ``key=value`` settings of every run."""
     from .config import load_scenario
     from .robot import load_robot
 
@@ -117,7 +119,7 @@ def push_map(robot_name: str = "biped12", phases=(0.25, 0.5, 0.75), directions=N
             t = _push_time(gait, ph)
             F = J / sc.push.duration
             ov = [f"push.time={t}", f"push.force=[{F * d[0]}, {F * d[1]}, 0.0]", f"duration={t + settle}",
-                  f"controller.step_adaptation={'true' if adapt else 'false'}"]
+                  f"controller.step_adaptation={'true' if adapt else 'false'}", *overrides]
             jobs.append(("push", ov, robot_name))
             keys.append(c)
         for c, s in zip(keys, run_parallel(jobs, workers)):
@@ -136,6 +138,24 @@ def push_map(robot_name: str = "biped12", phases=(0.25, 0.5, 0.75), directions=N
                           "lipm_zero_step": round(cap["zero_step"], 1), "lipm_one_step": round(cap["one_step"], 1),
                           "push_time": round(cap["time"], 3)})
     return {"robot": robot_name, "ladder": list(ladder), "runs": runs, "table": table}
+
+
+def mpc_comparison(seeds=(0, 1, 2), workers: int | None = None) -> dict:
+    """The DCM-MPC against the cart-table ZMP MPC baseline (paper Figure 10), in the same loop: flat
+    walking over ``seeds`` (tracking, CoP) and the push map at mid right support (both adaptation
+    settings)."""
+    kinds = ("dcm", "zmp")
+    jobs = [("flat", [f"seed={s}", f'controller.mpc.kind="{k}"'], None) for k in kinds for s in seeds]
+    res = run_parallel(jobs, workers)
+    out: dict = {"seeds": list(seeds)}
+    for i, k in enumerate(kinds):
+        rows = res[i * len(seeds) : (i + 1) * len(seeds)]
+        flat = {m: float(np.mean([r[m] for r in rows])) for m in ("max_dcm_error", "rms_dcm_error", "rms_com_error",
+                                                                 "cop_centerline_dev", "real_time_factor")}
+        flat["fell"] = sum(bool(r["fell"] or r["error"]) for r in rows)
+        pm = push_map(phases=(0.5,), workers=workers, overrides=[f'controller.mpc.kind="{k}"'])
+        out[k] = {"flat": flat, "push_map": pm["table"], "runs": len(rows) + pm["runs"]}
+    return out
 
 
 def ekf_comparison(scenario: str = "flat", seeds=(0, 1, 2), workers: int | None = None) -> dict:
