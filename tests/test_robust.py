@@ -127,3 +127,16 @@ def test_short_terrain_walk_known_heights(biped):
     # the true soles came down on the ground where the map says
     for t, x, y, z in res.log["touchdowns"]:
         assert abs(z - float(ter.height_at(x, y))) < 0.012
+
+
+def test_push_map_stops_at_the_first_fall_and_passes_overrides():
+    """studies.push_map: the ladder stops at the first fall; ``overrides`` reach every run (here a
+    10x shorter push turns the 200 N s rung into 20 N s, which is recovered)."""
+    from wbc_dcm import studies
+
+    kw = dict(directions=["+y"], phases=(0.5,), ladder=(5, 200), settle=1.0, workers=2)
+    pm = studies.push_map(**kw)
+    (row,) = pm["table"]
+    assert row["with_adaptation"] == 5 and row["without_adaptation"] == 5 and pm["runs"] == 4
+    pm = studies.push_map(**kw, overrides=["push.duration=0.001"])
+    assert pm["table"][0]["with_adaptation"] == 200
