@@ -118,6 +118,11 @@ class MujocoPlant:
         if not np.array_equal(self._ft_idx, np.arange(self._ft_adr, self._ft_adr + 12)):
             raise ConfigError(f"{spec.name}: sole force/torque sensors are not contiguous in sensordata")
         self._push_point = np.asarray(self.push.point, dtype=float) if self.push is not None else None
+        # the fields of a sample() row, in order, and their slices
+        sizes = {"t": 1, "qpos": self.model.nq, "com": 3, "com_vel": 3, "feet_pos": 6, "feet_R": 18, "ft": 12,
+                 "trunk_zz": 1, "push_point": 3}
+        ends = np.cumsum(list(sizes.values())).tolist()
+        self._row = {k: slice(e - n, e) for (k, n), e in zip(sizes.items(), ends)}
         self._sole_ids = [self.mj.frame_body_ids[s] for s in SIDES]
         # geoms whose contact with the floor is a fall (every colliding geom not on a foot)
         self._fall_geoms = frozenset(np.nonzero(~self._foot_or_world[self.model.geom_bodyid])[0].tolist())
@@ -219,9 +224,9 @@ class MujocoPlant:
     # Kinematic quantities are those of the last physics step's forward pass (MuJoCo computes them
     # before integrating), as the sole force-torque readings are.
     def sample(self) -> np.ndarray:
-        """One flat row (see :meth:`truth_series` for its fields): t, qpos, CoM, CoM velocity, sole
-        positions and rotations, the true sole force-torque readings, the trunk's z.z, the push
-        point."""
+        """One flat row, fields in the order of ``self._row``: t, qpos, CoM, CoM velocity, sole
+        positions (left, right) and rotations (row-major), the true sole force-torque readings
+        (left f, tau, right f, tau), the trunk's z.z (cosine of its tilt), the push point."""
         d = self.data
         mujoco.mj_subtreeVel(self.model, d)
         (l, r), a = self._sole_ids, self._ft_adr
@@ -236,8 +241,8 @@ class MujocoPlant:
     def fall_state(self, row: np.ndarray) -> tuple[float, float, list[int]]:
         """Trunk tilt (rad, trunk z against world z) and CoM height (m) of a :meth:`sample` row, and
         the bodies other than the feet touching the ground now."""
-        nq = self.model.nq
-        return (math.acos(max(-1.0, min(1.0, float(row[nq + 43])))), float(row[nq + 3]),
+        r = self._row
+        return (math.acos(max(-1.0, min(1.0, float(row[r["trunk_zz"].start])))), float(row[r["com"].stop - 1]),
                 self.non_foot_contacts())
 
     def truth_series(self, rows) -> dict:
@@ -247,12 +252,10 @@ class MujocoPlant:
         true sole wrenches on the plane of the loaded soles (nan when no sole carries 1 N);
         ``push_point`` (K, 3), where the push applies (zeros without one)."""
         X = np.asarray(rows, dtype=float).reshape(len(rows), -1)
-        K, nq = len(X), self.model.nq
-        o = 1 + nq
-        com, vel = X[:, o : o + 3], X[:, o + 3 : o + 6]
-        pos = X[:, o + 6 : o + 12].reshape(K, 2, 3)
-        R = X[:, o + 12 : o + 30].reshape(K, 2, 3, 3)
-        ft = X[:, o + 30 : o + 42].reshape(K, 2, 6)  # per sole: force, torque (sole frame, minus the reaction)
+        K, r = len(X), self._row
+        pos = X[:, r["feet_pos"]].reshape(K, 2, 3)
+        R = X[:, r["feet_R"]].reshape(K, 2, 3, 3)
+        ft = X[:, r["ft"]].reshape(K, 2, 6)  # per sole: force, torque (sole frame, minus the reaction)
         f = -np.einsum("ksij,ksj->ksi", R, ft[:, :, :3])  # the ground's reaction on each sole, world
         tau = -np.einsum("ksij,ksj->ksi", R, ft[:, :, 3:])
         loaded = f[:, :, 2] > 1.0
@@ -264,9 +267,9 @@ class MujocoPlant:
         z0 = zs / Fz
         cop = np.stack([(z0 * F[:, 0] - n[:, 1]) / Fz, (n[:, 0] + z0 * F[:, 1]) / Fz], axis=1)
         cop[~ok] = np.nan
-        return {"t": X[:, 0], "qpos": X[:, 1:o], "com": com, "com_vel": vel, "feet_pos": pos, "feet_R": R,
-                "tilt": np.arccos(np.clip(X[:, o + 42], -1.0, 1.0)), "fz": np.maximum(f[:, :, 2], 0.0),
-                "cop": cop, "push_point": X[:, o + 43 : o + 46]}
+        return {"t": X[:, 0], "qpos": X[:, r["qpos"]], "com": X[:, r["com"]], "com_vel": X[:, r["com_vel"]],
+                "feet_pos": pos, "feet_R": R, "tilt": np.arccos(np.clip(X[:, r["trunk_zz"].start], -1.0, 1.0)),
+                "fz": np.maximum(f[:, :, 2], 0.0), "cop": cop, "push_point": X[:, r["push_point"]]}
 
     def truth(self) -> Truth:
         """The truth now: one :meth:`sample` through :meth:`truth_series`, and the fall state."""

@@ -180,8 +180,7 @@ def _log_arrays(plant, samples: list, decided: list, w: float) -> dict:
         nq = plant.model.nq
         tr = {"t": np.empty(0), "qpos": np.empty((0, nq)), "com": np.empty((0, 3)), "com_vel": np.empty((0, 3)),
               "feet_pos": np.empty((0, 2, 3)), "feet_R": np.empty((0, 2, 3, 3)), "fz": np.empty((0, 2)),
-              "tilt": np.empty(0),
-              "cop": np.empty((0, 2)), "push_point": np.empty((0, 3))}
+              "tilt": np.empty(0), "cop": np.empty((0, 2)), "push_point": np.empty((0, 3))}
     arr = {k: tr[k] for k in ("t", "qpos", "com", "com_vel", "cop", "tilt", "fz", "feet_pos")}
     arr.update(dcm=tr["com"][:, :2] + tr["com_vel"][:, :2] / w,
                feet_yaw=np.arctan2(tr["feet_R"][:, :, 1, 0], tr["feet_R"][:, :, 0, 0]),
@@ -192,8 +191,8 @@ def _log_arrays(plant, samples: list, decided: list, w: float) -> dict:
 
 
 def _touchdowns(log: dict, contact0: dict) -> np.ndarray:
-    """(N, 4): time and the true sole-centre x, y, z of each touchdown: a sole over 20 N after at
-    least 0.1 s under it (no bounce counted); ``contact0``: side -> in contact at t = 0."""
+    """(N, 4): time and the true sole-centre x, y, z of each touchdown: a sole loaded over 20 N after
+    at least 0.1 s below that (no bounce counted); ``contact0``: side -> loaded at t = 0."""
     out = []
     for i, side in enumerate(("left_foot", "right_foot")):
         prev, lift = contact0[side], 0.0
@@ -210,8 +209,6 @@ def _touchdowns(log: dict, contact0: dict) -> np.ndarray:
 
 def _frame(tr, push_point, out, w: float, pushed: bool, sc, ctrl, joint_names, sole) -> dict:
     """One viewer frame: the truth now and what the controller decided (see viz.viewer)."""
-    sup = np.full((8, 2), np.nan)
-    sup[: len(out.support)] = out.support
     feet_pos = np.array([tr.feet[s][0] for s in ("left_foot", "right_foot")])
     feet_yaw = [math.atan2(R[1, 0], R[0, 0]) for R in (tr.feet[s][1] for s in ("left_foot", "right_foot"))]
     frame = {"t": tr.t, "qpos": tr.qpos, "com": tr.com, "com_vel": tr.com_vel, "dcm": tr.com[:2] + tr.com_vel[:2] / w,
