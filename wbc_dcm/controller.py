@@ -230,8 +230,7 @@ class WalkingController:
         if timing:
             self._build_support_timeline()
         else:
-            self._seg_v = [None] * len(self._seg_t)
-            self._horizon_cache = None
+            self._drop_polygons()
 
     def _fit_terrain(self, first: int) -> None:
         """Known terrain: height and sole tilt of footsteps ``first ..`` from the map (the only truth
@@ -278,7 +277,11 @@ class WalkingController:
         rows = self.mpc.n_poly_rows
         self._seg_A = np.empty((len(ev), rows, 2))
         self._seg_b = np.empty((len(ev), rows))
-        self._seg_v: list = [None] * len(ev)
+        self._drop_polygons()
+
+    def _drop_polygons(self) -> None:
+        """Forget every segment's polygon (rebuilt on the next look-up) and the horizon stacks."""
+        self._seg_v: list = [None] * len(self._seg_t)
         self._horizon_cache = None
 
     def _support_at(self, tk: np.ndarray) -> np.ndarray:

@@ -411,14 +411,8 @@ class _EvalTables:
         vy = (3 * a3y * tau + 2 * a2y) * tau + a1y + w * ey
         f = self.fade
         if f is not None:
-            t0, Tc, ox, oy = f[0], f[1], f[2], f[3]
-            u = t - t0
-            if not u > 0.0:
-                u = 0.0 if u <= 0.0 else u
-            sv = u / Tc
-            if sv > 1.0:
-                sv = 1.0
-            h = (2 * sv - 3) * sv * sv + 1
+            Tc, ox, oy = f[1], f[2], f[3]
+            u, sv, h = _fade_at(t, f[0], Tc)
             hd = (6 * sv * sv - 6 * sv) / Tc if u < Tc else 0.0
             x, y = x + h * ox, y + h * oy
             vx, vy = vx + hd * ox, vy + hd * oy
@@ -447,13 +441,7 @@ class _EvalTables:
         f = self.fade
         if f is not None:
             t0, Tc, ox, oy, a, g0, gT = f
-            u = t - t0
-            if not u > 0.0:
-                u = 0.0 if u <= 0.0 else u
-            sv = u / Tc
-            if sv > 1.0:
-                sv = 1.0
-            h = (2 * sv - 3) * sv * sv + 1
+            u, sv, h = _fade_at(t, t0, Tc)
             x, y = x + h * ox, y + h * oy
             if u < Tc:
                 g = (2 * sv - 3) * sv * sv + 1 - (6 * sv * sv - 6 * sv) / a + (12 * sv - 6) / a**2 - 12 / a**3
@@ -462,6 +450,18 @@ class _EvalTables:
                 g = gT * math.exp(-w * (u - Tc))
             cx, cy = cx + g * ox, cy + g * oy
         return cx, cy, w * (x - cx), w * (y - cy)
+
+
+def _fade_at(t: float, t0: float, Tc: float) -> tuple[float, float, float]:
+    """Scalar fade of a replan's offset: time since ``t0`` (>= 0; nan stays nan), its coordinate
+    ``sv = u / Tc`` clipped to 1, and ``h = 2 sv^3 - 3 sv^2 + 1`` (1 at t0, 0 from t0 + Tc)."""
+    u = t - t0
+    if not u > 0.0:
+        u = 0.0 if u <= 0.0 else u
+    sv = u / Tc
+    if sv > 1.0:
+        sv = 1.0
+    return u, sv, (2 * sv - 3) * sv * sv + 1
 
 
 def end_of_step_dcm(cops: np.ndarray, durations: np.ndarray, omega: float) -> np.ndarray:

@@ -367,10 +367,8 @@ class DcmEkf:
         dt, zg, g = self.dt, self.z_ground, self.g
         cx, cy, cz, vx, vy, vz, px, py = self.x.tolist()
         # predict (eq. 26): A at the prior, f(x)
+        w2 = self.omega2(cz)  # (raises below _MIN_HEIGHT)
         h = cz - zg
-        if not h > _MIN_HEIGHT:
-            raise StateError(f"ekf: CoM height above ground {h:.3f} m is not a walking state")
-        w2 = g / h
         dx, dy = cx - px, cy - py
         k = -w2 / h
         dzx, dzy = k * dx, k * dy
@@ -384,10 +382,8 @@ class DcmEkf:
             cx + vx * dt + 0.5 * ax * dt * dt, cy + vy * dt + 0.5 * ay * dt * dt, cz + vz * dt + 0.5 * az * dt * dt,
             vx + ax * dt, vy + ay * dt, vz + az * dt, px + alpha * (q0 - px), py + alpha * (q1 - py))
         # update (eq. 27): H and h at the prediction
+        w2 = self.omega2(cz)  # (raises below _MIN_HEIGHT)
         h = cz - zg
-        if not h > _MIN_HEIGHT:
-            raise StateError(f"ekf: CoM height above ground {h:.3f} m is not a walking state")
-        w2 = g / h
         dx, dy = cx - px, cy - py
         k = -w2 / h
         kx, ky = k * dx, k * dy

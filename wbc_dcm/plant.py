@@ -100,10 +100,7 @@ class MujocoPlant:
         self._foot_or_world = np.zeros(self.model.nbody, dtype=bool)
         self._foot_or_world[0] = True
         self._foot_or_world[list(self.mj.all_foot_body_ids)] = True
-        self._sole_bodies = {s: self.mj.frame_body_ids[s] for s in SIDES}
         sa = self.mj.sensor_adr
-        self._ft_idx = np.concatenate([np.arange(sa[f"{s}_{k}"][0], sa[f"{s}_{k}"][0] + 3)
-                                       for s in SIDES for k in ("force", "torque")])
         self._noise_scale = np.repeat([noise.encoder, noise.orientation, noise.gyro, noise.accel,
                                        noise.force, noise.torque, noise.force, noise.torque],
                                       [12, 3, 3, 3, 3, 3, 3, 3])
@@ -115,7 +112,8 @@ class MujocoPlant:
         self._trunk_body = self.mj.frame_body_ids["trunk"]
         self._zero3 = np.zeros(3)
         self._ft_adr = sa["left_foot_force"][0]  # the four sole sensors are one block of 12
-        if not np.array_equal(self._ft_idx, np.arange(self._ft_adr, self._ft_adr + 12)):
+        ft_idx = [sa[f"{s}_{k}"][0] + i for s in SIDES for k in ("force", "torque") for i in range(3)]
+        if ft_idx != list(range(self._ft_adr, self._ft_adr + 12)):
             raise ConfigError(f"{spec.name}: sole force/torque sensors are not contiguous in sensordata")
         self._push_point = np.asarray(self.push.point, dtype=float) if self.push is not None else None
         # the fields of a sample() row, in order, and their slices

@@ -116,13 +116,13 @@ def simulate(
             # pushed during any physics step of this tick (steps at t - (j + 1/2) dt, j < n_sub)
             pushing = push_on and any(push_t0 <= t - (j + 0.5) * dt_sim < push_t1 for j in range(n_sub))
             push_since_frame = push_since_frame or pushing
-            if on_frame is not None and t >= next_frame:
-                next_frame += frame_period
-                on_frame(_frame(plant.truth(), smp[-3:], out, w, push_since_frame, sc, ctrl, joint_names, sole))
-                push_since_frame = False
-            tilt, com_z, touching = plant.fall_state(smp)
             decided.append((out.dcm_est, out.dcm_ref, out.cop_ref, out.cop_cmd, out.cop_meas, out.com_ref,
                             out.com_est, sup, pushing))
+            if on_frame is not None and t >= next_frame:
+                next_frame += frame_period
+                on_frame(_frame(plant, smp, decided[-1], out, w, push_since_frame, sc, ctrl, joint_names, sole))
+                push_since_frame = False
+            tilt, com_z, touching = plant.fall_state(smp)
             reason = ""
             if tilt > FALL_TILT:
                 reason = f"trunk tilt {math.degrees(tilt):.0f} deg"
@@ -207,23 +207,18 @@ def _touchdowns(log: dict, contact0: dict) -> np.ndarray:
     return np.array(out, dtype=float).reshape(-1, 4)
 
 
-def _frame(tr, push_point, out, w: float, pushed: bool, sc, ctrl, joint_names, sole) -> dict:
-    """One viewer frame: the truth now and what the controller decided (see viz.viewer)."""
-    feet_pos = np.array([tr.feet[s][0] for s in ("left_foot", "right_foot")])
-    feet_yaw = [math.atan2(R[1, 0], R[0, 0]) for R in (tr.feet[s][1] for s in ("left_foot", "right_foot"))]
-    frame = {"t": tr.t, "qpos": tr.qpos, "com": tr.com, "com_vel": tr.com_vel, "dcm": tr.com[:2] + tr.com_vel[:2] / w,
-             "dcm_est": out.dcm_est, "dcm_ref": out.dcm_ref, "cop": tr.cop, "cop_ref": out.cop_ref,
-             "cop_cmd": out.cop_cmd, "cop_meas": out.cop_meas, "com_ref": out.com_ref, "com_est": out.com_est,
-             "tilt": tr.tilt, "fz": [tr.fz["left_foot"], tr.fz["right_foot"]], "feet_pos": feet_pos,
-             "feet_yaw": feet_yaw, "support": np.asarray(out.support),
-             # a 10 ms push falls between 30 Hz frames: pushed at any tick since the last frame
-             "push_active": pushed, "push_point_world": push_point}
+def _frame(plant, smp, row, out, w: float, pushed: bool, sc, ctrl, joint_names, sole) -> dict:
+    """One viewer frame: this tick's log row (the same keys as log.npz), the unpadded support
+    polygon, and what the viewer draws besides (see viz.viewer)."""
+    frame = {k: v[0] for k, v in _log_arrays(plant, [smp], [row], w).items()}
     frame.update(
+        support=np.asarray(out.support),
+        push_active=pushed,  # a 10 ms push falls between 30 Hz frames: pushed at any tick since the last
         joint_names=joint_names,
         footsteps_planned=ctrl.footstep_table(),
         footsteps_executed=_executed(ctrl),
         push_force=np.asarray(sc.push.force, dtype=float) if pushed else np.zeros(3),
-        push_point=push_point,
+        push_point=frame["push_point_world"],
         sole_size=sole,
     )
     return frame
