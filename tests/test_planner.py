@@ -202,6 +202,10 @@ def test_grid_scalar_and_unsorted_evaluations_agree():
             cs = np.array([np.concatenate(p.com(float(tt))) for tt in grid])
             np.testing.assert_allclose(cg, cs[:, :2], atol=1e-12)
             np.testing.assert_allclose(cvg, cs[:, 2:], atol=1e-12)
+            # the controller's float forms: the same numbers as the array forms, bit for bit
+            for tt in grid[::7].tolist():
+                assert p.dcm_at(tt) == tuple(np.concatenate(p.dcm(tt)).tolist())
+                assert p.com_at(tt) == tuple(np.concatenate(p.com(tt)).tolist())
     assert plan.dcm(0.5)[0].shape == (2,) and plan.dcm(np.float64(0.5))[1].shape == (2,)
     assert plan.dcm(np.array([]))[0].shape == (0, 2)
     assert np.isnan(plan.dcm(np.array([np.nan, 1.0]))[0][0]).all()

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from wbc_dcm.errors import ConfigError, SolverError
-from wbc_dcm.step_adaptation import StepAdapter, needs_adaptation
+from wbc_dcm.step_adaptation import StepAdapter, needs_adaptation, outside_band
 
 OMEGA = float(np.sqrt(9.81 / 0.78))
 STANCE = np.array([0.0, -0.07])  # right foot; the LEFT foot swings
@@ -142,3 +142,7 @@ def test_dead_band():
     # the band is in the stance-foot frame: a 0.07 m error along a 90 deg yawed foot is lateral
     assert needs_adaptation(ref + [0.07, 0.0], ref, (0.08, 0.04), yaw=np.pi / 2)
     assert not needs_adaptation(ref + [0.0, 0.07], ref, (0.08, 0.04), yaw=np.pi / 2)
+    # the controller's float form decides alike
+    rng = np.random.default_rng(1)
+    for e, yaw in zip(rng.normal(0.0, 0.06, (200, 2)), rng.uniform(-np.pi, np.pi, 200)):
+        assert outside_band(*e.tolist(), 0.08, 0.04, yaw) == needs_adaptation(ref + e, ref, (0.08, 0.04), yaw)

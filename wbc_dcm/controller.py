@@ -49,7 +49,7 @@ from .lipm import GRAVITY, omega as lipm_omega, padded_halfspaces, support_polyg
 from .errors import SolverError
 from .mpc import DcmMpc
 from .zmp_mpc import ZmpMpc
-from .step_adaptation import StepAdapter, needs_adaptation
+from .step_adaptation import StepAdapter, outside_band
 from .robot import RobotSpec, build_placo
 from .sensors import Measurement, SensorProcessor
 from .swing import swing_state
@@ -80,7 +80,10 @@ def _yaw_T(position: np.ndarray, yaw: float) -> np.ndarray:
 
 @dataclass
 class ControlOutput:
-    """What one tick decided, for the log (all world frame, SI)."""
+    """What one tick decided, for the log (all world frame, SI).
+
+    The arrays are made fresh every tick and some are also kept by the controller until the next
+    one (``dcm_est``, ``cop_cmd``): read them, copy before writing."""
 
     ctrl: np.ndarray  # (12,) joint position targets
     dcm_est: np.ndarray
@@ -169,6 +172,7 @@ class WalkingController:
         self.k_ff = cfg.compliance_ff
         st = cfg.step
         self.dead_band = st.dead_band
+        self._band_fwd, self._band_lat = (float(v) for v in self.dead_band)
         self.adapter = None
         if cfg.step_adaptation:
             # bounds are on the whole step of the instant-transfer model: single support + DSP
@@ -189,6 +193,7 @@ class WalkingController:
         self._settle = None
         self._settle_moved = False
         self.ground_f = 0.0
+        self._sent = [None, None, None]  # the left, right foot and trunk targets last given to the stack
         self.late = 0.0  # how far a late swing has descended below its target
         self._T_cache: dict = {}
         self._build_support_timeline()
@@ -215,13 +220,17 @@ class WalkingController:
         """World pose (4x4) of footstep ``i`` as the controller believes it (tilted on known terrain).
 
         Cached; the cache is dropped whenever footsteps change (:meth:`_footsteps_changed`)."""
+        return self._foot_T_ref(i).copy()
+
+    def _foot_T_ref(self, i: int) -> np.ndarray:
+        """:meth:`foot_T`'s cached array itself: read it, never write it."""
         T = self._T_cache.get(i)
         if T is None:
             T = _yaw_T(self.fs_pos[i], self.fs_yaw[i])
             if self.fs_tilt is not None:
                 T[:3, :3] = self.fs_tilt[i] @ T[:3, :3]
             self._T_cache[i] = T
-        return T.copy()
+        return T
 
     def _footsteps_changed(self, timing: bool = True) -> None:
         """Footsteps moved (and, with ``timing``, their contact times changed): drop the cached
@@ -373,7 +382,7 @@ class WalkingController:
             o = "left" if self.anchor == "right" else "right"
             if m_fz[o] > m_fz[self.anchor] + self.DSP_HYSTERESIS * self.mass * GRAVITY:
                 self.anchor = o
-        anchor = self.foot_T(self.current[self.anchor])
+        anchor = self._foot_T_ref(self.current[self.anchor])
         pr = self.proc.process(meas, SIDE_FRAME[self.anchor], anchor)
         if self._settle is not None:
             self._settle_landing(t, pr)
@@ -434,8 +443,7 @@ class WalkingController:
             p_cmd, status = self._zmp_cop(t, e)
         self.cop_cmd = p_cmd
         # --- 5. CoM reference with the CoP-realising offset
-        c_ref, _ = self.plan.com(t)
-        cx, cy = c_ref.tolist()
+        cx, cy, _, _ = self.plan.com_at(t)
         px, py = p_cmd.tolist()
         rx, ry = cop_ref[0].tolist()
         ka, kf = self.kappa, self.k_ff
@@ -444,7 +452,9 @@ class WalkingController:
         com_target = np.array((cx - (px - rx) / ka + kf * (cx - rx), cy - (py - ry) / ka + kf * (cy - ry),
                                self.ground_f + self.z_c))
         # --- 6. feet and task stack
-        targets = {side: self.foot_T(self.current[side]) for side in ("left", "right")}
+        # the stance feet's targets are the cached poses (not copied: never written), passed to the
+        # stack only when they change; the swing foot's is a fresh pose every tick
+        targets = {side: self._foot_T_ref(self.current[side]) for side in ("left", "right")}
         if in_swing:
             dst = sw["dst"]
             # the landing target moves smoothly when step adaptation retargets it
@@ -458,18 +468,23 @@ class WalkingController:
             T_sw = self.foot_T(dst)
             T_sw[:3, 3] = p
             targets[sw["side"]] = T_sw
-        self.stack.set_targets(com=com_target, left_foot=targets["left"], right_foot=targets["right"], trunk_R=self.R_trunk)
+        sent = self._sent
+        lf, rf = targets["left"], targets["right"]
+        self.stack.set_targets(com=com_target, left_foot=None if lf is sent[0] else lf,
+                               right_foot=None if rf is sent[1] else rf,
+                               trunk_R=None if self.R_trunk is sent[2] else self.R_trunk)
+        sent[0], sent[1], sent[2] = lf, rf, self.R_trunk
         q = self.stack.solve(self.tick)
         self.tick += 1
         return ControlOutput(
             ctrl=q[self.leg_idx_q],
-            dcm_est=xi.copy(),
-            dcm_ref=xi_ref[0].copy(),
-            cop_ref=cop_ref[0].copy(),
-            cop_cmd=p_cmd.copy(),
-            cop_meas=pr.cop.copy(),
+            dcm_est=xi,
+            dcm_ref=xi_ref[0],
+            cop_ref=cop_ref[0],
+            cop_cmd=p_cmd,
+            cop_meas=pr.cop,
             com_ref=com_target,
-            com_est=e.com.copy(),
+            com_est=e.com,
             support=self._seg_v[int(seg[0])],
             swing_side=swing_side,
             mpc_status=status,
@@ -534,9 +549,11 @@ class WalkingController:
         i = k + 1  # DCM-plan step of this swing
         stance = sw["stance"]
         yaw = float(self.fs_yaw[stance])
-        xi_ref, _ = self.plan.dcm(t)
-        if not needs_adaptation(xi, xi_ref, self.dead_band, yaw):
+        rx, ry, _, _ = self.plan.dcm_at(t)
+        mx, my = xi.tolist()
+        if not outside_band(mx - rx, my - ry, self._band_fwd, self._band_lat, yaw):
             return
+        xi_ref = np.array((rx, ry))
         lat = np.array([-math.sin(yaw), math.cos(yaw)]) * (1.0 if sw["side"] == "left" else -1.0)
         fwd = np.array([math.cos(yaw), math.sin(yaw)])
         e = xi - xi_ref

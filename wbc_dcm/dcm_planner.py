@@ -115,6 +115,22 @@ class DcmPlan:
         out = ev.dcm_grid(ta)
         return out[_XI], out[_XID]
 
+    def dcm_at(self, t: float) -> tuple[float, float, float, float]:
+        """``xi_x, xi_y, xid_x, xid_y`` at one time ``t`` as Python floats (:meth:`dcm`'s values)."""
+        ev = self._ev
+        if ev is None or ev.off is not self._off or ev.K is not self._K:
+            ev = self._tables()
+        return ev.dcm_scalar(float(t))
+
+    def com_at(self, t: float) -> tuple[float, float, float, float]:
+        """``c_x, c_y, cdot_x, cdot_y`` at one time ``t`` as Python floats (:meth:`com`'s values)."""
+        if self._K is None:
+            raise PlanError("this plan was replanned without a CoM state: pass com= to replan()")
+        ev = self._ev
+        if ev is None or ev.off is not self._off or ev.K is not self._K:
+            ev = self._tables()
+        return ev.com_scalar(float(t))
+
     def cop(self, t) -> np.ndarray:
         """CoP reference ``p = xi - xi_dot / omega`` (eq. 11)."""
         xi, xid = self.dcm(t)

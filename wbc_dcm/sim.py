@@ -98,7 +98,6 @@ def simulate(
     w = ctrl.omega
     sole = np.asarray(spec.sole_size, dtype=float)
     joint_names = np.array(plant.mj.joint_names)
-    nan_support = np.full((8, 2), np.nan)
     dt_sim = sc.sim.dt
     push_on = plant.push is not None
     push_t0 = sc.push.time if push_on else 0.0
@@ -111,13 +110,11 @@ def simulate(
             smp = plant.sample()
             t = float(smp[0])
             samples.append(smp)  # the truth (CoM, feet, CoP, ...) is made of these after the run
-            sup = nan_support.copy()
-            sup[: len(out.support)] = out.support
             # pushed during any physics step of this tick (steps at t - (j + 1/2) dt, j < n_sub)
             pushing = push_on and any(push_t0 <= t - (j + 0.5) * dt_sim < push_t1 for j in range(n_sub))
             push_since_frame = push_since_frame or pushing
             decided.append((out.dcm_est, out.dcm_ref, out.cop_ref, out.cop_cmd, out.cop_meas, out.com_ref,
-                            out.com_est, sup, pushing))
+                            out.com_est, out.support, pushing))  # (support padded to 8 x 2 in _log_arrays)
             if on_frame is not None and t >= next_frame:
                 next_frame += frame_period
                 on_frame(_frame(plant, smp, decided[-1], out, w, push_since_frame, sc, ctrl, joint_names, sole))
@@ -133,7 +130,8 @@ def simulate(
             if reason:
                 fell, fall_time, fall_reason, stop_time = True, t, reason, t
                 break
-            bar.update(t, f"steps {len(ctrl.touchdowns)}")
+            if bar.enabled:
+                bar.update(t, f"steps {len(ctrl.touchdowns)}")
     except WbcError as e:
         error = f"t={plant.t:.3f} s: {e}"
         stop_time = plant.t
@@ -186,7 +184,12 @@ def _log_arrays(plant, samples: list, decided: list, w: float) -> dict:
                feet_yaw=np.arctan2(tr["feet_R"][:, :, 1, 0], tr["feet_R"][:, :, 0, 0]),
                push_point_world=tr["push_point"])
     for i, k in enumerate(_DECIDED):
-        arr[k] = np.array([row[i] for row in decided])
+        if k == "support":  # (V, 2) vertices per tick, nan-padded to 8
+            sup = arr[k] = np.full((len(decided), 8, 2), np.nan)
+            for j, row in enumerate(decided):
+                sup[j, : len(row[i])] = row[i]
+        else:
+            arr[k] = np.array([row[i] for row in decided])
     return arr
 
 

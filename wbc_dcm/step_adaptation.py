@@ -70,13 +70,17 @@ def needs_adaptation(xi_meas, xi_ref, band_xy, yaw: float = 0.0) -> bool:
         band_xy: (forward, lateral) half-widths [m] in the stance-foot yaw frame, e.g. (0.08, 0.04).
         yaw: stance-foot yaw [rad].
     """
-    # Python floats: called every control tick of a swing
     mx, my = np.asarray(xi_meas, dtype=float).reshape(2).tolist()
     rx, ry = np.asarray(xi_ref, dtype=float).reshape(2).tolist()
     bf, bl = np.asarray(band_xy, dtype=float).reshape(2).tolist()
-    ex, ey = mx - rx, my - ry
+    return outside_band(mx - rx, my - ry, bf, bl, yaw)
+
+
+def outside_band(ex: float, ey: float, band_fwd: float, band_lat: float, yaw: float = 0.0) -> bool:
+    """:func:`needs_adaptation` on the DCM error ``(ex, ey)`` [m] as Python floats (the
+    controller's form: it runs every control tick of a swing)."""
     c, s = math.cos(yaw), math.sin(yaw)
-    return abs(c * ex + s * ey) > bf or abs(-s * ex + c * ey) > bl
+    return abs(c * ex + s * ey) > band_fwd or abs(-s * ex + c * ey) > band_lat
 
 
 class StepAdapter:
