@@ -57,6 +57,8 @@ def test_set_overrides_are_toml_parsed():
         ("push.force=[1, 2]", "push.force", "3 numbers"),
         ("gait=3", "gait", "table"),
         ("gait.step_width=0.1", "gait.step_width", "foot width"),
+        ("controller.estimator_dt=0.003", "controller.estimator_dt", "divides"),
+        ("controller.estimator_dt=0.0005", "controller.estimator_dt", "multiple of sim.dt"),
     ],
 )
 def test_bad_input_exits_2_with_one_line(tmp_path, override, key, words):

@@ -167,3 +167,41 @@ def test_zmp_mpc_baseline_runs_in_the_same_loop():
     assert np.abs(np.diff(z.log["cop_cmd"], axis=0)).max() < 0.02
     code, _, err = run_cli("run", "flat", "--set", 'controller.mpc.kind="lqr"', "--duration", "1")
     assert code == 2 and "controller.mpc.kind" in err
+
+
+def test_estimator_faster_than_the_control_period():
+    """controller.estimator_dt = dt / 2: every step reads the sensors and runs the EKF; every
+    second one decides (MPC, task stack), and the one in between holds its joint targets."""
+    from wbc_dcm.controller import WalkingController
+    from wbc_dcm.plant import MujocoPlant
+
+    sc = load_scenario("flat", ["controller.dt=0.01", "controller.estimator_dt=0.005"])
+    assert sc.controller.tick == 0.005
+    spec = load_robot("biped12")
+    ctrl = WalkingController(sc, spec)
+    assert ctrl.est.dt == 0.005 and ctrl.dt == 0.01
+    plant = MujocoPlant(spec, sc.noise, np.random.default_rng(0))
+    plant.reset(plant.mj.joint_map(ctrl.robot.model).pin_q_to_mj_qpos(ctrl.initial_q()))
+    plant.settle(0.3)
+    calls = {"ekf": 0, "stack": 0}
+    ekf_step, stack_solve = ctrl.est.step, ctrl.stack.solve
+
+    def counted(name, f):
+        def g(*a, **k):
+            calls[name] += 1
+            return f(*a, **k)
+        return g
+
+    ctrl.est.step, ctrl.stack.solve = counted("ekf", ekf_step), counted("stack", stack_solve)
+    outs = []
+    for _ in range(240):  # 1.2 s: standing, the weight shift, the first lift-off
+        out = ctrl.step(plant.measure())
+        plant.step(out.ctrl, 5)
+        outs.append(out)
+    assert calls == {"ekf": 240, "stack": 120}
+    for a, b in zip(outs[0::2], outs[1::2]):
+        assert b.ctrl is a.ctrl and b.cop_cmd is a.cop_cmd  # held between control periods
+        assert not np.array_equal(a.dcm_est, b.dcm_est)  # a new estimate every tick
+    r = simulate(load_scenario("flat", ["controller.dt=0.01", "controller.estimator_dt=0.005", "gait.n_steps=4"]), spec)
+    assert not r.summary["fell"], r.summary["fall_reason"]
+    assert np.allclose(np.diff(r.log["t"]), 0.005)  # logged every tick

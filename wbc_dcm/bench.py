@@ -133,7 +133,7 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
     finally:
         WalkingController.__init__, MujocoPlant.__init__ = orig_ctrl_init, orig_plant_init
     sim_t = res.summary["sim_time"]
-    n_sub = round(sc.controller.dt / sc.sim.dt)
+    n_sub = round(sc.controller.tick / sc.sim.dt)
     # bare physics: the same model holding its standing posture for the same simulated time
     import numpy as np
 

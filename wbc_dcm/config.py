@@ -89,7 +89,8 @@ class StepConfig:
 class ControllerConfig:
     """Closed-loop controller settings."""
 
-    dt: float = _f(0.005, 0.001, 0.1, doc="s, control period (a multiple of sim.dt)")
+    dt: float = _f(0.005, 0.001, 0.1, doc="s, control period: MPC, step adaptation, task stack (a multiple of sim.dt)")
+    estimator_dt: float = _f(0.0, 0.0, 0.1, doc="s, sensor processing and EKF period, a divisor of dt (0: dt)")
     ekf: bool = field(default=True, metadata={"doc": "run the MPC on the EKF estimate (else raw)"})
     step_adaptation: bool = field(default=True, metadata={"doc": "adapt step duration and location"})
     weight_tuning: bool = field(default=False, metadata={"doc": "EKF tuning of q, s (eqs. 29-30)"})
@@ -97,6 +98,12 @@ class ControllerConfig:
     compliance_ff: float = _f(0.2, -1.0, 1.0, doc="feedforward k: CoM command + k (c_ref - p_ref) against servo sway")
     mpc: MpcConfig = field(default_factory=MpcConfig)
     step: StepConfig = field(default_factory=StepConfig)
+
+    @property
+    def tick(self) -> float:
+        """s, the loop's period: the controller's step reads the sensors and runs the estimator
+        every tick, and decides (MPC, adaptation, task stack) every ``dt / tick``-th one."""
+        return self.estimator_dt if self.estimator_dt > 0 else self.dt
 
 
 @dataclass(frozen=True)
@@ -308,6 +315,12 @@ def validate(sc: Scenario, sole_size: tuple[float, float] | None = None) -> None
         sc.controller.dt / sc.sim.dt, round(sc.controller.dt / sc.sim.dt), abs_tol=1e-9
     ):
         raise ConfigError(f"controller.dt: must be a multiple of sim.dt ({sc.sim.dt})")
+    e = sc.controller.estimator_dt
+    if e > 0 and (e < sc.sim.dt or not math.isclose(e / sc.sim.dt, round(e / sc.sim.dt), abs_tol=1e-9)
+                  or e > sc.controller.dt
+                  or not math.isclose(sc.controller.dt / e, round(sc.controller.dt / e), abs_tol=1e-9)):
+        raise ConfigError(f"controller.estimator_dt: must be a multiple of sim.dt ({sc.sim.dt}) that divides "
+                          f"controller.dt ({sc.controller.dt}), or 0")
     st = sc.controller.step
     if st.min_duration > st.max_duration:
         raise ConfigError("controller.step.min_duration: larger than controller.step.max_duration")

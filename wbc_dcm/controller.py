@@ -1,6 +1,8 @@
 """The walking controller: sensors -> EKF -> DCM-MPC (+ step adaptation) -> task stack -> joint targets.
 
-One :meth:`WalkingController.step` per control period (``controller.dt``):
+One :meth:`WalkingController.step` per loop tick (``controller.tick``: ``controller.estimator_dt``,
+or ``controller.dt`` when that is 0). Steps 1-2 run every tick; steps 3-5 every control period
+``controller.dt`` (every ``dt / estimator_dt``-th tick), and in between the joint targets are held:
 
 1. :class:`~wbc_dcm.sensors.SensorProcessor`: encoders + IMU + sole wrenches -> kinematic CoM
    anchored on a sole whose world pose the controller believes (its own footsteps, corrected by
@@ -126,7 +128,11 @@ class WalkingController:
         self.sc = sc
         self.spec = spec
         cfg = sc.controller
-        self.dt = cfg.dt
+        self.dt = cfg.dt  # control period (swing, MPC, task stack)
+        self.est_dt = cfg.tick  # sensor processing and estimator period
+        self._every = max(1, round(cfg.dt / self.est_dt))  # ticks per control period
+        self._n_tick = 0
+        self._last_out: ControlOutput | None = None
         self.z_c = sc.gait.com_height if sc.gait.com_height > 0 else spec.com_height
         self.omega = lipm_omega(self.z_c)
         self.terrain = terrain if sc.terrain.known else None
@@ -164,7 +170,7 @@ class WalkingController:
             self._tk_zmp = m.dt * np.arange(1, m.zmp_horizon + 1)
         # the trunk IMU's acceleration is a poor proxy of the CoM's on stiff servos (joint-target
         # jolts shake the trunk): a loose accelerometer noise keeps it from driving the estimate
-        self.est = DcmEkf(cfg.dt, sigma_acc=self.EKF_SIGMA_ACC) if cfg.ekf else RawEstimator(cfg.dt)
+        self.est = DcmEkf(self.est_dt, sigma_acc=self.EKF_SIGMA_ACC) if cfg.ekf else RawEstimator(self.est_dt)
         self.tuner = WeightTuner.for_mpc(self.mpc) if cfg.weight_tuning else None
         self._tune_every = max(1, round(m.dt / cfg.dt))
         self._tune_e0 = None
@@ -364,8 +370,10 @@ class WalkingController:
     def step(self, meas: Measurement) -> ControlOutput:
         meas.check()
         t = meas.t
+        decide = self._n_tick % self._every == 0 or self._last_out is None
+        self._n_tick += 1
         sw = self.swings[self.k] if self.k < len(self.swings) else None
-        if (self.EARLY_LIFTOFF and sw is not None and t < sw["t_lift"] and self.adapter is not None
+        if (decide and self.EARLY_LIFTOFF and sw is not None and t < sw["t_lift"] and self.adapter is not None
                 and self._dcm_escaping(t)):
             self._shift_events(sw["t_lift"], t - sw["t_lift"])  # lift the next swing foot now
             self._footsteps_changed()
@@ -393,6 +401,8 @@ class WalkingController:
         e = self.est.step(pr.com, pr.cop, pr.cop_valid, pr.acc_world, self.cop_cmd, z_ground=float(anchor[2, 3]))
         xi = e.dcm
         self._xi_last = xi
+        if not decide:
+            return self._hold(t, e, pr)
         # --- 3. swing: touchdown from the sole force (or the end of the swing on the clock)
         swing_side = ""
         if in_swing:
@@ -476,7 +486,7 @@ class WalkingController:
         sent[0], sent[1], sent[2] = lf, rf, self.R_trunk
         q = self.stack.solve(self.tick)
         self.tick += 1
-        return ControlOutput(
+        out = self._last_out = ControlOutput(
             ctrl=q[self.leg_idx_q],
             dcm_est=xi,
             dcm_ref=xi_ref[0],
@@ -489,6 +499,18 @@ class WalkingController:
             swing_side=swing_side,
             mpc_status=status,
         )
+        return out
+
+    def _hold(self, t: float, e, pr) -> ControlOutput:
+        """A tick between control periods: the estimate is new, the decision (joint targets, CoP
+        command, CoM target, support) is the last control period's; the reference is the plan's now."""
+        last = self._last_out
+        rx, ry, vx, vy = self.plan.dcm_at(t)
+        w = self.omega
+        return ControlOutput(ctrl=last.ctrl, dcm_est=e.dcm, dcm_ref=np.array((rx, ry)),
+                             cop_ref=np.array((rx - vx / w, ry - vy / w)), cop_cmd=last.cop_cmd, cop_meas=pr.cop,
+                             com_ref=last.com_ref, com_est=e.com, support=last.support, swing_side=last.swing_side,
+                             mpc_status=last.mpc_status)
 
     def _zmp_cop(self, t: float, e) -> tuple[np.ndarray, str]:
         """The ZMP baseline's CoP command now (``controller.mpc.kind = "zmp"``).

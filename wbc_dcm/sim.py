@@ -2,8 +2,8 @@
 
 :func:`simulate` runs a scenario and returns a :class:`RunResult` (log arrays + summary); the CLI's
 ``wbc-dcm run`` writes them to ``log.npz``, ``summary.json`` and ``plots.png``. The physics runs at
-``sim.dt`` (1 kHz), the controller every ``controller.dt``; the log is sampled at the control rate
-(200 Hz by default). The runner alone reads the plant's truth (for the log and fall detection).
+``sim.dt`` (1 kHz), the controller's step every ``controller.tick`` (``controller.estimator_dt``, or
+``controller.dt`` when that is 0); the log is sampled at that rate (200 Hz by default). The runner alone reads the plant's truth (for the log and fall detection).
 
 A fall is a trunk tilt over 30 degrees, a CoM height under 75 % of its start, or any body other
 than the feet touching the ground; the run stops there.
@@ -82,7 +82,7 @@ def simulate(
     plant.reset(qpos0)
     plant.settle(SETTLE)
     T_end = duration if duration is not None else (sc.duration if sc.duration > 0 else ctrl.plan.t_end + sc.gait.final_settle)
-    n_sub = int(round(sc.controller.dt / sc.sim.dt))
+    n_sub = int(round(sc.controller.tick / sc.sim.dt))  # physics steps per controller.step
     truth0 = plant.truth()
     z0 = truth0.com[2]
     # per tick: the plant's state sample (the truth is rebuilt from it after the run: see
