@@ -161,22 +161,14 @@ class MujocoPlant:
             raise StateError(f"t={self.t:.3f} s: non-finite joint command refused by the plant")
         m, d = self.model, self.data
         d.ctrl[:] = ctrl
-        # sensors are read after the last step only: MuJoCo skips them in the others (7 % of a step)
-        flags = m.opt.disableflags
-        m.opt.disableflags = flags | mujoco.mjtDisableBit.mjDSBL_SENSOR
-        try:
-            if self.push is None:
-                if n > 1:
-                    mujoco.mj_step(m, d, n - 1)
-            else:
-                for _ in range(n - 1):
-                    self._apply_push()
-                    mujoco.mj_step(m, d)
-        finally:
-            m.opt.disableflags = flags
-        if self.push is not None:
-            self._apply_push()
-        mujoco.mj_step(m, d)
+        # (switching the sensors off in all but the last step saves nothing measurable here: the
+        # toggle costs more than they do)
+        if self.push is None:
+            mujoco.mj_step(m, d, n)
+        else:
+            for _ in range(n):
+                self._apply_push()
+                mujoco.mj_step(m, d)
 
     def _apply_push(self) -> None:
         b = self.push_body
