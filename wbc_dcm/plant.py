@@ -124,6 +124,14 @@ class MujocoPlant:
         self._sole_ids = [self.mj.frame_body_ids[s] for s in SIDES]
         # geoms whose contact with the floor is a fall (every colliding geom not on a foot)
         self._fall_geoms = frozenset(np.nonzero(~self._foot_or_world[self.model.geom_bodyid])[0].tolist())
+        # views of the MjData arrays read every tick, made once (each attribute read of MjData makes
+        # a new view: ~0.3 us); MjData's buffers never move
+        d, (l, r), a, sd = self.data, self._sole_ids, self._ft_adr, self.data.sensordata
+        self._t_buf = np.empty(1)
+        self._sample_views = (self._t_buf, d.qpos, d.subtree_com[1], d.subtree_linvel[1], d.xpos[l], d.xpos[r],
+                              d.xmat[l], d.xmat[r], sd[a : a + 12], d.xmat[self._trunk_body, 8:])
+        self._readings = (d.qpos, sd[self._s["imu_gyro"]], sd[self._s["imu_acc"]], sd[a : a + 12])
+        self._quat_view = sd[self._s["imu_quat"]]
 
     # -- state ------------------------------------------------------------------------------
     def reset(self, qpos: np.ndarray) -> None:
@@ -185,8 +193,6 @@ class MujocoPlant:
 
     # -- what the controller sees ----------------------------------------------------------
     def measure(self) -> Measurement:
-        d = self.data
-        sd = d.sensordata
         # 36 standard normals a tick: 12 encoders, 3 orientation, 3 gyro, 3 accel, 2 x (3 force +
         # 3 torque), 3 spare; drawn 256 ticks at a time (the same stream as one draw a tick). The
         # additive ones are reordered once per block to match the reading vector below.
@@ -197,15 +203,15 @@ class MujocoPlant:
             self._noise_i = 0
         i = self._noise_i
         self._noise_i += 1
-        s = self._s
         # readings: 12 encoders, gyro, accelerometer, 2 x (sole force, torque); biases then noise
-        v = np.concatenate((d.qpos[self.qadr], sd[s["imu_gyro"]], sd[s["imu_acc"]], sd[self._ft_adr : self._ft_adr + 12]))
+        qpos, gyro, acc, ft = self._readings
+        v = np.concatenate((qpos.take(self.qadr), gyro, acc, ft))
         v += self._bias
         v += self._noise[i]
-        quat = _quat_mul(sd[s["imu_quat"]], _small_rotation(self._noise_rot[i]))
+        quat = _quat_mul(self._quat_view, _small_rotation(self._noise_rot[i]))
         force = {"left_foot": v[18:21], "right_foot": v[24:27]}
         torque = {"left_foot": v[21:24], "right_foot": v[27:30]}
-        return Measurement(d.time, v[:12], quat, v[12:15], v[15:18], force, torque)
+        return Measurement(self.data.time, v[:12], quat, v[12:15], v[15:18], force, torque)
 
     # -- the truth, for the runner ----------------------------------------------------------
     # Per control tick the runner keeps only :meth:`sample` (copies of the MuJoCo arrays the truth
@@ -219,14 +225,12 @@ class MujocoPlant:
         (left f, tau, right f, tau), the trunk's z.z (cosine of its tilt), the push point."""
         d = self.data
         mujoco.mj_subtreeVel(self.model, d)
-        (l, r), a = self._sole_ids, self._ft_adr
         push_p = self._zero3
         if self.push is not None:
             b = self.push_body
             push_p = d.xpos[b] + d.xmat[b].reshape(3, 3).dot(self._push_point)
-        return np.concatenate(((d.time,), d.qpos, d.subtree_com[1], d.subtree_linvel[1], d.xpos[l], d.xpos[r],
-                               d.xmat[l], d.xmat[r], d.sensordata[a : a + 12], d.xmat[self._trunk_body, 8:],
-                               push_p))
+        self._t_buf[0] = d.time
+        return np.concatenate((*self._sample_views, push_p))
 
     def fall_state(self, row: np.ndarray) -> tuple[float, float, list[int]]:
         """Trunk tilt (rad, trunk z against world z) and CoM height (m) of a :meth:`sample` row, and
