@@ -379,7 +379,8 @@ class WalkingController:
             self._footsteps_changed()
             self._replan(t)
         in_swing = sw is not None and t >= sw["t_lift"]
-        m_fz = {s: -float(meas.force[SIDE_FRAME[s]][2]) for s in ("left", "right")}  # sole normal load
+        f = meas.force
+        m_fz = {"left": -f["left_foot"].item(2), "right": -f["right_foot"].item(2)}  # sole normal load
         # --- 1. kinematics anchored on a sole whose world pose the controller believes: the stance
         #        sole in single support and while a landing settles, else the clearly more loaded one
         if in_swing:
