@@ -54,7 +54,7 @@ from .zmp_mpc import ZmpMpc
 from .step_adaptation import StepAdapter, outside_band
 from .robot import RobotSpec, build_placo
 from .sensors import Measurement, SensorProcessor
-from .swing import swing_state
+from .swing import swing_point
 from .task_stack import TaskStack
 
 SIDE_FRAME = {"left": "left_foot", "right": "right_foot"}
@@ -202,8 +202,8 @@ class WalkingController:
         self._sent = [None, None, None]  # the left, right foot and trunk targets last given to the stack
         self.late = 0.0  # how far a late swing has descended below its target
         self._T_cache: dict = {}
-        self._build_support_timeline()
         self._fwd = np.array([math.cos(sc.gait.direction), math.sin(sc.gait.direction)])  # walking direction
+        self._build_support_timeline()
         self._tk_offsets = self.mpc.dt * np.arange(self.mpc.horizon + 1)  # MPC stage times from now
         self.cop_cmd = self.plan.cops[0].copy()
         self.tick = 0
@@ -297,6 +297,7 @@ class WalkingController:
     def _drop_polygons(self) -> None:
         """Forget every segment's polygon (rebuilt on the next look-up) and the horizon stacks."""
         self._seg_v: list = [None] * len(self._seg_t)
+        self._seg_sag: list = [None] * len(self._seg_t)  # (a_x, a_y, b) of the sagittal edges
         self._horizon_cache = None
 
     def _support_at(self, tk: np.ndarray) -> np.ndarray:
@@ -333,8 +334,10 @@ class WalkingController:
         contacts = np.nonzero(self._seg_in[j])[0]
         feet = [(self.fs_pos[c], self.fs_yaw[c]) for c in contacts]
         verts = support_polygon(feet, *self.spec.sole_size)
-        self._seg_A[j], self._seg_b[j] = padded_halfspaces(verts, self.mpc.n_poly_rows)
+        A, b = self._seg_A[j], self._seg_b[j] = padded_halfspaces(verts, self.mpc.n_poly_rows)
         self._seg_v[j] = verts
+        fx, fy = self._fwd.tolist()  # the edges facing forward / backward, for _dcm_escaping
+        self._seg_sag[j] = [(a0, a1, c) for (a0, a1), c in zip(A.tolist(), b.tolist()) if abs(a0 * fx + a1 * fy) > 0.9]
 
     def _steps_from(self, i: int) -> tuple[np.ndarray, np.ndarray, float]:
         """CoP references, durations (the last one infinite) and start time of steps ``i ..`` over
@@ -474,10 +477,9 @@ class WalkingController:
             lim = self.SWING_RETARGET_SPEED * self.dt
             self.swing_goal = self.fs_pos[dst].copy() if n <= lim else self.swing_goal + err * (lim / n)
             # apex: the gait's swing height plus the known terrain's bump above the straight path
-            p, _ = swing_state(self.lift_pos, self.swing_goal, self.sc.gait.swing_height + self._clearance, s, 1.0)
-            p[2] -= self.late
+            x, y, z = swing_point(self.lift_pos, self.swing_goal, self.sc.gait.swing_height + self._clearance, s)
             T_sw = self.foot_T(dst)
-            T_sw[:3, 3] = p
+            T_sw[0, 3], T_sw[1, 3], T_sw[2, 3] = x, y, z - self.late
             targets[sw["side"]] = T_sw
         sent = self._sent
         lf, rf = targets["left"], targets["right"]
@@ -554,11 +556,9 @@ class WalkingController:
         than the dead band, so waiting for the planned lift-off would let it run away."""
         if self.k == 0 or self._xi_last is None:
             return False
-        seg = self._support_index(t)
-        A, b = self._seg_A[seg], self._seg_b[seg]
-        sagittal = np.abs(A.dot(self._fwd)) > 0.9  # edges facing forward / backward
-        out = A.dot(self._xi_last) - b
-        return bool(np.any(out[sagittal] > self.dead_band[0] * 0.5))
+        x, y = self._xi_last.tolist()
+        lim = self.dead_band[0] * 0.5
+        return any(a0 * x + a1 * y - b > lim for a0, a1, b in self._seg_sag[self._support_index(t)])
 
     def _adapt(self, t: float, sw: dict, xi: np.ndarray) -> None:
         """Step duration and location adaptation (Khadiv-style QP) when the DCM leaves the dead band.

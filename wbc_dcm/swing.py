@@ -20,15 +20,24 @@ def swing_position(p0, p1, height: float, s: float) -> np.ndarray:
     return swing_state(p0, p1, height, s, 1.0)[0]
 
 
+def swing_point(p0, p1, height: float, s: float) -> tuple[float, float, float]:
+    """:func:`swing_position` as Python floats (the controller's per-tick form)."""
+    return _swing(p0, p1, height, s)[0]
+
+
 def swing_state(p0, p1, height: float, s: float, duration: float) -> tuple[np.ndarray, np.ndarray]:
     """Position (3,) and velocity (3,) (m/s, for a swing of ``duration`` s) at phase ``s``."""
+    p, v = _swing(p0, p1, height, s)
+    return np.array(p), np.array(v) / duration
+
+
+def _swing(p0, p1, height: float, s: float) -> tuple[tuple, tuple]:
+    """Position and phase rate (d/ds) at phase ``s``, as Python floats (called every control tick)."""
     s = min(max(float(s), 0.0), 1.0)
-    x0, y0, z0 = np.asarray(p0, float).tolist()  # Python floats: called every control tick
+    x0, y0, z0 = np.asarray(p0, float).tolist()
     x1, y1, z1 = np.asarray(p1, float).tolist()
     sig, dsig = _sigma(s)
     dx, dy, dz = x1 - x0, y1 - y0, z1 - z0
     lift = 16 * height * s * s * (1 - s) ** 2
     dlift = 16 * height * (2 * s * (1 - s) ** 2 - 2 * s * s * (1 - s))
-    p = np.array((x0 + sig * dx, y0 + sig * dy, (z0 + sig * dz) + lift))
-    v = np.array((dsig * dx, dsig * dy, dsig * dz + dlift))
-    return p, v / duration
+    return (x0 + sig * dx, y0 + sig * dy, (z0 + sig * dz) + lift), (dsig * dx, dsig * dy, dsig * dz + dlift)
