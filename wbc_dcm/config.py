@@ -304,6 +304,11 @@ def load_scenario(name_or_path: str, overrides: list[str] | None = None) -> Scen
     return sc
 
 
+def _multiple(x: float, unit: float) -> bool:
+    """``x`` is a whole number (>= 1) of ``unit``."""
+    return x >= unit and math.isclose(x / unit, round(x / unit), abs_tol=1e-9)
+
+
 def validate(sc: Scenario, sole_size: tuple[float, float] | None = None) -> None:
     """Cross-field checks; ``sole_size`` (length, width) of the robot enables the foot checks."""
     g = sc.gait
@@ -311,14 +316,10 @@ def validate(sc: Scenario, sole_size: tuple[float, float] | None = None) -> None
         raise ConfigError("gait.double_support_ratio: leaves less than 0.1 s of single support")
     if g.initial_double_support < g.double_support_ratio * g.step_duration * (1 - g.double_support_split):
         raise ConfigError("gait.initial_double_support: shorter than the first double support")
-    if sc.controller.dt < sc.sim.dt or not math.isclose(
-        sc.controller.dt / sc.sim.dt, round(sc.controller.dt / sc.sim.dt), abs_tol=1e-9
-    ):
+    if not _multiple(sc.controller.dt, sc.sim.dt):
         raise ConfigError(f"controller.dt: must be a multiple of sim.dt ({sc.sim.dt})")
     e = sc.controller.estimator_dt
-    if e > 0 and (e < sc.sim.dt or not math.isclose(e / sc.sim.dt, round(e / sc.sim.dt), abs_tol=1e-9)
-                  or e > sc.controller.dt
-                  or not math.isclose(sc.controller.dt / e, round(sc.controller.dt / e), abs_tol=1e-9)):
+    if e > 0 and not (_multiple(e, sc.sim.dt) and _multiple(sc.controller.dt, e)):
         raise ConfigError(f"controller.estimator_dt: must be a multiple of sim.dt ({sc.sim.dt}) that divides "
                           f"controller.dt ({sc.controller.dt}), or 0")
     st = sc.controller.step

@@ -164,7 +164,7 @@ class WalkingController:
         self.mpc = DcmMpc(self.omega, m.dt, m.horizon, q=m.q, s=m.s, warm_start_shift=1 if cfg.dt >= m.dt else 0)
         # the baseline of the paper's Figure 10: a cart-table ZMP MPC in the DCM-MPC's place
         self.zmp = ZmpMpc(self.omega, m.dt, m.zmp_horizon) if m.kind == "zmp" else None
-        self._zmp_every = max(1, round(m.dt / cfg.dt))  # solved once per stage, integrated in between
+        self._stage_ticks = max(1, round(m.dt / cfg.dt))  # control periods per MPC stage
         self._zmp_state = None  # (t0, s0 (3, 2), first jerk (2,)) of the last ZMP MPC solve
         if self.zmp is not None:
             self._tk_zmp = m.dt * np.arange(1, m.zmp_horizon + 1)
@@ -172,7 +172,6 @@ class WalkingController:
         # jolts shake the trunk): a loose accelerometer noise keeps it from driving the estimate
         self.est = DcmEkf(self.est_dt, sigma_acc=self.EKF_SIGMA_ACC) if cfg.ekf else RawEstimator(self.est_dt)
         self.tuner = WeightTuner.for_mpc(self.mpc) if cfg.weight_tuning else None
-        self._tune_every = max(1, round(m.dt / cfg.dt))
         self._tune_e0 = None
         self.kappa = cfg.cop_gain
         self.k_ff = cfg.compliance_ff
@@ -281,7 +280,7 @@ class WalkingController:
         """Support segments between contact events of the footsteps, for vectorised look-up.
 
         Only the event times and the contact sets are computed here; a segment's polygon is built
-        when a look-up first reaches it (:meth:`_supports`), since a footstep change (every tick
+        when a look-up first reaches it (:meth:`_support_at`, :meth:`_support_index`), since a footstep change (every tick
         while a landing settles) invalidates all later segments and most are never looked at
         before the next change."""
         t0, t1 = self.fs_t0, self.fs_t1
@@ -444,7 +443,7 @@ class WalkingController:
         cop_ref = xi_ref - xid_ref / self.omega
         if self.tuner is not None:  # paper eqs. 29-30: the EKF over (q, s), once per MPC period
             e_now = xi - xi_ref[0]
-            if self.tick % self._tune_every == 0:
+            if self.tick % self._stage_ticks == 0:
                 if self._tune_e0 is not None:
                     q_w, s_w = self.tuner.update(self._tune_e0, e_now)
                     self.mpc.set_weights(q=q_w, s=s_w)
@@ -526,7 +525,7 @@ class WalkingController:
         """
         w2 = self.omega**2
         st = self._zmp_state
-        if st is None or self.tick % self._zmp_every == 0:
+        if st is None or self.tick % self._stage_ticks == 0:
             c, v = e.com[:2], e.com_vel[:2]
             if st is None:
                 a = w2 * (c - self.cop_cmd)  # the LIPM acceleration under the last CoP

@@ -97,9 +97,7 @@ class DcmPlan:
 
     def dcm(self, t) -> tuple[np.ndarray, np.ndarray]:
         """DCM ``xi`` and its rate ``xi_dot`` at time(s) ``t``: arrays (2,) or (K, 2)."""
-        ev = self._ev
-        if ev is None or ev.off is not self._off or ev.K is not self._K:
-            ev = self._tables()
+        ev = self._tables()
         if type(t) is np.ndarray and t.ndim == 1 and t.dtype == _F64:  # the controller's horizon grid
             out = ev.dcm_grid(t)
             return out[_XI], out[_XID]
@@ -117,19 +115,13 @@ class DcmPlan:
 
     def dcm_at(self, t: float) -> tuple[float, float, float, float]:
         """``xi_x, xi_y, xid_x, xid_y`` at one time ``t`` as Python floats (:meth:`dcm`'s values)."""
-        ev = self._ev
-        if ev is None or ev.off is not self._off or ev.K is not self._K:
-            ev = self._tables()
-        return ev.dcm_scalar(float(t))
+        return self._tables().dcm_scalar(float(t))
 
     def com_at(self, t: float) -> tuple[float, float, float, float]:
         """``c_x, c_y, cdot_x, cdot_y`` at one time ``t`` as Python floats (:meth:`com`'s values)."""
         if self._K is None:
             raise PlanError("this plan was replanned without a CoM state: pass com= to replan()")
-        ev = self._ev
-        if ev is None or ev.off is not self._off or ev.K is not self._K:
-            ev = self._tables()
-        return ev.com_scalar(float(t))
+        return self._tables().com_scalar(float(t))
 
     def cop(self, t) -> np.ndarray:
         """CoP reference ``p = xi - xi_dot / omega`` (eq. 11)."""
@@ -140,9 +132,7 @@ class DcmPlan:
         """CoM position and velocity (x-y) from ``c_dot = omega (xi - c)`` in closed form."""
         if self._K is None:
             raise PlanError("this plan was replanned without a CoM state: pass com= to replan()")
-        ev = self._ev
-        if ev is None or ev.off is not self._off or ev.K is not self._K:
-            ev = self._tables()
+        ev = self._tables()
         if type(t) is float or type(t) is int or np.ndim(t) == 0:
             cx, cy, vx, vy = ev.com_scalar(float(t))
             return np.array((cx, cy)), np.array((vx, vy))

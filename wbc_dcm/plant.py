@@ -183,8 +183,7 @@ class MujocoPlant:
         xf = self.data.xfrc_applied
         # the step integrates over [t, t + dt): push on while that interval overlaps the push
         if self.push_active(self.t + 0.5 * self.model.opt.timestep):
-            R = self.data.xmat[b].reshape(3, 3)
-            p = self.data.xpos[b] + R @ np.asarray(self.push.point)
+            p = self._push_point_world()
             f = np.asarray(self.push.force, dtype=float)
             xf[b, :3] = f
             xf[b, 3:] = _cross(p - self.data.xipos[b], f)
@@ -225,12 +224,14 @@ class MujocoPlant:
         (left f, tau, right f, tau), the trunk's z.z (cosine of its tilt), the push point."""
         d = self.data
         mujoco.mj_subtreeVel(self.model, d)
-        push_p = self._zero3
-        if self.push is not None:
-            b = self.push_body
-            push_p = d.xpos[b] + d.xmat[b].reshape(3, 3).dot(self._push_point)
+        push_p = self._zero3 if self.push is None else self._push_point_world()
         self._t_buf[0] = d.time
         return np.concatenate((*self._sample_views, push_p))
+
+    def _push_point_world(self) -> np.ndarray:
+        """Where the push applies now (world, m): ``push.point`` in the pushed body's frame."""
+        b, d = self.push_body, self.data
+        return d.xpos[b] + d.xmat[b].reshape(3, 3).dot(self._push_point)
 
     def fall_state(self, row: np.ndarray) -> tuple[float, float, list[int]]:
         """Trunk tilt (rad, trunk z against world z) and CoM height (m) of a :meth:`sample` row, and

@@ -2,8 +2,9 @@
 
 :func:`simulate` runs a scenario and returns a :class:`RunResult` (log arrays + summary); the CLI's
 ``wbc-dcm run`` writes them to ``log.npz``, ``summary.json`` and ``plots.png``. The physics runs at
-``sim.dt`` (1 kHz), the controller's step every ``controller.tick`` (``controller.estimator_dt``, or
-``controller.dt`` when that is 0); the log is sampled at that rate (200 Hz by default). The runner alone reads the plant's truth (for the log and fall detection).
+``sim.dt`` (1 kHz), the controller's step every ``controller.tick`` (``controller.estimator_dt``,
+or ``controller.dt`` when that is 0); the log is sampled at that rate (200 Hz by default). The
+runner alone reads the plant's truth (for the log and fall detection).
 
 A fall is a trunk tilt over 30 degrees, a CoM height under 75 % of its start, or any body other
 than the feet touching the ground; the run stops there.
@@ -100,8 +101,6 @@ def simulate(
     joint_names = np.array(plant.mj.joint_names)
     dt_sim = sc.sim.dt
     push_on = plant.push is not None
-    push_t0 = sc.push.time if push_on else 0.0
-    push_t1 = push_t0 + sc.push.duration if push_on else 0.0
     try:
         while plant.t < T_end - 1e-9:
             meas = plant.measure()
@@ -111,7 +110,7 @@ def simulate(
             t = float(smp[0])
             samples.append(smp)  # the truth (CoM, feet, CoP, ...) is made of these after the run
             # pushed during any physics step of this tick (steps at t - (j + 1/2) dt, j < n_sub)
-            pushing = push_on and any(push_t0 <= t - (j + 0.5) * dt_sim < push_t1 for j in range(n_sub))
+            pushing = push_on and any(plant.push_active(t - (j + 0.5) * dt_sim) for j in range(n_sub))
             push_since_frame = push_since_frame or pushing
             decided.append((out.dcm_est, out.dcm_ref, out.cop_ref, out.cop_cmd, out.cop_meas, out.com_ref,
                             out.com_est, out.support, pushing))  # (support padded to 8 x 2 in _log_arrays)

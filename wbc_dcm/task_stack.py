@@ -52,7 +52,6 @@ class TaskStack:
                  joint_limits: bool = True, velocity_limits: bool = False):
         self.robot = robot
         self.name = name or robot.model.name
-        self._q_last = robot.state.q.copy()  # the configuration of the last solve / set_q
         self.solver = placo.KinematicsSolver(robot)
         self.solver.mask_fbase(False)
         self.solver.dt = dt
@@ -123,16 +122,15 @@ class TaskStack:
     def set_q(self, q) -> None:
         """Set the configuration to solve from (Pinocchio order, e.g. the estimator's)."""
         self.robot.state.q = np.asarray(q, float)
-        self._q_last = self.robot.state.q.copy()
 
     # ---- solving -----------------------------------------------------------------------------
 
     def solve(self, tick: int = 0) -> np.ndarray:
         """One QP step from the current configuration; returns the new ``q`` (also kept in robot).
 
-        On failure (SolverError) the robot keeps its configuration: PlaCo raises before it
-        integrates; a non-finite result is replaced by the configuration of the last solve or set_q."""
+        On failure (SolverError) the robot keeps the configuration it was solved from."""
         robot = self.robot
+        q_prev = robot.state.q.copy()  # (PlaCo raises before it integrates; a non-finite result needs it)
         try:
             robot.update_kinematics()
             self.solver.solve(True)
@@ -140,9 +138,8 @@ class TaskStack:
             raise SolverError(f"task stack of robot {self.name!r}: QP failed at tick {tick}: {str(e).splitlines()[0] if str(e) else type(e).__name__}") from None
         q = robot.state.q.copy()
         if not math.isfinite(sum(q.tolist())):  # 1 us; np.isfinite(q).all() costs 3-6 us here
-            robot.state.q = self._q_last
+            robot.state.q = q_prev
             raise SolverError(f"task stack of robot {self.name!r}: non-finite configuration at tick {tick}")
-        self._q_last = q
         return q
 
     def errors(self) -> dict[str, float]:
