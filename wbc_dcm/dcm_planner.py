@@ -38,17 +38,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import PlanError
-
-# np.einsum without its Python wrapper (~2 us of a few-us call; the grid path's general case)
-try:
-    from numpy._core.multiarray import c_einsum as _einsum
-except ImportError:  # pragma: no cover
-    try:
-        from numpy.core.multiarray import c_einsum as _einsum
-    except ImportError:
-        _einsum = np.einsum
-
-_F64 = np.dtype(np.float64)
+from .lipm import _F64, _einsum
 _XI, _XID = (slice(None), slice(0, 2)), (slice(None), slice(2, 4))  # columns of dcm_grid's result
 _WIDE = 4  # dcm_grid: a sorted grid spanning up to this many (refined) pieces takes one matmul
 _EXP_MAX = 700.0  # exp() overflows above ~709

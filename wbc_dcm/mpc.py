@@ -44,18 +44,9 @@ import numpy as np
 from proxsuite import proxqp
 
 from .errors import ConfigError, SolverError
+from .lipm import _F64, _einsum
 
 _INF = 1e20  # proxsuite treats |bound| >= 1e20 as unbounded
-# np.einsum's Python wrapper costs ~2 us of the ~6 us of the call in the hot path of DcmMpc.solve
-# (the C function, numpy.core.multiarray.c_einsum before numpy 2; np.einsum if neither is found).
-try:
-    from numpy._core.multiarray import c_einsum as _einsum
-except ImportError:  # pragma: no cover
-    try:
-        from numpy.core.multiarray import c_einsum as _einsum
-    except ImportError:
-        _einsum = np.einsum
-_F64 = np.dtype(np.float64)  # a float64 array is used as is (np.asarray costs more)
 
 
 @dataclass(frozen=True)
