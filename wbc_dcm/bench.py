@@ -180,6 +180,24 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
     return out
 
 
+def bench_reference(scenario: str = "flat") -> dict:
+    """PlaCo's own pattern generator, open loop in the same plant (:mod:`wbc_dcm.placo_walk`): as its
+    example runs it (replanned every 0.1 s) and planned once (task stack and physics only)."""
+    from .config import load_scenario
+    from .placo_walk import walk
+    from .robot import load_robot
+
+    sc = load_scenario(scenario, [])
+    spec = load_robot(sc.robot)
+    replanned = walk(sc, spec, replan_dt=0.1)
+    once = walk(sc, spec, replan_dt=0.0)
+    return {
+        "reference_rtf": replanned["real_time_factor"],
+        "reference_replan_us": replanned["replan_us"],
+        "reference_once_rtf": once["real_time_factor"],
+    }
+
+
 def run(args) -> int:
     results: dict = {}
     only = set(args.only or [])
@@ -189,6 +207,10 @@ def run(args) -> int:
         results.update(bench_stack())
     if not only or "loop" in only:
         results.update(bench_loop(args.scenario, args.duration))
+    if not only or "reference" in only:
+        results.update(bench_reference(args.scenario))
+        if "loop_rtf" in results:  # > 1: the closed loop runs faster than PlaCo's own walking loop
+            results["loop_vs_reference"] = results["loop_rtf"] / results["reference_rtf"]
     if args.json:
         print(json.dumps(results))
     else:

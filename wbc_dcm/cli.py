@@ -267,7 +267,7 @@ def _register_bench(sub) -> None:
         epilog="examples:\n  wbc-dcm bench\n  wbc-dcm bench --only plan --json",
     )
     p.add_argument("--scenario", default="flat", help="scenario to time (default flat)")
-    p.add_argument("--only", action="append", choices=["plan", "stack", "loop"], help="restrict to a part (repeatable)")
+    p.add_argument("--only", action="append", choices=["plan", "stack", "loop", "reference"], help="restrict to a part (repeatable)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--duration", type=float, default=6.0, help="simulated seconds of the loop benchmark (default 6)")
 
