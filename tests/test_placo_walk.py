@@ -49,3 +49,21 @@ def test_placo_reference_refuses_what_it_cannot_walk(biped, sets, match):
 def test_placo_reference_refuses_a_negative_replan_period(biped):
     with pytest.raises(ConfigError, match="replan_dt"):
         walk(load_scenario("flat", ["gait.n_steps=2"]), biped, replan_dt=-1.0)
+
+
+def test_bench_prints_the_issue_keys_and_the_reference():
+    """``wbc-dcm bench --json``: one JSON object with the documented keys (figures, not asserted)."""
+    import json
+    import math
+
+    from conftest import run_cli
+
+    rc, out, err = run_cli("bench", "--only", "loop", "--only", "reference", "--json", "--duration", "1")
+    assert rc == 0, err
+    d = json.loads(out)
+    for k in ("ekf_us", "mpc_us", "wbc_us", "physics_us", "loop_rtf", "physics_rtf", "loop_over_physics",
+              "reference_rtf", "reference_once_rtf", "reference_replan_us", "loop_vs_reference"):
+        assert isinstance(d[k], float) and math.isfinite(d[k]) and d[k] > 0, k
+    assert d["loop_vs_reference"] == d["loop_rtf"] / d["reference_rtf"]
+    # the reference walks the whole flat gait open loop: 22 swings, about 2.1 m
+    assert d["reference_steps"] >= 22 and 1.8 < d["reference_distance"] < 2.4

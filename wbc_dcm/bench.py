@@ -192,6 +192,10 @@ def bench_reference(scenario: str = "flat") -> dict:
     replanned = walk(sc, spec, replan_dt=0.1)
     once = walk(sc, spec, replan_dt=0.0)
     return {
+        # how it walks (open loop, so the same on any machine): touchdowns, m, m
+        "reference_steps": replanned["steps"],
+        "reference_distance": replanned["distance"],
+        "reference_max_dcm_error": replanned["max_dcm_error"],
         "reference_rtf": replanned["real_time_factor"],
         "reference_replan_us": replanned["replan_us"],
         "reference_once_rtf": once["real_time_factor"],

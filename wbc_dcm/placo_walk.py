@@ -77,7 +77,7 @@ def walk(sc: Scenario, spec: RobotSpec, duration: float | None = None, replan_dt
     import placo
 
     from .plant import MujocoPlant
-    from .sim import FALL_HEIGHT, FALL_TILT, SETTLE, _touchdowns
+    from .sim import SETTLE, _touchdowns, fall_cause
 
     if sc.terrain.kind != "flat" or sc.push.enabled:
         raise ConfigError("the PlaCo reference walker runs flat ground without pushes only")
@@ -153,14 +153,7 @@ def walk(sc: Scenario, spec: RobotSpec, duration: float | None = None, replan_dt
         rows.append(row)
         c, v = traj.get_p_world_CoM(min(t, traj.t_end)), traj.get_v_world_CoM(min(t, traj.t_end))
         ref.append((c[0], c[1], c[0] + v[0] / w, c[1] + v[1] / w))
-        tilt, com_z, touching = plant.fall_state(row)
-        reason = ""
-        if tilt > FALL_TILT:
-            reason = f"trunk tilt {math.degrees(tilt):.0f} deg"
-        elif com_z < FALL_HEIGHT * z0:
-            reason = f"CoM height {com_z:.2f} m < 75 % of {z0:.2f} m"
-        elif touching:
-            reason = f"body {plant.model.body(touching[0]).name} touched the ground"
+        reason = fall_cause(plant, row, z0)
         if reason:
             fell, fall_time, fall_reason = True, float(row[0]), reason
             break

@@ -118,14 +118,7 @@ def simulate(
                 next_frame += frame_period
                 on_frame(_frame(plant, smp, decided[-1], out, w, push_since_frame, sc, ctrl, joint_names, sole))
                 push_since_frame = False
-            tilt, com_z, touching = plant.fall_state(smp)
-            reason = ""
-            if tilt > FALL_TILT:
-                reason = f"trunk tilt {math.degrees(tilt):.0f} deg"
-            elif com_z < FALL_HEIGHT * z0:
-                reason = f"CoM height {com_z:.2f} m < 75 % of {z0:.2f} m"
-            elif touching:
-                reason = f"body {plant.model.body(touching[0]).name} touched the ground"
+            reason = fall_cause(plant, smp, z0)
             if reason:
                 fell, fall_time, fall_reason, stop_time = True, t, reason, t
                 break
@@ -164,6 +157,19 @@ def simulate(
     summary["adaptations"] = len(ctrl.adaptations)
     summary["adaptation_failures"] = len(ctrl.adapt_failures)
     return RunResult(arr, summary, gait=ctrl.gait, terrain=terrain, extras={"controller": ctrl})
+
+
+def fall_cause(plant, row, z0: float) -> str:
+    """Why the robot of a :meth:`MujocoPlant.sample` ``row`` has fallen ("" if it has not); ``z0``:
+    the CoM height at the start (m). The criteria are the module docstring's."""
+    tilt, com_z, touching = plant.fall_state(row)
+    if tilt > FALL_TILT:
+        return f"trunk tilt {math.degrees(tilt):.0f} deg"
+    if com_z < FALL_HEIGHT * z0:
+        return f"CoM height {com_z:.2f} m < 75 % of {z0:.2f} m"
+    if touching:
+        return f"body {plant.model.body(touching[0]).name} touched the ground"
+    return ""
 
 
 _DECIDED = ("dcm_est", "dcm_ref", "cop_ref", "cop_cmd", "cop_meas", "com_ref", "com_est", "support", "push_active")
