@@ -12,7 +12,8 @@ What runs, as in PlaCo's ``walk/walk.py`` example:
   support the rest; the CoM at ``gait.com_height`` or the robot's nominal), 10 QP steps a single
   support and a horizon of 48 (the example's values), replanned every ``replan_dt`` (0.1 s, the
   example's) from its own trajectory: a receding horizon of at most 10 footsteps ahead (the
-  example's), counted down at the end so the walk stops after ``gait.n_steps``. ``replan_dt = 0`` plans the whole walk once instead;
+  example's), counted down at the end so the walk stops after ``gait.n_steps``; ``replan_dt = 0``
+  plans the whole walk once instead;
 - every ``controller.dt``: ``WalkTasks.update_tasks_from_trajectory`` and one ``KinematicsSolver``
   solve, the leg joints sent as position-servo targets; nothing is measured (no feedback);
 - MuJoCo at ``sim.dt``, settled first exactly like :func:`wbc_dcm.sim.simulate`; the same fall test.
@@ -42,8 +43,6 @@ def _parameters(sc: Scenario, spec: RobotSpec, com_height: float, whole: bool):
 
     g = sc.gait
     p = placo.HumanoidParameters()
-    ticks = max(1, round(sc.controller.dt / sc.sim.dt))
-    p.dt = ticks * sc.sim.dt
     ssp = (1.0 - g.double_support_ratio) * g.step_duration
     p.single_support_duration = ssp
     p.single_support_timesteps = 10
@@ -71,8 +70,8 @@ def walk(sc: Scenario, spec: RobotSpec, duration: float | None = None, replan_dt
     Keys: ``fell``, ``fall_time``, ``fall_reason``, ``steps`` (touchdowns, counted as in the
     closed loop's log), ``distance`` (m, CoM x travel), ``max_dcm_error`` / ``rms_dcm_error`` /
     ``rms_com_error`` (m, the true DCM and CoM against PlaCo's plan), ``plan_time`` (s of wall time
-    of the first plan, before the loop), ``replans`` and ``replan_us`` (mean wall time of one), ``sim_time``, ``wall_time`` (s, the loop,
-    replans included) and ``real_time_factor``.
+    of the first plan, before the loop), ``replans`` and ``replan_us`` (mean wall time of one),
+    ``sim_time``, ``wall_time`` (s, the loop, replans included) and ``real_time_factor``.
     """
     import placo
 
@@ -85,13 +84,15 @@ def walk(sc: Scenario, spec: RobotSpec, duration: float | None = None, replan_dt
         raise ConfigError("the PlaCo reference walker walks straight along +x, right foot first")
     com_height = sc.gait.com_height or standing_com_height(spec)
     w = lipm_omega(com_height)
-    robot = build_placo(spec)
     if replan_dt < 0:
         raise ConfigError(f"replan_dt must be >= 0 s, got {replan_dt}")
+    robot = build_placo(spec)
     params = _parameters(sc, spec, com_height, whole=replan_dt == 0)
     solver = placo.KinematicsSolver(robot)
     solver.enable_velocity_limits(True)
-    solver.dt = params.dt
+    n_sub = max(1, round(sc.controller.dt / sc.sim.dt))  # physics steps per control tick
+    dt = n_sub * sc.sim.dt
+    solver.dt = dt
     tasks = placo.WalkTasks()
     tasks.initialize_tasks(solver, robot)
     tasks.reach_initial_pose(np.eye(4), params.feet_spacing, com_height, 0.0)
@@ -120,7 +121,6 @@ def walk(sc: Scenario, spec: RobotSpec, duration: float | None = None, replan_dt
     plant.settle(SETTLE)
     truth0 = plant.truth()
     z0 = truth0.com[2]
-    n_sub = round(params.dt / sc.sim.dt)
     T_end = duration if duration is not None else t_walk + sc.gait.final_settle
     names = list(spec.leg_joints)
     rows, ref = [], []
@@ -148,7 +148,7 @@ def walk(sc: Scenario, spec: RobotSpec, duration: float | None = None, replan_dt
             robot.update_support_side(str(traj.support_side(tt)))
             robot.ensure_on_floor()
         plant.step(np.array([robot.get_joint(n) for n in names]), n_sub)
-        t += params.dt
+        t += dt
         row = plant.sample()
         rows.append(row)
         c, v = traj.get_p_world_CoM(min(t, traj.t_end)), traj.get_v_world_CoM(min(t, traj.t_end))
@@ -157,8 +157,8 @@ def walk(sc: Scenario, spec: RobotSpec, duration: float | None = None, replan_dt
         if reason:
             fell, fall_time, fall_reason = True, float(row[0]), reason
             break
-    wall = time.perf_counter() - wall0
     tr = plant.truth_series(rows)
+    wall = time.perf_counter() - wall0  # the truth's reconstruction included, as in sim.simulate
     ref_a = np.array(ref)
     dcm = tr["com"][:, :2] + tr["com_vel"][:, :2] / w
     e_dcm = np.linalg.norm(dcm - ref_a[:, 2:], axis=1)
