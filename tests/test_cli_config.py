@@ -42,6 +42,31 @@ def test_set_overrides_are_toml_parsed():
     assert isinstance(sc.gait.n_steps, int)
 
 
+def test_controller_settings_robot_under_scenario_under_set(tmp_path):
+    """ControllerConfig defaults < robot.toml [controller] < scenario file < --set."""
+    sc = load_scenario("flat", ['robot="talos"'])
+    assert sc.controller.compliance_ff == 0.35 and sc.controller.step.dead_band == (0.08, 0.06)
+    assert sc.controller.step.max_length == 0.35  # not in either table: the default
+    sc = load_scenario("terrain", ['robot="talos"'])  # the scenario's own dead band wins
+    assert sc.controller.compliance_ff == 0.35 and sc.controller.step.dead_band == (0.12, 0.08)
+    sc = load_scenario("flat", ['robot="talos"', "controller.compliance_ff=0.3"])
+    assert sc.controller.compliance_ff == 0.3 and sc.controller.step.dead_band == (0.08, 0.06)
+    # a scenario file of its own with a robot given by path
+    from wbc_dcm.robot import load_robot
+
+    robot_dir = tmp_path / "r"
+    robot_dir.mkdir()
+    src = load_robot("biped12").toml_path
+    text = src.read_text().replace('urdf = "biped12.urdf"', f'urdf = "{src.parent / "biped12.urdf"}"')
+    (robot_dir / "robot.toml").write_text(text.replace("compliance_ff = 0.2", "compliance_ff = 0.25"))
+    scen = tmp_path / "s.toml"
+    scen.write_text(f'robot = "{robot_dir}"\n[controller]\ncop_gain = 5.0\n')
+    sc = load_scenario(str(scen))
+    assert sc.controller.compliance_ff == 0.25 and sc.controller.cop_gain == 5.0
+    scen.write_text(f'robot = "{robot_dir}"\n[controller]\ncompliance_ff = 0.1\n')
+    assert load_scenario(str(scen)).controller.compliance_ff == 0.1
+
+
 @pytest.mark.parametrize(
     "override, key, words",
     [

@@ -205,3 +205,13 @@ def test_estimator_faster_than_the_control_period():
     r = simulate(load_scenario("flat", ["controller.dt=0.01", "controller.estimator_dt=0.005", "gait.n_steps=4"]), spec)
     assert not r.summary["fell"], r.summary["fall_reason"]
     assert np.allclose(np.diff(r.log["t"]), 0.005)  # logged every tick
+
+
+def test_talos_walks_a_short_flat_gait_with_its_robot_settings():
+    """Talos's robot.toml [controller] (compliance 0.35, 6 cm lateral dead band) under flat.toml."""
+    sc = load_scenario("flat", ['robot="talos"', "gait.n_steps=6"])
+    assert sc.controller.compliance_ff == 0.35 and sc.controller.step_adaptation
+    s = simulate(sc, load_robot("talos")).summary
+    assert not s["fell"], s["fall_reason"]
+    assert s["steps"] >= 6 and 0.35 < s["distance"] < 0.7
+    assert s["adaptations"] == 0  # on flat ground its band holds the adaptation back

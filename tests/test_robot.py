@@ -244,3 +244,27 @@ right_ankle_pitch_joint = -0.3
 
     mjr = build_model(spec)
     assert mjr.model.body_mass.sum() == pytest.approx(robot.total_mass(), abs=1e-9)
+
+
+# ---- a robot's controller settings ------------------------------------------------------------
+
+@pytest.mark.parametrize("table,key", [
+    ("[controller]\ncompliance_ff = 3.0\n", "controller.compliance_ff"),  # out of range
+    ("[controller]\ncomplience_ff = 0.3\n", "controller.complience_ff"),  # unknown key
+    ("[controller.step]\ndead_band = [0.1]\n", "controller.step.dead_band"),  # wrong length
+    ("controller = 3\n", "controller"),  # not a table
+])
+def test_bad_controller_table_names_the_key(tmp_path, table, key):
+    p = tmp_path / "robot.toml"
+    body = GOOD.split("\n[controller]")[0]  # biped12's own [controller] table comes last
+    p.write_text(table + body if table.startswith("controller =") else body + "\n" + table)
+    with pytest.raises(ConfigError) as e:
+        load_robot(p)
+    msg = str(e.value)
+    assert f"[{key}]" in msg and "\n" not in msg and str(p) in msg
+
+
+def test_shipped_robots_carry_their_controller_settings():
+    assert load_robot("biped12").controller == {"compliance_ff": 0.2}
+    t = load_robot("talos").controller
+    assert t["compliance_ff"] == 0.35 and t["step"]["dead_band"] == [0.08, 0.06]

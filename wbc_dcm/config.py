@@ -3,7 +3,11 @@
 A scenario (``scenarios/<name>.toml``) names its robot, its gait, its controller settings, its
 sensor noise, an optional push and terrain, and the seed of every random draw. Loading goes::
 
-    raw TOML dict  --(--set a.b=value, TOML-parsed)-->  merged dict  --(validate)-->  Scenario
+    raw TOML dict  --(--set a.b=value, TOML-parsed)-->  merged dict
+        --(the robot's robot.toml [controller] table underneath)-->  --(validate)-->  Scenario
+
+so a controller setting comes from, lowest first: the ``ControllerConfig`` defaults, the robot's
+``[controller]`` table (settings that depend on its servos and feet), the scenario file, ``--set``.
 
 Validation is strict: an unknown key (the valid ones are listed), a wrong type, a non-finite or an
 out-of-range value raises :class:`~wbc_dcm.errors.ConfigError` with one line naming the dotted key,
@@ -298,10 +302,25 @@ def load_scenario(name_or_path: str, overrides: list[str] | None = None) -> Scen
         raise ConfigError(f"scenario file {path}: invalid TOML: {e}") from None
     data = apply_overrides(data, overrides or [])
     data.setdefault("name", path.stem)
+    robot = data.get("robot", Scenario.robot)
+    if isinstance(robot, str):  # (a wrong type is reported by build below)
+        from .robot import robot_controller_defaults
+
+        ctrl = data.get("controller", {})
+        if isinstance(ctrl, dict):
+            data["controller"] = _merged(robot_controller_defaults(robot), ctrl)
     sc = build(Scenario, data)
     sc = dataclasses.replace(sc, source=str(path))
     validate(sc)
     return sc
+
+
+def _merged(under: dict, over: dict) -> dict:
+    """``over`` on top of ``under``, table by table (copies; neither is changed)."""
+    out = dict(under)
+    for k, v in over.items():
+        out[k] = _merged(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
 
 def _multiple(x: float, unit: float) -> bool:

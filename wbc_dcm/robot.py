@@ -34,7 +34,8 @@ from .resources import data_dir
 KINDS = ("hip_yaw", "hip_roll", "hip_pitch", "knee", "ankle_pitch", "ankle_roll")
 FRAME_KEYS = ("trunk", "left_foot", "right_foot")
 ACTUATOR_KEYS = ("kp", "kv", "force_limit", "armature", "damping")
-_TOP_KEYS = {"name", "urdf", "mesh_dir", "com_height", "sole_size", "legs", "frames", "locked", "standing", "actuators"}
+_TOP_KEYS = {"name", "urdf", "mesh_dir", "com_height", "sole_size", "legs", "frames", "locked", "standing", "actuators",
+             "controller"}
 
 
 @dataclass(frozen=True)
@@ -86,6 +87,9 @@ class RobotSpec:
     standing: dict[str, float] = field(default_factory=dict)  # leg joint -> angle (rad), all 12
     actuators: dict[str, ActuatorSpec] = field(default_factory=dict)  # leg joint -> servo
     limits: dict[str, JointLimits] = field(default_factory=dict)  # leg joint -> URDF limits
+    # this robot's controller settings (a scenario's [controller] keys), under the scenario's own:
+    # see robot_controller_defaults
+    controller: dict = field(default_factory=dict)
 
     def kind(self, joint: str) -> str:
         """``"hip_yaw"`` ... ``"ankle_roll"`` for a leg joint."""
@@ -270,7 +274,36 @@ def load_robot(name_or_path: str | Path) -> RobotSpec:
 
     actuators = _actuators(toml, _table(toml, "actuators", raw.get("actuators", {})), leg_joints, limits)
     return RobotSpec(name, toml, urdf_path, mesh_dir, tuple(leg_joints), frames, (sole[0], sole[1]), com_height,
-                     locked, standing, actuators, limits)
+                     locked, standing, actuators, limits, _controller_table(toml, raw))
+
+
+def _controller_table(toml: Path, raw: dict) -> dict:
+    """The ``[controller]`` table of a robot.toml, checked like a scenario's (same keys and ranges)."""
+    from .config import ControllerConfig, build
+
+    tab = _table(toml, "controller", raw.get("controller", {}))
+    try:
+        build(ControllerConfig, tab, "controller.")
+    except ConfigError as e:  # "controller.<key>: why" -> this file's "[controller.<key>]: why"
+        key, _, why = str(e).partition(": ")
+        raise _fail(toml, key, why) from None
+    return tab
+
+
+def robot_controller_defaults(name_or_path: str | Path) -> dict:
+    """A robot's ``[controller]`` table (raw, validated), without loading its URDF.
+
+    Servo stiffness, mass and foot size make some controller settings robot-specific (the
+    compliance feedforward, the adaptation dead band); a robot.toml gives them here and
+    :func:`wbc_dcm.config.load_scenario` puts them under the scenario's own values:
+    ``ControllerConfig`` defaults < robot.toml ``[controller]`` < scenario file < ``--set``.
+    """
+    toml = _find_toml(name_or_path)
+    try:
+        raw = tomllib.loads(toml.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as e:
+        raise ConfigError(f"{toml}: not valid TOML: {e}") from None
+    return _controller_table(toml, raw)
 
 
 def _actuators(toml, tab, leg_joints, limits) -> dict[str, ActuatorSpec]:
