@@ -140,3 +140,28 @@ def test_push_map_stops_at_the_first_fall_and_passes_overrides():
     assert row["with_adaptation"] == 5 and row["without_adaptation"] == 5 and pm["runs"] == 4
     pm = studies.push_map(**kw, overrides=["push.duration=0.001"])
     assert pm["table"][0]["with_adaptation"] == 200
+
+
+def test_push_body_by_leg_joint_kind_on_every_robot(biped):
+    """``push.body = "right_hip_roll"`` names the body the right hip-roll joint moves, on any robot;
+    a body name works as it is; anything else is refused with the choices."""
+    from wbc_dcm.errors import ConfigError
+    from wbc_dcm.mujoco_model import build_model
+    from wbc_dcm.plant import push_body_id
+
+    talos = load_robot("talos")
+    for spec, body in ((biped, "right_hip_roll_link"), (talos, "leg_right_2_link")):
+        m = build_model(spec).model
+        assert m.body(push_body_id(m, spec, "right_hip_roll")).name == body
+        assert push_body_id(m, spec, body) == push_body_id(m, spec, "right_hip_roll")
+        assert m.body(push_body_id(m, spec, "left_knee")).name != m.body(push_body_id(m, spec, "right_knee")).name
+        with pytest.raises(ConfigError, match="hip_roll.*bodies: "):
+            push_body_id(m, spec, "right_elbow")
+
+
+def test_talos_recovers_the_short_push_on_its_hip():
+    sc = load_scenario("push", SHORT_PUSH + ['robot="talos"', "push.force=[0, 1500, 0]"])
+    s = simulate(sc, load_robot("talos")).summary
+    assert s["push"]["body"] == "leg_right_2_link"
+    assert not s["fell"] and s["error"] is None, (s["fall_reason"], s["error"])
+    assert s["steps"] >= 6

@@ -129,7 +129,8 @@ class PushConfig:
     """An external force on a named body at a point (body frame), for a duration."""
 
     enabled: bool = False
-    body: str = "right_hip_roll_link"
+    body: str = field(default="right_hip_roll", metadata={
+        "doc": "a body of the robot, or <left|right>_<leg joint kind> for the body that joint moves"})
     point: tuple = (0.0, 0.0, 0.0)
     time: float = _f(9.0, 0.0, 1e6, doc="s, start of the push")
     duration: float = _f(0.01, 0.0, 10.0, lo_open=True, doc="s")

@@ -20,7 +20,7 @@ import numpy as np
 from .config import NoiseConfig, PushConfig
 from .errors import ConfigError, StateError
 from .mujoco_model import MjRobot, build_model
-from .robot import RobotSpec
+from .robot import KINDS, RobotSpec
 from .sensors import SIDES, Measurement, quat_wxyz_to_R
 
 
@@ -65,6 +65,21 @@ def _quat_mul(a, b) -> np.ndarray:
     )
 
 
+def push_body_id(model: mujoco.MjModel, spec: RobotSpec, name: str) -> int:
+    """The MuJoCo body a push names: a body of the robot, or ``<left|right>_<kind>`` (a leg joint
+    kind, e.g. ``right_hip_roll``) for the body that joint moves, the same on every robot."""
+    b = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_BODY, name)
+    if b >= 0:
+        return b
+    side, _, kind = name.partition("_")
+    if side in ("left", "right") and kind in KINDS:
+        joint = spec.leg_joints[(0 if side == "left" else 6) + KINDS.index(kind)]
+        return int(model.jnt_bodyid[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, joint)])
+    bodies = ", ".join(model.body(i).name for i in range(1, model.nbody))
+    raise ConfigError(f"push.body: {name!r} is neither a body of {spec.name} nor <left|right>_<joint kind> "
+                      f"({', '.join(KINDS)}); bodies: {bodies}")
+
+
 class MujocoPlant:
     """MuJoCo model of a robot with noisy sensors and optional pushes."""
 
@@ -89,10 +104,7 @@ class MujocoPlant:
         self.push = push if (push is not None and push.enabled) else None
         self.push_body = -1
         if self.push is not None:
-            self.push_body = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, self.push.body)
-            if self.push_body < 0:
-                bodies = ", ".join(self.model.body(i).name for i in range(1, self.model.nbody))
-                raise ConfigError(f"push.body: {self.push.body!r} is not a body of {spec.name}; bodies: {bodies}")
+            self.push_body = push_body_id(self.model, spec, self.push.body)
         self.qadr = np.array([self.mj.qpos_adr[n] for n in spec.leg_joints])
         self.vadr = np.array([self.mj.dof_adr[n] for n in spec.leg_joints])
         self._s = {n: slice(a, a + d) for n, (a, d) in self.mj.sensor_adr.items()}
