@@ -26,6 +26,14 @@ def test_every_shipped_robot_compiles():
         assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
 
 
+def test_contact_options_come_from_the_robot():
+    """robot.toml [mujoco]: biped12 keeps MuJoCo's defaults, Talos has stiffer friction (less creep)."""
+    m = build_model(load_robot("biped12")).model
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL and m.opt.impratio == 1.0
+    m = build_model(load_robot("talos")).model
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC and m.opt.impratio == 10.0
+
+
 def test_mass_com_and_frames_agree(pair):
     spec, mjr, robot, jm = pair
     m = mjr.model

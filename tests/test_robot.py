@@ -121,6 +121,9 @@ GOOD = (BIPED_DIR / "robot.toml").read_text().replace('urdf = "biped12.urdf"', f
     ("kp = 3000.0", 'kp = "stiff"', "actuators.kp"),
     ("kp = 3000.0", "kp = 3000.0\n[actuators.kind.elbow]\nkp = 1.0", "actuators.kind.elbow"),
     ("[legs]", "[lgs]", "lgs"),
+    ("\n[controller]\n", '\n[mujoco]\ncone = "conic"\n\n[controller]\n', "mujoco.cone"),
+    ("\n[controller]\n", "\n[mujoco]\nimpratio = 0.5\n\n[controller]\n", "mujoco.impratio"),
+    ("\n[controller]\n", "\n[mujoco]\nnoslip = 3\n\n[controller]\n", "mujoco.noslip"),
 ])
 def test_bad_robot_toml_names_the_key(tmp_path, old, new, key):
     assert old in GOOD
@@ -265,6 +268,8 @@ def test_bad_controller_table_names_the_key(tmp_path, table, key):
 
 
 def test_shipped_robots_carry_their_controller_settings():
-    assert load_robot("biped12").controller == {"compliance_ff": 0.2}
-    t = load_robot("talos").controller
-    assert t["compliance_ff"] == 0.35 and t["step"]["dead_band"] == [0.08, 0.06]
+    b = load_robot("biped12")
+    assert b.controller == {"compliance_ff": 0.2} and (b.cone, b.impratio) == ("pyramidal", 1.0)
+    t = load_robot("talos")
+    assert t.controller["compliance_ff"] == 0.35 and t.controller["step"]["dead_band"] == [0.08, 0.06]
+    assert (t.cone, t.impratio) == ("elliptic", 10.0)

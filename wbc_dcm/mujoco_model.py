@@ -20,7 +20,9 @@ trunk frames added) through ``mujoco.MjSpec`` with ``fusestatic="false"`` (frame
   sites ``left_foot_ft`` / ``right_foot_ft`` at the sole centres with ``<side>_foot_force`` (N) and
   ``<side>_foot_torque`` (N m) in the sole frame, about the sole centre. Sign (measured): standing
   still, ``force[2]`` ~ -m g / 2, i.e. the ground reaction wrench on the foot is minus the reading.
-- ``implicitfast`` integrator, ``timestep`` 0.001 s.
+- ``implicitfast`` integrator, ``timestep`` 0.001 s; the friction cone and ``impratio`` of the
+  robot's ``[mujoco]`` table (default pyramidal, 1: MuJoCo's own defaults). An elliptic cone with
+  impratio > 1 makes friction stiffer than the normal force, so loaded soles creep less.
 
 Locked joints (Talos upper body) are removed rather than held by stiff servos or equality
 constraints: the controller's Pinocchio model is then exactly the plant's, the state is 18-DoF on
@@ -103,6 +105,8 @@ def build_spec(spec: RobotSpec, terrain=None) -> mujoco.MjSpec:
     mjs.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
     mjs.option.timestep = TIMESTEP
     mjs.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
+    mjs.option.cone = (mujoco.mjtCone.mjCONE_ELLIPTIC if spec.cone == "elliptic" else mujoco.mjtCone.mjCONE_PYRAMIDAL)
+    mjs.option.impratio = spec.impratio
 
     root = mjs.worldbody.first_body()
     root.add_freejoint(name="root")

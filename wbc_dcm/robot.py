@@ -35,7 +35,8 @@ KINDS = ("hip_yaw", "hip_roll", "hip_pitch", "knee", "ankle_pitch", "ankle_roll"
 FRAME_KEYS = ("trunk", "left_foot", "right_foot")
 ACTUATOR_KEYS = ("kp", "kv", "force_limit", "armature", "damping")
 _TOP_KEYS = {"name", "urdf", "mesh_dir", "com_height", "sole_size", "legs", "frames", "locked", "standing", "actuators",
-             "controller"}
+             "controller", "mujoco"}
+CONES = ("pyramidal", "elliptic")
 
 
 @dataclass(frozen=True)
@@ -90,6 +91,9 @@ class RobotSpec:
     # this robot's controller settings (a scenario's [controller] keys), under the scenario's own:
     # see robot_controller_defaults
     controller: dict = field(default_factory=dict)
+    # MuJoCo contact options of the plant (robot.toml [mujoco]): friction cone and impratio
+    cone: str = "pyramidal"
+    impratio: float = 1.0
 
     def kind(self, joint: str) -> str:
         """``"hip_yaw"`` ... ``"ankle_roll"`` for a leg joint."""
@@ -274,7 +278,22 @@ def load_robot(name_or_path: str | Path) -> RobotSpec:
 
     actuators = _actuators(toml, _table(toml, "actuators", raw.get("actuators", {})), leg_joints, limits)
     return RobotSpec(name, toml, urdf_path, mesh_dir, tuple(leg_joints), frames, (sole[0], sole[1]), com_height,
-                     locked, standing, actuators, limits, _controller_table(toml, raw))
+                     locked, standing, actuators, limits, _controller_table(toml, raw), *_mujoco_options(toml, raw))
+
+
+def _mujoco_options(toml: Path, raw: dict) -> tuple[str, float]:
+    """``[mujoco]``: ``cone`` (pyramidal | elliptic) and ``impratio`` (>= 1) of the plant's contacts."""
+    tab = _table(toml, "mujoco", raw.get("mujoco", {}))
+    for k in tab:
+        if k not in ("cone", "impratio"):
+            raise _fail(toml, f"mujoco.{k}", "unknown key (allowed: cone, impratio)")
+    cone = tab.get("cone", "pyramidal")
+    if cone not in CONES:
+        raise _fail(toml, "mujoco.cone", f"must be one of {', '.join(CONES)}, got {cone!r}")
+    imp = _num(toml, "mujoco.impratio", tab.get("impratio", 1.0))
+    if not imp >= 1.0:
+        raise _fail(toml, "mujoco.impratio", f"must be >= 1, got {imp}")
+    return cone, imp
 
 
 def _controller_table(toml: Path, raw: dict) -> dict:
