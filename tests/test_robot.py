@@ -291,3 +291,22 @@ def test_compliance_estimate_matches_the_working_values():
     rows = {line.split()[0]: line.split() for line in robots_report().splitlines()[1:]}
     assert rows["biped12"][7:] == ["0.20", "0.24", "pyramidal", "1"]
     assert rows["talos"][7:] == ["0.35", "0.35", "elliptic", "10"]
+
+
+def test_placo_missing_frame_warnings_are_dropped_and_nothing_else(capfd):
+    import os
+
+    from wbc_dcm.robot import _quiet_placo_warnings
+
+    build_placo(load_robot("talos"))
+    err = capfd.readouterr().err
+    assert "head frames" not in err and "trunk frames" not in err
+    with _quiet_placo_warnings():
+        os.write(2, b"WARNING: Can't find head frames in the model, camera_look_at won't work\n")
+        os.write(2, b"something else went wrong\n")
+    assert capfd.readouterr().err == "something else went wrong\n"
+    with pytest.raises(ValueError):  # an exception inside still restores stderr
+        with _quiet_placo_warnings():
+            raise ValueError
+    os.write(2, b"after\n")
+    assert capfd.readouterr().err == "after\n"

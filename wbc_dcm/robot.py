@@ -19,8 +19,12 @@ Pinocchio ``q`` = ``[x y z qx qy qz qw, joints...]``; joints are matched by name
 
 from __future__ import annotations
 
+import contextlib
 import importlib.metadata
 import math
+import os
+import sys
+import tempfile
 import tomllib
 import xml.etree.ElementTree as ET
 from dataclasses import dataclass, field
@@ -445,6 +449,32 @@ def urdf_text(spec: RobotSpec, resolve_meshes: bool = False) -> str:
 # ---- PlaCo / Pinocchio --------------------------------------------------------------------------
 
 
+# PlaCo's HumanoidRobot warns on stderr when a robot lacks its head frames (for camera_look_at) or
+# "trunk" + "left_hip_yaw" frames (for dist_y_trunk_foot, which nothing in PlaCo reads): neither is
+# used here, and a newcomer's first run should not start with a WARNING.
+_HARMLESS = ("Can't find head frames in the model", "Can't find trunk frames in the model")
+
+
+@contextlib.contextmanager
+def _quiet_placo_warnings():
+    """Run a block with the process's stderr (fd 2, where PlaCo's C++ writes) captured, then pass
+    on every line except PlaCo's harmless missing-frame warnings (:data:`_HARMLESS`)."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    with tempfile.TemporaryFile() as tmp:
+        os.dup2(tmp.fileno(), 2)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 2)
+            os.close(saved)
+            tmp.seek(0)
+            rest = [line for line in tmp.read().decode(errors="replace").splitlines(keepends=True)
+                    if not any(h in line for h in _HARMLESS)]
+            if rest:
+                sys.stderr.write("".join(rest))
+
+
 def build_placo(spec: RobotSpec, collisions: bool = False):
     """``placo.HumanoidRobot`` of ``spec`` in its standing posture, soles flat on z = 0.
 
@@ -455,7 +485,8 @@ def build_placo(spec: RobotSpec, collisions: bool = False):
     import placo
 
     flags = 0 if collisions else placo.Flags.ignore_collisions
-    robot = placo.HumanoidRobot(str(spec.mesh_dir), flags, urdf_text(spec))
+    with _quiet_placo_warnings():
+        robot = placo.HumanoidRobot(str(spec.mesh_dir), flags, urdf_text(spec))
     for n, a in spec.standing.items():
         robot.set_joint(n, a)
     robot.update_kinematics()
