@@ -269,7 +269,8 @@ def test_bad_controller_table_names_the_key(tmp_path, table, key):
 
 def test_shipped_robots_carry_their_controller_settings():
     b = load_robot("biped12")
-    assert b.controller == {"compliance_ff": 0.2} and (b.cone, b.impratio) == ("pyramidal", 1.0)
+    assert b.controller == {"compliance_ff": 0.2, "step": {"max_width": 0.30}}
+    assert (b.cone, b.impratio) == ("pyramidal", 1.0)
     t = load_robot("talos")
     assert t.controller["compliance_ff"] == 0.35 and t.controller["step"]["dead_band"] == [0.08, 0.06]
     assert (t.cone, t.impratio) == ("elliptic", 10.0)

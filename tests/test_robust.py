@@ -165,3 +165,16 @@ def test_talos_recovers_the_short_push_on_its_hip():
     assert s["push"]["body"] == "leg_right_2_link"
     assert not s["fell"] and s["error"] is None, (s["fall_reason"], s["error"])
     assert s["steps"] >= 6
+
+
+def test_outward_push_on_the_stance_side_needs_the_capped_step_width(biped):
+    """-25 N s mid right support (the paper's push, outward of the stance foot): biped12's
+    robot.toml caps adapted steps at 0.30 m wide. Aiming 0.40 m wide, the right swing was put down
+    short by the falling body and the robot fell at 11.3 s."""
+    run = ["push.force=[0, -2500, 0]", "duration=12.5"]
+    s = simulate(load_scenario("push", run), biped).summary
+    assert load_scenario("push").controller.step.max_width == 0.30
+    assert not s["fell"] and s["error"] is None, (s["fall_reason"], s["error"])
+    assert s["adaptations"] > 0
+    s = simulate(load_scenario("push", run + ["controller.step.max_width=0.4"]), biped).summary
+    assert s["fell"] and 10.5 < s["fall_time"] < 12.5
