@@ -58,7 +58,8 @@ def test_bench_prints_the_issue_keys_and_the_reference():
 
     from conftest import run_cli
 
-    rc, out, err = run_cli("bench", "--only", "loop", "--only", "reference", "--json", "--duration", "1")
+    rc, out, err = run_cli("bench", "--only", "loop", "--only", "reference", "--json", "--duration", "1",
+                           "--repeat", "1")
     assert rc == 0, err
     d = json.loads(out)
     for k in ("ekf_us", "mpc_us", "wbc_us", "physics_us", "loop_rtf", "physics_rtf", "loop_over_physics",
@@ -67,3 +68,10 @@ def test_bench_prints_the_issue_keys_and_the_reference():
     assert d["loop_vs_reference"] == d["loop_rtf"] / d["reference_rtf"]
     # the reference walks the whole flat gait open loop: 22 swings, about 2.1 m
     assert d["reference_steps"] >= 22 and 1.8 < d["reference_distance"] < 2.4
+
+
+def test_bench_refuses_a_bad_repeat():
+    from conftest import run_cli
+
+    rc, out, err = run_cli("bench", "--only", "loop", "--repeat", "0")
+    assert rc == 2 and "--repeat" in err and len(err.strip().splitlines()) == 1

@@ -180,17 +180,18 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
     return out
 
 
-def bench_reference(scenario: str = "flat") -> dict:
+def bench_reference(scenario: str = "flat", repeat: int = 1) -> dict:
     """PlaCo's own pattern generator, open loop in the same plant (:mod:`wbc_dcm.placo_walk`): as its
-    example runs it (replanned every 0.1 s) and planned once (task stack and physics only)."""
+    example runs it (replanned every 0.1 s) and planned once (task stack and physics only); the
+    fastest of ``repeat`` runs of each."""
     from .config import load_scenario
     from .placo_walk import walk
     from .robot import load_robot
 
     sc = load_scenario(scenario, [])
     spec = load_robot(sc.robot)
-    replanned = walk(sc, spec, replan_dt=0.1)
-    once = walk(sc, spec, replan_dt=0.0)
+    replanned = _fastest(lambda: walk(sc, spec, replan_dt=0.1), repeat, "real_time_factor")
+    once = _fastest(lambda: walk(sc, spec, replan_dt=0.0), repeat, "real_time_factor")
     return {
         # how it walks (open loop, so the same on any machine): touchdowns, m, m
         "reference_steps": replanned["steps"],
@@ -202,17 +203,28 @@ def bench_reference(scenario: str = "flat") -> dict:
     }
 
 
+def _fastest(fn, repeat: int, key: str) -> dict:
+    """The result of ``repeat`` calls of ``fn`` with the largest ``key``: on a shared machine the
+    fastest run is the one least slowed by others (run-to-run spread seen here: 2x)."""
+    return max((fn() for _ in range(max(1, repeat))), key=lambda r: r[key])
+
+
 def run(args) -> int:
     results: dict = {}
     only = set(args.only or [])
+    repeat = args.repeat
+    if repeat < 1:
+        from .errors import ConfigError
+
+        raise ConfigError(f"--repeat: must be >= 1, got {repeat}")
     if not only or "plan" in only:
         results.update(bench_plan(args.scenario))
     if not only or "stack" in only:
         results.update(bench_stack())
     if not only or "loop" in only:
-        results.update(bench_loop(args.scenario, args.duration))
+        results.update(_fastest(lambda: bench_loop(args.scenario, args.duration), repeat, "loop_rtf"))
     if not only or "reference" in only:
-        results.update(bench_reference(args.scenario))
+        results.update(bench_reference(args.scenario, repeat))
         if "loop_rtf" in results:  # > 1: the closed loop runs faster than PlaCo's own walking loop
             results["loop_vs_reference"] = results["loop_rtf"] / results["reference_rtf"]
     if args.json:

@@ -270,6 +270,8 @@ def _register_bench(sub) -> None:
     p.add_argument("--only", action="append", choices=["plan", "stack", "loop", "reference"], help="restrict to a part (repeatable)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--duration", type=float, default=6.0, help="simulated seconds of the loop benchmark (default 6)")
+    p.add_argument("--repeat", type=int, default=3,
+                   help="runs of the loop and the reference; the fastest is reported (default 3: a shared machine's spread)")
 
 
 def cmd_study(args) -> int:
