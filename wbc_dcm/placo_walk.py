@@ -33,8 +33,7 @@ from .config import Scenario
 from .errors import ConfigError
 from .lipm import omega as lipm_omega
 from .robot import RobotSpec, build_placo, standing_com_height
-
-SIDES = ("left_foot", "right_foot")
+from .sensors import SIDES
 HORIZON_STEPS = 10  # footsteps planned ahead at each replan (PlaCo's example)
 
 

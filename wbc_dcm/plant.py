@@ -102,9 +102,10 @@ class MujocoPlant:
         self.gyro_bias = rng.normal(0.0, noise.gyro_bias, 3)
         self.acc_bias = rng.normal(0.0, noise.accel_bias, 3)
         self.push = push if (push is not None and push.enabled) else None
-        self.push_body = -1
+        self.push_body, self.push_body_name = -1, ""
         if self.push is not None:
             self.push_body = push_body_id(self.model, spec, self.push.body)
+            self.push_body_name = self.model.body(self.push_body).name  # (a generic name resolved)
         self.qadr = np.array([self.mj.qpos_adr[n] for n in spec.leg_joints])
         self.vadr = np.array([self.mj.dof_adr[n] for n in spec.leg_joints])
         self._s = {n: slice(a, a + d) for n, (a, d) in self.mj.sensor_adr.items()}

@@ -547,7 +547,7 @@ def compliance_estimate(spec: RobotSpec, mass: float, g: float = 9.81) -> float:
     ``k = omega^2 / (kp / (m h^2) - omega^2)`` of the CoM offset, ``omega^2 = g / h``. Measured
     working values: biped12 0.2 (estimate 0.24), Talos 0.35 (estimate 0.35)."""
     h = spec.com_height
-    kp = spec.actuators[spec.leg_joints[4]].kp  # left ankle pitch
+    kp = spec.actuators[spec.leg_joints[KINDS.index("ankle_pitch")]].kp  # the left one
     w2, servo = g / h, kp / (mass * h * h)
     if servo <= w2:
         raise ConfigError(f"{spec.name}: ankle servo kp {kp} N m/rad cannot hold the {mass:.1f} kg body at {h} m "

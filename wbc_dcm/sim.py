@@ -146,7 +146,7 @@ def simulate(
         arr["push_time"] = np.float64(sc.push.time)
         arr["push_duration"] = np.float64(sc.push.duration)
         arr["push_force"] = np.asarray(sc.push.force, dtype=float)
-        arr["push_body"] = np.array(plant.model.body(plant.push_body).name)  # (a generic name resolved)
+        arr["push_body"] = np.array(plant.push_body_name)
         arr["push_point"] = np.asarray(sc.push.point, dtype=float)
     if terrain is not None:
         arr["terrain_heights"] = terrain.heights
@@ -274,7 +274,7 @@ def _summary(sc, log, fell, fall_time, fall_reason, wall, plant, error) -> dict:
     push = None
     if sc.push.enabled:
         f = np.asarray(sc.push.force)
-        push = {"body": plant.model.body(plant.push_body).name, "time": sc.push.time, "duration": sc.push.duration, "force": list(f),
+        push = {"body": plant.push_body_name, "time": sc.push.time, "duration": sc.push.duration, "force": list(f),
                 "impulse": float(np.linalg.norm(f) * sc.push.duration)}
     return {
         "scenario": sc.name,
