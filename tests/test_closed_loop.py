@@ -63,7 +63,7 @@ def test_nan_measurement_raises_state_error():
     spec = load_robot("biped12")
     ctrl = WalkingController(sc, spec)
     plant = MujocoPlant(spec, sc.noise, np.random.default_rng(0))
-    plant.reset(plant.mj.joint_map(ctrl.robot.model).pin_q_to_mj_qpos(ctrl.initial_q()))
+    plant.start(ctrl.initial_q(), ctrl.robot.model, 0.0)
     m = plant.measure()
     m.q[3] = np.nan
     with pytest.raises(StateError, match="encoder|q"):
@@ -106,17 +106,30 @@ def test_fall_is_detected_and_reported():
     assert (s["fell"] and s["fall_reason"] and s["fall_time"] == s["stop_time"]) or s["error"]
 
 
+def _run_controller(sc, spec, ticks: int, settle: float = 0.3):
+    """A controller and its plant run by hand for ``ticks`` ticks (to look at its parts)."""
+    from wbc_dcm.controller import WalkingController
+    from wbc_dcm.plant import MujocoPlant
+
+    ctrl = WalkingController(sc, spec)
+    plant = MujocoPlant(spec, sc.noise, np.random.default_rng(sc.seed))
+    plant.start(ctrl.initial_q(), ctrl.robot.model, settle)
+    reports = []
+    for _ in range(ticks):
+        reports.append(ctrl.step(plant.measure()))
+        plant.step(reports[-1].ctrl, round(sc.controller.tick / sc.sim.dt))
+    return ctrl, plant, reports
+
+
 def test_weight_tuning_changes_the_mpc_weights_within_bounds():
     """controller.weight_tuning = true runs the paper's EKF over (q, s) (eqs. 29-30) in the loop."""
-    sc = load_scenario("flat", ["duration=3.5", "controller.weight_tuning=true"])
-    res = simulate(sc, load_robot("biped12"))
-    ctrl = res.extras["controller"]
-    assert ctrl.tuner is not None
-    q, s = ctrl.tuner.weights
+    sc = load_scenario("flat", ["controller.weight_tuning=true"])
+    ctrl, _, _ = _run_controller(sc, load_robot("biped12"), 700)  # 3.5 s
+    balance = ctrl.parts()["balance"]
+    q, s = balance.tuner.weights
     assert (q, s) != (sc.controller.mpc.q, sc.controller.mpc.s)
     assert 0.1 <= q <= 100.0 and 0.01 <= s <= 10.0
-    assert (ctrl.mpc.q, ctrl.mpc.s) == (q, s)
-    assert not res.summary["fell"] and res.summary["error"] is None
+    assert (balance.mpc.q, balance.mpc.s) == (q, s)
 
 
 def test_true_cop_matches_the_contact_forces():
@@ -131,8 +144,7 @@ def test_true_cop_matches_the_contact_forces():
     spec = load_robot("biped12")
     ctrl = WalkingController(sc, spec)
     plant = MujocoPlant(spec, sc.noise, np.random.default_rng(0))
-    plant.reset(plant.mj.joint_map(ctrl.robot.model).pin_q_to_mj_qpos(ctrl.initial_q()))
-    plant.settle(0.3)
+    plant.start(ctrl.initial_q(), ctrl.robot.model, 0.3)
     checked = 0
     for k in range(400):  # standing, then the first weight shift and lift-off under the controller
         out = ctrl.step(plant.measure())
@@ -159,8 +171,12 @@ def test_zmp_mpc_baseline_runs_in_the_same_loop():
     z = simulate(load_scenario("flat", base + ['controller.mpc.kind="zmp"']), load_robot("biped12"))
     d = simulate(load_scenario("flat", base), load_robot("biped12"))
     assert not z.summary["fell"], z.summary["fall_reason"]
-    ctrl = z.extras["controller"]
-    assert ctrl.zmp is not None and d.extras["controller"].zmp is None
+    from wbc_dcm.balance import DcmMpcBalance, ZmpMpcBalance
+    from wbc_dcm.controller import WalkingController
+
+    spec = load_robot("biped12")
+    assert isinstance(WalkingController(load_scenario("flat", ['controller.mpc.kind="zmp"']), spec).balance, ZmpMpcBalance)
+    assert isinstance(WalkingController(load_scenario("flat"), spec).balance, DcmMpcBalance)
     assert z.summary["max_dcm_error"] < 0.08
     # its own command, continuous between its solves (every 4th tick, state integrated between)
     assert not np.allclose(z.log["cop_cmd"], d.log["cop_cmd"], atol=1e-4)
@@ -179,12 +195,11 @@ def test_estimator_faster_than_the_control_period():
     assert sc.controller.tick == 0.005
     spec = load_robot("biped12")
     ctrl = WalkingController(sc, spec)
-    assert ctrl.est.dt == 0.005 and ctrl.dt == 0.01
+    assert ctrl.estimator.dt == 0.005 and ctrl.ticks_per_decision == 2
     plant = MujocoPlant(spec, sc.noise, np.random.default_rng(0))
-    plant.reset(plant.mj.joint_map(ctrl.robot.model).pin_q_to_mj_qpos(ctrl.initial_q()))
-    plant.settle(0.3)
+    plant.start(ctrl.initial_q(), ctrl.robot.model, 0.3)
     calls = {"ekf": 0, "stack": 0}
-    ekf_step, stack_solve = ctrl.est.step, ctrl.stack.solve
+    ekf_step, stack_solve = ctrl.estimator.step, ctrl.stack.solve
 
     def counted(name, f):
         def g(*a, **k):
@@ -192,7 +207,7 @@ def test_estimator_faster_than_the_control_period():
             return f(*a, **k)
         return g
 
-    ctrl.est.step, ctrl.stack.solve = counted("ekf", ekf_step), counted("stack", stack_solve)
+    ctrl.estimator.step, ctrl.stack.solve = counted("ekf", ekf_step), counted("stack", stack_solve)
     outs = []
     for _ in range(240):  # 1.2 s: standing, the weight shift, the first lift-off
         out = ctrl.step(plant.measure())

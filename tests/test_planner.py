@@ -209,22 +209,3 @@ def test_grid_scalar_and_unsorted_evaluations_agree():
     assert plan.dcm(0.5)[0].shape == (2,) and plan.dcm(np.float64(0.5))[1].shape == (2,)
     assert plan.dcm(np.array([]))[0].shape == (0, 2)
     assert np.isnan(plan.dcm(np.array([np.nan, 1.0]))[0][0]).all()
-
-
-def test_swing_trajectory_ends_apex_and_velocity():
-    """The swing foot leaves and lands at rest, peaks at the swing height mid-way, its velocity is
-    the derivative of its position, and the float form equals the array form."""
-    from wbc_dcm.swing import swing_point, swing_position, swing_state
-
-    p0, p1, h, T = np.array([0.0, 0.07, 0.0]), np.array([0.2, 0.08, 0.03]), 0.025, 0.6
-    np.testing.assert_allclose(swing_position(p0, p1, h, 0.0), p0, atol=1e-15)
-    np.testing.assert_allclose(swing_position(p0, p1, h, 1.0), p1, atol=1e-15)
-    for s in (0.0, 1.0):
-        np.testing.assert_allclose(swing_state(p0, p1, h, s, T)[1], 0.0, atol=1e-12)
-    mid = swing_position(p0, p1, h, 0.5)
-    assert mid[2] == pytest.approx(0.5 * (p0[2] + p1[2]) + h)
-    for s in np.linspace(0.05, 0.95, 7):
-        ds = 1e-6
-        fd = (swing_position(p0, p1, h, s + ds) - swing_position(p0, p1, h, s - ds)) / (2 * ds * T)
-        np.testing.assert_allclose(swing_state(p0, p1, h, s, T)[1], fd, atol=1e-6)
-        assert swing_point(p0, p1, h, s) == tuple(swing_position(p0, p1, h, s).tolist())

@@ -37,27 +37,29 @@ def test_outward_push_makes_the_step_wider_and_earlier(biped):
     """+y 25 N s mid right support: the left swing lands wider than planned and earlier."""
     sc = load_scenario("push", SHORT_PUSH + ["push.force=[0, 2500, 0]"])
     res = simulate(sc, biped)
-    ctrl = res.extras["controller"]
+    log = res.log
     assert not res.summary["fell"]
-    adapted = [a for a in ctrl.adaptations if a[1] == 3]  # swing index 3 = the 4th swing, under way at 4.2 s
-    assert adapted, "step adaptation did not fire for the pushed swing"
-    nominal = res.log["footsteps_nominal"]
-    k = ctrl.swings[3]["dst"]
-    td = [x for x in ctrl.touchdowns if x[1] == "left" and 4.2 < x[0] < 4.8]
+    adapted = log["adaptations"][log["adaptations"][:, 1] == 3]  # swing index 3 = the 4th swing, under way at 4.2 s
+    assert len(adapted), "step adaptation did not fire for the pushed swing"
+    nominal = log["footsteps_nominal"]
+    k = 2 + 3  # its footstep: two initial ones, then one per swing
+    td = [x for x in log["footsteps_executed"] if x[0] == 0 and 4.2 < x[1] < 4.8]  # left touchdowns
     assert td, "no left touchdown after the push"
-    t_td, _, landed = td[0]
-    assert max(a[4] for a in adapted) - nominal[k, 2] > 0.04  # the target moved >= 4 cm outward
-    assert landed[1] - nominal[k, 2] > 0.01  # and the foot came down wider than planned
+    _, t_td, _, y_landed, _ = td[0]
+    assert adapted[:, 4].max() - nominal[k, 2] > 0.04  # the target moved >= 4 cm outward
+    assert y_landed - nominal[k, 2] > 0.01  # and the foot came down wider than planned
     assert t_td < 4.5 - 1e-3  # earlier than the nominal touchdown
 
 
 def test_adaptation_off_keeps_the_nominal_steps(biped):
     sc = load_scenario("push", SHORT_PUSH + ["push.force=[0, 1500, 0]", "controller.step_adaptation=false"])
     res = simulate(sc, biped)
-    ctrl = res.extras["controller"]
-    assert ctrl.adaptations == [] and ctrl.adapter is None
-    nominal = [(w.t_lift, w.t_land) for w in ctrl.gait.swings]
-    assert [(w["t_lift"], w["t_land"]) for w in ctrl.swings] == nominal
+    log = res.log
+    assert len(log["adaptations"]) == 0 and res.summary["adaptations"] == 0
+    # every lift-off as planned (footstep t_end), and every later footstep where it was planned
+    # but for the measured landing errors
+    assert np.array_equal(log["footsteps_planned"][:, 6], log["footsteps_nominal"][:, 6])
+    assert np.abs(log["footsteps_planned"][:, 1:3] - log["footsteps_nominal"][:, 1:3]).max() < 0.03
 
 
 def test_terrain_map_properties():
@@ -119,11 +121,10 @@ def test_short_terrain_walk_known_heights(biped):
     assert not s["fell"] and s["error"] is None, (s["fall_reason"], s["error"])
     assert s["steps"] >= 7 and s["distance"] > 0.5
     ter = res.terrain
-    ctrl = res.extras["controller"]
     L, W = biped.sole_size
-    for i in range(2, len(ctrl.fs_pos)):  # footstep heights are the map's (known terrain)
-        z, n = ter.plane_under(ctrl.fs_pos[i, 0], ctrl.fs_pos[i, 1], ctrl.fs_yaw[i], L, W)
-        assert ctrl.fs_pos[i, 2] == pytest.approx(z, abs=1e-9)
+    for _, x, y, zf, yaw, _, _ in res.log["footsteps_planned"][2:]:  # footstep heights are the map's (known terrain)
+        z, n = ter.plane_under(x, y, yaw, L, W)
+        assert zf == pytest.approx(z, abs=1e-9)
     # the true soles came down on the ground where the map says
     for t, x, y, z in res.log["touchdowns"]:
         assert abs(z - float(ter.height_at(x, y))) < 0.012

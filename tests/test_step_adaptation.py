@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from wbc_dcm.errors import ConfigError, SolverError
-from wbc_dcm.step_adaptation import StepAdapter, needs_adaptation, outside_band
+from wbc_dcm.step_adaptation import StepAdapter, outside_band
 
 OMEGA = float(np.sqrt(9.81 / 0.78))
 STANCE = np.array([0.0, -0.07])  # right foot; the LEFT foot swings
@@ -135,14 +135,10 @@ def test_warm_start_matches_cold():
 
 
 def test_dead_band():
-    ref = np.array([0.1, 0.0])
-    assert not needs_adaptation(ref + [0.07, 0.03], ref, (0.08, 0.04))
-    assert needs_adaptation(ref + [0.09, 0.0], ref, (0.08, 0.04))
-    assert needs_adaptation(ref + [0.0, -0.05], ref, (0.08, 0.04))
+    band = (0.08, 0.04)
+    assert not outside_band([0.07, 0.03], band)
+    assert outside_band([0.09, 0.0], band)
+    assert outside_band([0.0, -0.05], band)
     # the band is in the stance-foot frame: a 0.07 m error along a 90 deg yawed foot is lateral
-    assert needs_adaptation(ref + [0.07, 0.0], ref, (0.08, 0.04), yaw=np.pi / 2)
-    assert not needs_adaptation(ref + [0.0, 0.07], ref, (0.08, 0.04), yaw=np.pi / 2)
-    # the controller's float form decides alike
-    rng = np.random.default_rng(1)
-    for e, yaw in zip(rng.normal(0.0, 0.06, (200, 2)), rng.uniform(-np.pi, np.pi, 200)):
-        assert outside_band(*e.tolist(), 0.08, 0.04, yaw) == needs_adaptation(ref + e, ref, (0.08, 0.04), yaw)
+    assert outside_band([0.07, 0.0], band, yaw=np.pi / 2)
+    assert not outside_band([0.0, 0.07], band, yaw=np.pi / 2)

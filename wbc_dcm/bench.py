@@ -99,7 +99,8 @@ class _Timer:
 
 
 def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
-    """Closed-loop timing: per-call us of EKF, MPC, task stack, physics step, step adaptation; RTFs."""
+    """Closed-loop timing: per-call us of the controller's parts (sensing, EKF, balance and its MPC,
+    task stack, step adaptation) and of the plant (physics step, measure, sample); real-time factors."""
     from .config import load_scenario
     from .robot import load_robot
     from . import sim as sim_mod
@@ -109,20 +110,25 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
     sc = load_scenario(scenario, [f"duration={duration}"])
     spec = load_robot(sc.robot)
     timers: dict = {}
+    made: dict = {}
     orig_ctrl_init, orig_plant_init = WalkingController.__init__, MujocoPlant.__init__
 
     def ctrl_init(self, *a, **k):
         orig_ctrl_init(self, *a, **k)
+        made["controller"] = self
+        parts = self.parts()
         timers["controller"] = _Timer(self, "step")
-        timers["ekf"] = _Timer(self.est, "step")
-        timers["mpc"] = _Timer(self.mpc, "solve")
-        timers["wbc"] = _Timer(self.stack, "solve")
-        timers["sensors"] = _Timer(self.proc, "process")
-        if self.adapter is not None:
-            timers["step_adapt"] = _Timer(self.adapter, "solve")
+        timers["sensors"] = _Timer(parts["sensing"], "process")
+        timers["ekf"] = _Timer(parts["estimator"], "step")
+        timers["balance"] = _Timer(parts["balance"], "command")
+        timers["mpc"] = _Timer(parts["mpc"], "solve")
+        timers["wbc"] = _Timer(parts["stack"], "solve")
+        if parts["adaptation"] is not None:
+            timers["step_adapt"] = _Timer(parts["adaptation"].qp, "solve")
 
     def plant_init(self, *a, **k):
         orig_plant_init(self, *a, **k)
+        made["plant"] = self
         timers["physics_call"] = _Timer(self, "step")
         timers["measure"] = _Timer(self, "measure")
         timers["sample"] = _Timer(self, "sample")  # the runner's per-tick state row (the truth is built after the run)
@@ -135,16 +141,12 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
     sim_t = res.summary["sim_time"]
     n_sub = round(sc.controller.tick / sc.sim.dt)
     # bare physics: the same model holding its standing posture for the same simulated time
-    import numpy as np
-
-    ctrl = res.extras["controller"]
-    plant = MujocoPlant(spec, sc.noise, np.random.default_rng(0), dt=sc.sim.dt)
-    jm = plant.mj.joint_map(ctrl.robot.model)
-    q0 = jm.pin_q_to_mj_qpos(ctrl.initial_q())
-    plant.reset(q0)
-    target = q0[plant.qadr]
     import mujoco
 
+    ctrl = made["controller"]
+    plant = MujocoPlant(spec, sc.noise, np.random.default_rng(0), dt=sc.sim.dt)
+    plant.start(ctrl.initial_q(), ctrl.robot.model, 0.0)
+    target = plant.data.ctrl.copy()
     steps = int(round(sim_t / sc.sim.dt))
     t0 = time.perf_counter()
     for _ in range(steps):
@@ -152,18 +154,19 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
         plant.data.ctrl[:] = target
     bare = time.perf_counter() - t0
     adapt = timers.get("step_adapt")
-    if ctrl.adapter is not None and (adapt is None or adapt.calls == 0):
+    policy = ctrl.parts()["adaptation"]
+    if policy is not None and (adapt is None or adapt.calls == 0):
         # no adaptation fired on this walk: time the QP on a pushed state of the same gait instead
-        sw = ctrl.swings[3]
-        u = ctrl.fs_pos[sw["dst"], :2]
-        p = ctrl.fs_pos[sw["stance"], :2]
-        adapt = _Timer(ctrl.adapter, "solve")
+        gait = ctrl.gait
+        sw = gait.swings[3]
+        u, p = gait.positions[sw.dst, :2], gait.positions[sw.stance, :2]
+        adapt = _Timer(policy.qp, "solve")
         for _ in range(200):
-            adapt(0.3, p + np.array([0.05, 0.12 if sw["side"] == "left" else -0.12]), p, 0.0, sw["side"], u, 0.4,
-                  np.array([0.0, 0.02]))
-    out = {
+            adapt(0.3, p + np.array([0.05, 0.12 * sw.side.sign]), p, 0.0, sw.side.value, u, 0.4, np.array([0.0, 0.02]))
+    return {
         "ekf_us": timers["ekf"].us,
         "mpc_us": timers["mpc"].us,
+        "balance_us": timers["balance"].us,  # the MPC, its reference and polygons
         "wbc_us": timers["wbc"].us,
         "sensors_us": timers["sensors"].us,
         "physics_us": timers["physics_call"].us / n_sub,
@@ -177,7 +180,6 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
         "loop_over_physics": res.summary["wall_time"] / bare,
         "sim_time": sim_t,
     }
-    return out
 
 
 def bench_reference(scenario: str = "flat", repeat: int = 1) -> dict:

@@ -87,6 +87,29 @@ class StepConfig:
     min_width: float = _f(0.13, 0.0, 1.0, doc="m, narrowest lateral foot distance (no crossing; > the sole width)")
     max_width: float = _f(0.40, 0.0, 1.5, lo_open=True, doc="m, widest lateral foot distance")
     dead_band: tuple = _f((0.08, 0.04), doc="m (forward, lateral) DCM error ignored by adaptation")
+    until_phase: float = _f(0.8, 0.0, 1.0, doc="share of a swing after which it is no longer adapted")
+    min_swing_left: float = _f(0.15, 0.0, 1.0, doc="s of swing kept after an adaptation (the foot must get there)")
+    inward_late_phase: float = _f(0.3, 0.0, 1.0, doc=(
+        "a disturbance toward the stance side starting past this share of a swing leaves it unadapted "
+        "(the next swing adapts; measured: -15 N s recovered 1/3 -> 3/3 seeds)"))
+    early_liftoff: bool = field(default=True, metadata={"doc": (
+        "in double support, lift the next swing foot at once when the estimated DCM leaves the support "
+        "polygon forward or backward by more than half the forward dead band")})
+
+
+@dataclass(frozen=True)
+class SwingConfig:
+    """The swing foot in flight and its touchdown."""
+
+    retarget_speed: float = _f(3.0, 0.0, 100.0, lo_open=True, doc="m/s, fastest motion of the landing target when adaptation moves it")
+    contact_load: float = _f(0.25, 0.01, 1.0, doc="share of m g on the swing sole that is a contact")
+    early_contact_phase: float = _f(0.6, 0.0, 1.0, doc=(
+        "share of a swing after which a contact ends it early, once its landing target has reached the footstep"))
+    settle_time: float = _f(0.15, 0.0, 2.0, doc=(
+        "s after a touchdown during which the landed sole's position is re-measured "
+        "(a retargeted swing landed ~5 cm before where it came to rest)"))
+    late_descent: float = _f(0.15, 0.0, 2.0, doc="m/s: known terrain, a swing that found no ground on time keeps descending ...")
+    late_max: float = _f(0.06, 0.0, 0.5, doc="m ... at most this far below its target")
 
 
 @dataclass(frozen=True)
@@ -100,8 +123,13 @@ class ControllerConfig:
     weight_tuning: bool = field(default=False, metadata={"doc": "EKF tuning of q, s (eqs. 29-30)"})
     cop_gain: float = _f(4.0, 0.0, 100.0, lo_open=True, doc="kappa (dimensionless): CoM offset -(p_cmd - p_ref)/kappa realising a CoP")
     compliance_ff: float = _f(0.2, -1.0, 1.0, doc="feedforward k: CoM command + k (c_ref - p_ref) against servo sway")
+    replan_steps: int = _f(12, 2, 1000, doc="steps kept in a replan of the DCM reference (truncation error ~exp(-omega 10 T))")
+    anchor_hysteresis: float = _f(0.3, 0.0, 2.0, doc=(
+        "double support: share of m g by which the other sole must carry more to become the kinematic anchor"))
+    ground_tau: float = _f(0.4, 0.0, 10.0, lo_open=True, doc="s, low-pass of the support height the CoM height follows (terrain)")
     mpc: MpcConfig = field(default_factory=MpcConfig)
     step: StepConfig = field(default_factory=StepConfig)
+    swing: SwingConfig = field(default_factory=SwingConfig)
 
     @property
     def tick(self) -> float:

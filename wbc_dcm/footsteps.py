@@ -81,13 +81,6 @@ class GaitPlan:
         """Time at which the last double support ends (the robot then stands still)."""
         return float(self.step_t1[-2] + (1 - self.ds_split) * self.t_ds)
 
-    def blend_windows(self) -> np.ndarray:
-        """(M-1, 2) DSP windows around each step boundary; the first starts at the plan start."""
-        b = self.step_t1[:-1]
-        w = np.stack([b - self.ds_split * self.t_ds, b + (1 - self.ds_split) * self.t_ds], axis=1)
-        w[0, 0] = self.step_t0[0]
-        return w
-
     def contacts_at(self, t: float) -> list[int]:
         """Indices of the footsteps in contact at time ``t``."""
         return [i for i, f in enumerate(self.footsteps) if f.t_start <= t < f.t_end]

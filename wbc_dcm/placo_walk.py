@@ -33,7 +33,6 @@ from .config import Scenario
 from .errors import ConfigError
 from .lipm import omega as lipm_omega
 from .robot import RobotSpec, build_placo, standing_com_height
-from .sensors import SIDES
 HORIZON_STEPS = 10  # footsteps planned ahead at each replan (PlaCo's example)
 
 
@@ -75,7 +74,7 @@ def walk(sc: Scenario, spec: RobotSpec, duration: float | None = None, replan_dt
     import placo
 
     from .plant import MujocoPlant
-    from .sim import SETTLE, _touchdowns, fall_cause
+    from .sim import CONTACT_FORCE, SETTLE, fall_cause, touchdowns
 
     if sc.terrain.kind != "flat" or sc.push.enabled:
         raise ConfigError("the PlaCo reference walker runs flat ground without pushes only")
@@ -115,11 +114,9 @@ def walk(sc: Scenario, spec: RobotSpec, duration: float | None = None, replan_dt
 
     rng = np.random.default_rng(sc.seed)  # (unused noise: the walker reads no sensor)
     plant = MujocoPlant(spec, sc.noise, rng, dt=sc.sim.dt)
-    jm = plant.mj.joint_map(robot.model)
-    plant.reset(jm.pin_q_to_mj_qpos(robot.state.q))
-    plant.settle(SETTLE)
-    truth0 = plant.truth()
-    z0 = truth0.com[2]
+    plant.start(robot.state.q, robot.model, SETTLE)
+    truth0 = plant.truth_series([plant.sample()])
+    z0 = float(truth0["com"][0, 2])
     T_end = duration if duration is not None else t_walk + sc.gait.final_settle
     names = list(spec.leg_joints)
     rows, ref = [], []
@@ -163,7 +160,7 @@ def walk(sc: Scenario, spec: RobotSpec, duration: float | None = None, replan_dt
     e_dcm = np.linalg.norm(dcm - ref_a[:, 2:], axis=1)
     e_com = np.linalg.norm(tr["com"][:, :2] - ref_a[:, :2], axis=1)
     log = {"t": tr["t"], "fz": tr["fz"], "feet_pos": tr["feet_pos"]}
-    touch = _touchdowns(log, {s: truth0.fz[s] > 20.0 for s in SIDES})
+    touch = touchdowns(log, truth0["fz"][0] > CONTACT_FORCE)
     sim_t = float(tr["t"][-1])
     return {
         "fell": fell,

@@ -6,7 +6,7 @@ targets. The runner reads :meth:`MujocoPlant.truth` for logging and fall detecti
 controller. Pushes (``[push]``) are external forces on a named body at a point, applied through
 ``xfrc_applied``.
 
-Swappable: anything with ``reset/step/measure/truth`` and the same types can replace it.
+Swappable: anything that implements :class:`wbc_dcm.sim.Plant` can replace it.
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from .config import NoiseConfig, PushConfig
 from .errors import ConfigError, StateError
 from .mujoco_model import MjRobot, build_model
 from .robot import KINDS, RobotSpec
-from .sensors import SIDES, Measurement, quat_wxyz_to_R
+from .sensors import SIDES, Measurement
 
 
 @dataclass
@@ -37,32 +37,15 @@ class Truth:
     non_foot_contacts: list
 
 
-def _cross(a, b) -> np.ndarray:
-    """3-vector cross product (numpy's is ~100 us for one pair here)."""
-    return np.array([a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0]])
-
-
-def _small_rotation(v: np.ndarray) -> tuple:
-    """Unit quaternion (w, x, y, z) of the rotation vector ``v`` (rad)."""
-    x, y, z = v.tolist()
-    a = math.sqrt(x * x + y * y + z * z)
-    if a < 1e-15:
-        return (1.0, 0.0, 0.0, 0.0)
-    k = math.sin(a / 2) / a
-    return (math.cos(a / 2), k * x, k * y, k * z)
-
-
-def _quat_mul(a, b) -> np.ndarray:
-    w1, x1, y1, z1 = a.tolist()
-    w2, x2, y2, z2 = b
-    return np.array(
-        (
-            w1 * w2 - x1 * x2 - y1 * y2 - z1 * z2,
-            w1 * x2 + x1 * w2 + y1 * z2 - z1 * y2,
-            w1 * y2 - x1 * z2 + y1 * w2 + z1 * x2,
-            w1 * z2 + x1 * y2 - y1 * x2 + z1 * w2,
-        )
-    )
+def _noisy_quat(q: np.ndarray, rotation: np.ndarray) -> np.ndarray:
+    """The unit quaternion ``q`` (w x y z) turned by the small rotation vector ``rotation`` (rad)."""
+    angle = float(np.linalg.norm(rotation))
+    dq = np.array([1.0, 0.0, 0.0, 0.0])
+    if angle > 0.0:
+        mujoco.mju_axisAngle2Quat(dq, rotation / angle, angle)
+    out = np.empty(4)
+    mujoco.mju_mulQuat(out, q, dq)
+    return out
 
 
 def push_body_id(model: mujoco.MjModel, spec: RobotSpec, name: str) -> int:
@@ -117,9 +100,8 @@ class MujocoPlant:
         self._noise_scale = np.repeat([noise.encoder, noise.orientation, noise.gyro, noise.accel,
                                        noise.force, noise.torque, noise.force, noise.torque],
                                       [12, 3, 3, 3, 3, 3, 3, 3])
-        self._noise_scale = np.concatenate([self._noise_scale, np.zeros(3)])  # 3 spare draws a tick (the stream of earlier versions)
         self._noise = np.empty((0, 30))
-        self._add_idx = np.r_[0:12, 15:33]  # the additive noises of a 36-draw (see measure)
+        self._add_idx = np.r_[0:12, 15:33]  # the additive noises of a 33-draw (see measure)
         self._bias = np.concatenate((np.zeros(12), self.gyro_bias, self.acc_bias, np.zeros(12)))
         self._noise_i = 0
         self._trunk_body = self.mj.frame_body_ids["trunk"]
@@ -147,6 +129,17 @@ class MujocoPlant:
         self._quat_view = sd[self._s["imu_quat"]]
 
     # -- state ------------------------------------------------------------------------------
+    @property
+    def joint_names(self) -> list[str]:
+        """The joints of ``qpos[7:]``, in order."""
+        return list(self.mj.joint_names)
+
+    def start(self, q: np.ndarray, model, settle: float) -> None:
+        """Reset to the Pinocchio configuration ``q`` of ``model`` (joints mapped by name), hold it
+        for ``settle`` s (see :meth:`settle`), and restart the clock at 0."""
+        self.reset(self.mj.joint_map(model).pin_q_to_mj_qpos(q))
+        self.settle(settle)
+
     def reset(self, qpos: np.ndarray) -> None:
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[:] = qpos
@@ -199,17 +192,17 @@ class MujocoPlant:
             p = self._push_point_world()
             f = np.asarray(self.push.force, dtype=float)
             xf[b, :3] = f
-            xf[b, 3:] = _cross(p - self.data.xipos[b], f)
+            xf[b, 3:] = np.cross(p - self.data.xipos[b], f)
         else:
             xf[b] = 0.0
 
     # -- what the controller sees ----------------------------------------------------------
     def measure(self) -> Measurement:
-        # 36 standard normals a tick: 12 encoders, 3 orientation, 3 gyro, 3 accel, 2 x (3 force +
-        # 3 torque), 3 spare; drawn 256 ticks at a time (the same stream as one draw a tick). The
-        # additive ones are reordered once per block to match the reading vector below.
+        # 33 standard normals a tick: 12 encoders, 3 orientation, 3 gyro, 3 accel, 2 x (3 force +
+        # 3 torque); drawn 256 ticks at a time (the same stream as one draw a tick). The additive
+        # ones are reordered once per block to match the reading vector below.
         if self._noise_i >= len(self._noise):
-            block = self.rng.standard_normal((256, 36)) * self._noise_scale
+            block = self.rng.standard_normal((256, 33)) * self._noise_scale
             self._noise = block[:, self._add_idx]
             self._noise_rot = block[:, 12:15]
             self._noise_i = 0
@@ -220,7 +213,7 @@ class MujocoPlant:
         v = np.concatenate((qpos.take(self.qadr), gyro, acc, ft))
         v += self._bias
         v += self._noise[i]
-        quat = _quat_mul(self._quat_view, _small_rotation(self._noise_rot[i]))
+        quat = _noisy_quat(self._quat_view, self._noise_rot[i])
         force = {"left_foot": v[18:21], "right_foot": v[24:27]}
         torque = {"left_foot": v[21:24], "right_foot": v[27:30]}
         return Measurement(self.data.time, v[:12], quat, v[12:15], v[15:18], force, torque)
@@ -246,12 +239,12 @@ class MujocoPlant:
         b, d = self.push_body, self.data
         return d.xpos[b] + d.xmat[b].reshape(3, 3).dot(self._push_point)
 
-    def fall_state(self, row: np.ndarray) -> tuple[float, float, list[int]]:
+    def fall_state(self, row: np.ndarray) -> tuple[float, float, list[str]]:
         """Trunk tilt (rad, trunk z against world z) and CoM height (m) of a :meth:`sample` row, and
-        the bodies other than the feet touching the ground now."""
+        the names of the bodies other than the feet touching the ground now."""
         r = self._row
         return (math.acos(max(-1.0, min(1.0, float(row[r["trunk_zz"].start])))), float(row[r["com"].stop - 1]),
-                self.non_foot_contacts())
+                [self.model.body(b).name for b in self.non_foot_contacts()])
 
     def truth_series(self, rows) -> dict:
         """The truth of K :meth:`sample` rows: ``t`` (K,), ``qpos`` (K, nq), ``com``, ``com_vel``
@@ -283,7 +276,7 @@ class MujocoPlant:
         """The truth now: one :meth:`sample` through :meth:`truth_series`, and the fall state."""
         row = self.sample()
         s = {k: a[0] for k, a in self.truth_series([row]).items()}
-        tilt, _, touching = self.fall_state(row)
+        tilt, touching = self.fall_state(row)[0], self.non_foot_contacts()
         feet = {side: (s["feet_pos"][i], s["feet_R"][i]) for i, side in enumerate(SIDES)}
         fz = {side: float(s["fz"][i]) for i, side in enumerate(SIDES)}
         return Truth(float(s["t"]), s["qpos"], s["com"], s["com_vel"], s["cop"], tilt, feet, fz, touching)
@@ -300,6 +293,3 @@ class MujocoPlant:
         b = self.model.geom_bodyid[g]
         bad = (g[:, ::-1] == self.mj.floor_geom_id) & ~self._foot_or_world[b]
         return sorted(set(b[bad].tolist()))
-
-    def trunk_R(self) -> np.ndarray:
-        return quat_wxyz_to_R(self.data.xquat[self.mj.frame_body_ids["trunk"]])

@@ -81,7 +81,9 @@ def plot_run(path: str | Path, log: dict, summary: dict, compare: dict | None = 
     for ax, (i, lab, fig_n) in zip(axes[0], ((1, "CoM y (coronal) [m]", 7), (0, "CoM x (sagittal) [m]", 8),
                                               (2, "CoM z (height) [m]", 9))):
         ax.plot(t, log["com"][:, i], color="tab:red", label="CoM (true)")
-        ax.plot(t, log["com_ref"][:, i], color="k", lw=0.7, ls="--", label="CoM command")
+        if i < 2 and "com_plan" in log:
+            ax.plot(t, log["com_plan"][:, i], color="tab:orange", lw=0.8, label="CoM plan")
+        ax.plot(t, log["com_cmd"][:, i], color="k", lw=0.7, ls="--", label="CoM command")
         if compare is not None:
             ax.plot(compare["t"], compare["com"][:, i], color="0.6", lw=0.8, label="comparison run")
         ax.set_title(f"Fig. {fig_n}")

@@ -4,10 +4,20 @@
 ``wbc-dcm run`` writes them to ``log.npz``, ``summary.json`` and ``plots.png``. The physics runs at
 ``sim.dt`` (1 kHz), the controller's step every ``controller.tick`` (``controller.estimator_dt``,
 or ``controller.dt`` when that is 0); the log is sampled at that rate (200 Hz by default). The
-runner alone reads the plant's truth (for the log and fall detection).
+runner alone reads the plant's truth (for the log and fall detection), through the :class:`Plant`
+protocol.
 
 A fall is a trunk tilt over 30 degrees, a CoM height under 75 % of its start, or any body other
 than the feet touching the ground; the run stops there.
+
+Log keys (per tick, world frame, SI): the truth ``t``, ``qpos`` (MuJoCo order), ``com``,
+``com_vel``, ``dcm``, ``cop`` (from the sole wrenches), ``tilt``, ``fz`` (K, 2) and ``feet_pos``
+(K, 2, 3), ``feet_yaw`` of the left and right soles; the controller's ``dcm_est``, ``com_est``;
+the current reference ``dcm_ref``, ``cop_ref``, ``com_ref`` (re-anchored at every replan) and the
+plan made before walking, ``dcm_plan``, ``com_plan``; the commands ``cop_cmd`` (the balance
+part's CoP, as it returns it) and ``com_cmd`` (the task stack's CoM target); ``cop_meas`` (the
+CoP the controller measured), ``support`` (K, 8, 2) the support polygon (nan-padded),
+``mpc_active`` (K,) polygon rows active at the balance optimum, ``push_active`` (K,).
 """
 
 from __future__ import annotations
@@ -16,28 +26,82 @@ import math
 import sys
 import time
 from dataclasses import dataclass, field
-from typing import Callable
+from typing import Callable, Protocol
 
 import numpy as np
 
 from .config import Scenario
-from .controller import WalkingController
+from .controller import ControlReport, WalkingController
 from .errors import WbcError
-from .robot import RobotSpec
-from .terrain import make_terrain
+from .lipm import halfspaces, margin, support_polygon
+from .robot import RobotSpec, load_robot
+from .sensors import Measurement
+from .terrain import Terrain, make_terrain
 
 FALL_TILT = math.radians(30.0)
 FALL_HEIGHT = 0.75
 SETTLE = 0.5  # s of physics, holding the standing posture, before t = 0 (see MujocoPlant.settle)
+CONTACT_FORCE = 20.0  # N: a sole carrying more is in contact (noise-free truth; ~3 % of biped12's weight)
+LIFT_MIN = 0.1  # s a sole must stay unloaded before a new load counts as a touchdown (no bounce counted)
+
+
+class Plant(Protocol):
+    """What the runner uses of a plant (:class:`wbc_dcm.plant.MujocoPlant` is the one shipped)."""
+
+    joint_names: list[str]  # joints of qpos[7:]
+    total_mass: float  # kg
+    push_body_name: str  # the pushed body ("" without a push)
+
+    @property
+    def t(self) -> float: ...
+
+    def start(self, q: np.ndarray, model, settle: float) -> None:
+        """Reset to the Pinocchio configuration ``q`` of ``model``, hold it ``settle`` s, restart the clock."""
+
+    def measure(self) -> Measurement: ...
+
+    def step(self, ctrl: np.ndarray, n: int) -> None:
+        """Hold the joint targets ``ctrl`` for ``n`` physics steps."""
+
+    def sample(self) -> np.ndarray:
+        """The state now as one flat row (its truth is made by :meth:`truth_series`)."""
+
+    def truth_series(self, rows) -> dict: ...
+
+    def fall_state(self, row) -> tuple[float, float, list[str]]:
+        """Trunk tilt (rad), CoM height (m), names of the bodies other than the feet touching the ground."""
+
+    def push_active(self, t: float) -> bool: ...
 
 
 @dataclass
 class RunResult:
+    """A finished run: ``log`` (arrays by name, see the module docstring), ``summary`` (the
+    ``summary.json`` dict), the nominal ``gait`` plan and the ``terrain``."""
+
     log: dict
     summary: dict
     gait: object = None
     terrain: object = None
     extras: dict = field(default_factory=dict)
+
+
+class TickState:
+    """What ``on_tick`` sees each control tick (read-only): ``t``, the ``measurement`` the
+    controller read, its ``report`` (:class:`~wbc_dcm.controller.ControlReport`), and ``truth``,
+    the plant's true state now (a dict of the log's truth keys, built on first access)."""
+
+    __slots__ = ("t", "measurement", "report", "_plant", "_row", "_truth")
+
+    def __init__(self, t: float, measurement: Measurement, report: ControlReport, plant: Plant, row: np.ndarray):
+        self.t, self.measurement, self.report = t, measurement, report
+        self._plant, self._row, self._truth = plant, row, None
+
+    @property
+    def truth(self) -> dict:
+        if self._truth is None:
+            self._truth = {k: v[0] for k, v in self._plant.truth_series([self._row]).items()}
+        return self._truth
 
 
 class Progress:
@@ -63,194 +127,199 @@ class Progress:
             sys.stderr.flush()
 
 
+def _height_map(terrain: Terrain | None) -> Terrain | None:
+    """The controller's read-only copy of a known terrain (it never holds the plant's own)."""
+    if terrain is None:
+        return None
+    heights = terrain.heights.copy()
+    heights.flags.writeable = False
+    return Terrain(heights, terrain.cell, terrain.origin)
+
+
 def simulate(
     sc: Scenario,
-    spec: RobotSpec,
+    robot: RobotSpec | str | None = None,
+    *,
+    terrain: Terrain | None = None,
     duration: float | None = None,
     progress: bool = False,
-    on_frame: Callable | None = None,
+    on_tick: Callable[[TickState], None] | None = None,
+    on_frame: Callable[[dict], None] | None = None,
     frame_period: float = 1 / 30,
 ) -> RunResult:
-    """Run ``sc`` on ``spec``; ``on_frame(frame: dict)`` (the viewer) is called every ``frame_period``."""
+    """Run scenario ``sc`` on ``robot`` (a :class:`RobotSpec`, a robot name or ``robot.toml`` path;
+    None: the scenario's own) over ``terrain`` (default: the scenario's), for ``duration`` s (default:
+    the scenario's, or the whole plan and its settle). ``on_tick(state: TickState)`` is called every
+    control tick; ``on_frame(frame: dict)`` (the viewer) every ``frame_period`` of simulated time."""
     from .plant import MujocoPlant
 
+    spec = robot if isinstance(robot, RobotSpec) else load_robot(robot or sc.robot)
     rng = np.random.default_rng(sc.seed)
-    terrain = make_terrain(sc.terrain, sc.seed)
-    ctrl = WalkingController(sc, spec, terrain=terrain)
-    plant = MujocoPlant(spec, sc.noise, rng, terrain=terrain, push=sc.push, dt=sc.sim.dt)
-    jm = plant.mj.joint_map(ctrl.robot.model)
-    qpos0 = jm.pin_q_to_mj_qpos(ctrl.initial_q())
-    plant.reset(qpos0)
-    plant.settle(SETTLE)
-    T_end = duration if duration is not None else (sc.duration if sc.duration > 0 else ctrl.plan.t_end + sc.gait.final_settle)
-    n_sub = int(round(sc.controller.tick / sc.sim.dt))  # physics steps per controller.step
-    truth0 = plant.truth()
-    z0 = truth0.com[2]
-    # per tick: the plant's state sample (the truth is rebuilt from it after the run: see
-    # MujocoPlant.truth_series) and what the controller decided
-    samples: list = []
-    decided: list = []
+    terrain = make_terrain(sc.terrain, sc.seed) if terrain is None else terrain
+    ctrl = WalkingController(sc, spec, height_map=_height_map(terrain))
+    plant: Plant = MujocoPlant(spec, sc.noise, rng, terrain=terrain, push=sc.push, dt=sc.sim.dt)
+    plant.start(ctrl.initial_q(), ctrl.robot.model, SETTLE)
+    T_end = duration if duration is not None else (sc.duration if sc.duration > 0 else ctrl.walk_end + sc.gait.final_settle)
+    n_sub = int(round(sc.controller.tick / sc.sim.dt))  # physics steps per controller step
+    row0 = plant.sample()
+    z0 = float(plant.truth_series([row0])["com"][0, 2])
+    samples: list = []  # per tick the plant's state row; the truth is made of them after the run
+    reports: list[ControlReport] = []
+    pushes: list[bool] = []
     bar = Progress(T_end, progress)
     fell, fall_time, fall_reason = False, None, ""
     error, stop_time = None, None
     wall0 = time.perf_counter()
     next_frame = 0.0
-    push_since_frame = False
-    w = ctrl.omega
-    sole = np.asarray(spec.sole_size, dtype=float)
-    joint_names = np.array(plant.mj.joint_names)
-    dt_sim = sc.sim.dt
-    push_on = plant.push is not None
+    pushed_since_frame = False
     try:
         while plant.t < T_end - 1e-9:
             meas = plant.measure()
-            out = ctrl.step(meas)
-            plant.step(out.ctrl, n_sub)
-            smp = plant.sample()
-            t = float(smp[0])
-            samples.append(smp)  # the truth (CoM, feet, CoP, ...) is made of these after the run
+            report = ctrl.step(meas)
+            plant.step(report.ctrl, n_sub)
+            row = plant.sample()
+            t = plant.t
+            samples.append(row)
+            reports.append(report)
             # pushed during any physics step of this tick (steps at t - (j + 1/2) dt, j < n_sub)
-            pushing = push_on and any(plant.push_active(t - (j + 0.5) * dt_sim) for j in range(n_sub))
-            push_since_frame = push_since_frame or pushing
-            decided.append((out.dcm_est, out.dcm_ref, out.cop_ref, out.cop_cmd, out.cop_meas, out.com_ref,
-                            out.com_est, out.support, pushing))  # (support padded to 8 x 2 in _log_arrays)
+            pushing = any(plant.push_active(t - (j + 0.5) * sc.sim.dt) for j in range(n_sub))
+            pushes.append(pushing)
+            if on_tick is not None:
+                on_tick(TickState(t, meas, report, plant, row))
+            pushed_since_frame |= pushing
             if on_frame is not None and t >= next_frame:
                 next_frame += frame_period
-                on_frame(_frame(plant, smp, decided[-1], out, w, push_since_frame, sc, ctrl, joint_names, sole))
-                push_since_frame = False
-            reason = fall_cause(plant, smp, z0)
+                on_frame(_frame(plant, row, report, pushed_since_frame, sc, spec, ctrl.omega))
+                pushed_since_frame = False
+            reason = fall_cause(plant, row, z0)
             if reason:
                 fell, fall_time, fall_reason, stop_time = True, t, reason, t
                 break
-            if bar.enabled:
-                bar.update(t, f"steps {len(ctrl.touchdowns)}")
+            bar.update(t, f"steps {len(report.touchdowns)}")
     except WbcError as e:
         error = f"t={plant.t:.3f} s: {e}"
         stop_time = plant.t
     finally:
         bar.close()
-    arr = _log_arrays(plant, samples, decided, w)
+    log = _log(plant, samples, reports, pushes, ctrl)
     wall = time.perf_counter() - wall0  # the truth's reconstruction included
-    arr["touchdowns"] = _touchdowns(arr, {s: truth0.fz[s] > 20.0 for s in ("left_foot", "right_foot")})
+    truth0 = plant.truth_series([row0])
+    log["touchdowns"] = touchdowns(log, truth0["fz"][0] > CONTACT_FORCE)
     from .plan_export import footstep_array
 
-    arr["footsteps_nominal"] = footstep_array(ctrl.gait)
-    arr["footsteps_planned"] = ctrl.footstep_table()
-    arr["footsteps_executed"] = _executed(ctrl)
-    arr["joint_names"] = joint_names
-    arr["omega"] = np.float64(w)
-    arr["sole_size"] = sole
-    arr["robot"] = np.array(spec.name)
-    arr["scenario"] = np.array(sc.name)
+    last = reports[-1] if reports else None
+    log["footsteps_nominal"] = footstep_array(ctrl.gait.nominal)
+    log["footsteps_planned"] = last.footsteps if last else ctrl.gait.table()
+    log["footsteps_executed"] = last.touchdowns if last else np.zeros((0, 5))
+    log["adaptations"] = last.adaptations if last else np.zeros((0, 5))
+    log["joint_names"] = np.array(plant.joint_names)
+    log["omega"] = np.float64(ctrl.omega)
+    log["sole_size"] = np.asarray(spec.sole_size, dtype=float)
+    log["robot"] = np.array(spec.name)
+    log["scenario"] = np.array(sc.name)
     if sc.push.enabled:
-        arr["push_time"] = np.float64(sc.push.time)
-        arr["push_duration"] = np.float64(sc.push.duration)
-        arr["push_force"] = np.asarray(sc.push.force, dtype=float)
-        arr["push_body"] = np.array(plant.push_body_name)
-        arr["push_point"] = np.asarray(sc.push.point, dtype=float)
+        log["push_time"] = np.float64(sc.push.time)
+        log["push_duration"] = np.float64(sc.push.duration)
+        log["push_force"] = np.asarray(sc.push.force, dtype=float)
+        log["push_body"] = np.array(plant.push_body_name)
+        log["push_point"] = np.asarray(sc.push.point, dtype=float)
     if terrain is not None:
-        arr["terrain_heights"] = terrain.heights
-        arr["terrain_cell"] = np.float64(terrain.cell)
-        arr["terrain_origin"] = np.asarray(terrain.origin, dtype=float)
-    summary = _summary(sc, arr, fell, fall_time, fall_reason, wall, plant, error)
+        log["terrain_heights"] = terrain.heights
+        log["terrain_cell"] = np.float64(terrain.cell)
+        log["terrain_origin"] = np.asarray(terrain.origin, dtype=float)
+    summary = _summary(sc, spec, log, fell, fall_time, fall_reason, wall, plant, error)
     summary["stop_time"] = stop_time
-    summary["adaptations"] = len(ctrl.adaptations)
-    summary["adaptation_failures"] = len(ctrl.adapt_failures)
-    return RunResult(arr, summary, gait=ctrl.gait, terrain=terrain, extras={"controller": ctrl})
+    summary["adaptations"] = len(log["adaptations"])
+    summary["adaptation_failures"] = last.adaptation_failures if last else 0
+    return RunResult(log, summary, gait=ctrl.gait.nominal, terrain=terrain)
 
 
-def fall_cause(plant, row, z0: float) -> str:
-    """Why the robot of a :meth:`MujocoPlant.sample` ``row`` has fallen ("" if it has not); ``z0``:
-    the CoM height at the start (m). The criteria are the module docstring's."""
+def fall_cause(plant: Plant, row, z0: float) -> str:
+    """Why the robot of a :meth:`Plant.sample` ``row`` has fallen ("" if it has not); ``z0``: the
+    CoM height at the start (m). The criteria are the module docstring's."""
     tilt, com_z, touching = plant.fall_state(row)
     if tilt > FALL_TILT:
         return f"trunk tilt {math.degrees(tilt):.0f} deg"
     if com_z < FALL_HEIGHT * z0:
         return f"CoM height {com_z:.2f} m < 75 % of {z0:.2f} m"
     if touching:
-        return f"body {plant.model.body(touching[0]).name} touched the ground"
+        return f"body {touching[0]} touched the ground"
     return ""
 
 
-_DECIDED = ("dcm_est", "dcm_ref", "cop_ref", "cop_cmd", "cop_meas", "com_ref", "com_est", "support", "push_active")
+_REPORTED = ("dcm_est", "dcm_ref", "cop_ref", "com_ref", "cop_cmd", "com_cmd", "cop_meas")
 
 
-def _log_arrays(plant, samples: list, decided: list, w: float) -> dict:
-    """The per-tick log: the plant's samples turned into the truth, beside the controller's outputs."""
-    if samples:
-        tr = plant.truth_series(samples)
-    else:
-        nq = plant.model.nq
-        tr = {"t": np.empty(0), "qpos": np.empty((0, nq)), "com": np.empty((0, 3)), "com_vel": np.empty((0, 3)),
-              "feet_pos": np.empty((0, 2, 3)), "feet_R": np.empty((0, 2, 3, 3)), "fz": np.empty((0, 2)),
-              "tilt": np.empty(0), "cop": np.empty((0, 2)), "push_point": np.empty((0, 3))}
-    arr = {k: tr[k] for k in ("t", "qpos", "com", "com_vel", "cop", "tilt", "fz", "feet_pos")}
-    arr.update(dcm=tr["com"][:, :2] + tr["com_vel"][:, :2] / w,
+def _log(plant: Plant, samples: list, reports: list, pushes: list, ctrl: WalkingController) -> dict:
+    """The per-tick log: the plant's samples turned into the truth, beside the controller's reports."""
+    tr = plant.truth_series(samples)
+    w = ctrl.omega
+    log = {k: tr[k] for k in ("t", "qpos", "com", "com_vel", "cop", "tilt", "fz", "feet_pos")}
+    log.update(dcm=tr["com"][:, :2] + tr["com_vel"][:, :2] / w,
                feet_yaw=np.arctan2(tr["feet_R"][:, :, 1, 0], tr["feet_R"][:, :, 0, 0]),
                push_point_world=tr["push_point"])
-    for i, k in enumerate(_DECIDED):
-        if k == "support":  # (V, 2) vertices per tick, nan-padded to 8
-            sup = arr[k] = np.full((len(decided), 8, 2), np.nan)
-            for j, row in enumerate(decided):
-                sup[j, : len(row[i])] = row[i]
-        else:
-            arr[k] = np.array([row[i] for row in decided])
-    return arr
+    K = len(reports)
+    for k in _REPORTED:
+        log[k] = np.array([getattr(r, k) for r in reports]).reshape(K, -1)
+    log["com_est"] = np.array([r.com_est for r in reports]).reshape(K, 3)
+    log["mpc_active"] = np.array([r.active for r in reports], dtype=int)
+    support = log["support"] = np.full((K, 8, 2), np.nan)
+    for j, r in enumerate(reports):
+        support[j, : len(r.support)] = r.support
+    log["push_active"] = np.array(pushes, dtype=bool)
+    xi, _ = ctrl.nominal.dcm(log["t"])  # the plan made before walking
+    log["dcm_plan"] = xi.reshape(K, 2)
+    log["com_plan"] = ctrl.nominal.com(log["t"])[0].reshape(K, 2)
+    return log
 
 
-def _touchdowns(log: dict, contact0: dict) -> np.ndarray:
-    """(N, 4): time and the true sole-centre x, y, z of each touchdown: a sole loaded over 20 N after
-    at least 0.1 s below that (no bounce counted); ``contact0``: side -> loaded at t = 0."""
+def touchdowns(log: dict, contact0) -> np.ndarray:
+    """(N, 4): time and the true sole-centre x, y, z of each touchdown: a sole loaded over
+    ``CONTACT_FORCE`` after at least ``LIFT_MIN`` below it; ``contact0`` (2,): loaded at t = 0."""
     out = []
-    for i, side in enumerate(("left_foot", "right_foot")):
-        prev, lift = contact0[side], 0.0
+    for i in range(2):
+        prev, lift = bool(contact0[i]), 0.0
         for t, fz, p in zip(log["t"].tolist(), log["fz"][:, i].tolist(), log["feet_pos"][:, i]):
-            c = fz > 20.0
+            c = fz > CONTACT_FORCE
             if not c and prev:
                 lift = t
-            if c and not prev and t - lift >= 0.1:
+            if c and not prev and t - lift >= LIFT_MIN:
                 out.append([t, *p.tolist()])
             prev = c
     out.sort()
     return np.array(out, dtype=float).reshape(-1, 4)
 
 
-def _frame(plant, smp, row, out, w: float, pushed: bool, sc, ctrl, joint_names, sole) -> dict:
-    """One viewer frame: this tick's log row (the same keys as log.npz), the unpadded support
-    polygon, and what the viewer draws besides (see viz.viewer)."""
-    frame = {k: v[0] for k, v in _log_arrays(plant, [smp], [row], w).items()}
-    frame.update(
-        support=np.asarray(out.support),
-        push_active=pushed,  # a 10 ms push falls between 30 Hz frames: pushed at any tick since the last
-        joint_names=joint_names,
-        footsteps_planned=ctrl.footstep_table(),
-        footsteps_executed=_executed(ctrl),
-        push_force=np.asarray(sc.push.force, dtype=float) if pushed else np.zeros(3),
-        push_point=frame["push_point_world"],
-        sole_size=sole,
-    )
-    return frame
-
-
-def _executed(ctrl) -> np.ndarray:
-    """(n, 5): side (0 left, 1 right), time, x, y, z of each touchdown as the controller measured it."""
-    rows = [[0.0 if s == "left" else 1.0, t, *p] for t, s, p in ctrl.touchdowns]
-    return np.array(rows, dtype=float).reshape(-1, 5)
+def _frame(plant: Plant, row, report: ControlReport, pushed: bool, sc, spec, w: float) -> dict:
+    """One viewer frame: this tick's log row (the same keys as log.npz; ``w`` the LIPM's omega),
+    the unpadded support polygon, and what the viewer draws besides (see viz.viewer)."""
+    tr = {k: v[0] for k, v in plant.truth_series([row]).items()}
+    return {
+        "t": float(tr["t"]), "qpos": tr["qpos"], "com": tr["com"], "cop": tr["cop"],
+        "dcm": tr["com"][:2] + tr["com_vel"][:2] / w,
+        **{k: getattr(report, k) for k in _REPORTED}, "com_est": report.com_est,
+        "support": np.asarray(report.support),
+        "push_active": pushed,  # a 10 ms push falls between 30 Hz frames: pushed at any tick since the last
+        "joint_names": np.array(plant.joint_names),
+        "footsteps_planned": report.footsteps,
+        "footsteps_executed": report.touchdowns,
+        "push_force": np.asarray(sc.push.force, dtype=float) if pushed else np.zeros(3),
+        "push_point": tr["push_point"],
+        "sole_size": np.asarray(spec.sole_size, dtype=float),
+    }
 
 
 def cop_metrics(log: dict, sole_size) -> tuple[float, float]:
-    """Minimum margin (m) of the true CoP inside the true support polygon (soles with > 20 N), and
-    the mean lateral distance of the true CoP from the stance sole's centre line in single support
-    (the paper's Figure 11)."""
-    from .lipm import halfspaces, margin, support_polygon
-
+    """Minimum margin (m) of the true CoP inside the true support polygon (soles carrying more than
+    ``CONTACT_FORCE``), and the mean lateral distance of the true CoP from the stance sole's centre
+    line in single support (the paper's Figure 11)."""
     m_min = math.inf
     dev = []
     cache: dict = {}
     for cop, fz, pos, yaw in zip(log["cop"], log["fz"], log["feet_pos"], log["feet_yaw"]):
         if not np.all(np.isfinite(cop)):
             continue
-        feet = [(pos[i], yaw[i]) for i in range(2) if fz[i] > 20.0]
+        feet = [(pos[i], yaw[i]) for i in range(2) if fz[i] > CONTACT_FORCE]
         if not feet:
             continue
         key = tuple(round(float(v), 3) for p, y in feet for v in (p[0], p[1], y))  # 1 mm / 1 mrad
@@ -264,13 +333,23 @@ def cop_metrics(log: dict, sole_size) -> tuple[float, float]:
     return (m_min if math.isfinite(m_min) else float("nan")), (float(np.mean(dev)) if dev else float("nan"))
 
 
-def _summary(sc, log, fell, fall_time, fall_reason, wall, plant, error) -> dict:
+def _rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(x**2))) if len(x) else float("nan")
+
+
+def _summary(sc, spec, log, fell, fall_time, fall_reason, wall, plant: Plant, error) -> dict:
+    """``summary.json``: outcome, tracking (against the current reference and against the plan
+    made before walking, see the README), estimation, CoP, timing."""
     t = log["t"]
-    sim_t = float(t[-1]) if len(t) else 0.0
-    dcm_err = np.linalg.norm(log["dcm"] - log["dcm_ref"], axis=1) if len(t) else np.zeros(1)
-    est_err = np.linalg.norm(log["dcm_est"] - log["dcm"], axis=1) if len(t) else np.zeros(1)
-    com_err = np.linalg.norm(log["com"][:, :2] - log["com_ref"][:, :2], axis=1) if len(t) else np.zeros(1)
-    margin_min, centre_dev = cop_metrics(log, plant.spec.sole_size) if len(t) else (float("nan"), float("nan"))
+    n = len(t)
+    sim_t = float(t[-1]) if n else 0.0
+
+    def err(a, b):
+        return np.linalg.norm(log[a][:, :2] - log[b][:, :2], axis=1) if n else np.zeros(0)
+
+    dcm_ref, dcm_plan = err("dcm", "dcm_ref"), err("dcm", "dcm_plan")
+    com_ref, com_plan = err("com", "com_ref"), err("com", "com_plan")
+    margin_min, centre_dev = cop_metrics(log, spec.sole_size) if n else (float("nan"), float("nan"))
     push = None
     if sc.push.enabled:
         f = np.asarray(sc.push.force)
@@ -278,22 +357,26 @@ def _summary(sc, log, fell, fall_time, fall_reason, wall, plant, error) -> dict:
                 "impulse": float(np.linalg.norm(f) * sc.push.duration)}
     return {
         "scenario": sc.name,
-        "robot": plant.spec.name,
+        "robot": spec.name,
         "seed": sc.seed,
         "fell": bool(fell),
         "fall_time": fall_time,
         "fall_reason": fall_reason,
         "error": error,
         "steps": int(len(log["touchdowns"])),
-        "distance": float(log["com"][-1, 0] - log["com"][0, 0]) if len(t) else 0.0,
+        "distance": float(log["com"][-1, 0] - log["com"][0, 0]) if n else 0.0,
         "mass": float(plant.total_mass),
         "push": push,
-        "max_dcm_error": float(dcm_err.max()),
-        "rms_dcm_error": float(np.sqrt(np.mean(dcm_err**2))),
-        "rms_com_error": float(np.sqrt(np.mean(com_err**2))),
+        "max_dcm_error": float(dcm_ref.max()) if n else float("nan"),
+        "rms_dcm_error": _rms(dcm_ref),
+        "max_dcm_error_plan": float(dcm_plan.max()) if n else float("nan"),
+        "rms_dcm_error_plan": _rms(dcm_plan),
+        "rms_com_error": _rms(com_ref),
+        "rms_com_error_plan": _rms(com_plan),
         "min_cop_margin": margin_min,
         "cop_centerline_dev": centre_dev,
-        "estimation_rmse": float(np.sqrt(np.mean(est_err**2))),
+        "estimation_rmse": _rms(np.linalg.norm(log["dcm_est"] - log["dcm"], axis=1)) if n else float("nan"),
+        "mpc_active_ticks": int(np.count_nonzero(log["mpc_active"])) if n else 0,
         "sim_time": sim_t,
         "wall_time": float(wall),
         "real_time_factor": float(sim_t / wall) if wall > 0 else None,

@@ -25,7 +25,7 @@ own side of the stance foot by at least that much. u_nom, T_nom and b_nom = xi_e
 from the nominal plan, so on the plan the QP returns the plan exactly.
 
 Solved with proxsuite (dense, n = 5, n_eq = 2, n_in = 5), built once, warm started. A dead band
-(``needs_adaptation``) keeps the adaptation off for ordinary tracking error: a closed-loop study
+(:func:`outside_band`) keeps the adaptation off for ordinary tracking error: a closed-loop study
 measured that without one, adaptation on the measured DCM fired on normal tracking error and the
 robot fell on flat ground; a band about the CoP slack inside the sole (4 cm lateral, 8 cm forward)
 fixed it.
@@ -41,6 +41,7 @@ from dataclasses import dataclass
 import numpy as np
 from proxsuite import proxqp
 
+from .config import StepConfig
 from .errors import ConfigError, SolverError
 
 _INF = 1e20
@@ -62,25 +63,12 @@ def _frame(yaw: float) -> tuple[np.ndarray, np.ndarray]:
     return np.array([c, s]), np.array([-s, c])
 
 
-def needs_adaptation(xi_meas, xi_ref, band_xy, yaw: float = 0.0) -> bool:
-    """True when the DCM error leaves the dead band.
-
-    Args:
-        xi_meas, xi_ref: (2,) measured and reference DCM [m], world frame.
-        band_xy: (forward, lateral) half-widths [m] in the stance-foot yaw frame, e.g. (0.08, 0.04).
-        yaw: stance-foot yaw [rad].
-    """
-    mx, my = np.asarray(xi_meas, dtype=float).reshape(2).tolist()
-    rx, ry = np.asarray(xi_ref, dtype=float).reshape(2).tolist()
-    bf, bl = np.asarray(band_xy, dtype=float).reshape(2).tolist()
-    return outside_band(mx - rx, my - ry, bf, bl, yaw)
-
-
-def outside_band(ex: float, ey: float, band_fwd: float, band_lat: float, yaw: float = 0.0) -> bool:
-    """:func:`needs_adaptation` on the DCM error ``(ex, ey)`` [m] as Python floats (the
-    controller's form: it runs every control tick of a swing)."""
-    c, s = math.cos(yaw), math.sin(yaw)
-    return abs(c * ex + s * ey) > band_fwd or abs(-s * ex + c * ey) > band_lat
+def outside_band(error, band, yaw: float = 0.0) -> bool:
+    """True when a DCM error (2,) [m, world] leaves the dead band ``band`` = (forward, lateral)
+    half-widths [m] in the stance foot's yaw frame (``yaw`` rad)."""
+    fwd, lat = _frame(yaw)
+    e = np.asarray(error, dtype=float)
+    return bool(abs(fwd @ e) > band[0] or abs(lat @ e) > band[1])
 
 
 class StepAdapter:
@@ -242,3 +230,63 @@ class StepAdapter:
         T_rem = float(np.log(tau) / self.omega)
         changed = bool(np.max(np.abs(x[:2] - u_nom)) > 1e-3 or abs(T_rem - T_nom_remaining) > 1e-3)
         return StepAdaptation(u=x[:2].copy(), T_remaining=T_rem, b=x[3:].copy(), changed=changed)
+
+
+class StepAdaptationPolicy:
+    """When and how the swing under way is adapted (``controller.step``), around :class:`StepAdapter`.
+
+    Every control period of a swing (up to ``until_phase`` of it), when the estimated DCM leaves
+    the dead band around the reference, the QP chooses the landing point and the end of the step
+    so the DCM ends the step at its nominal offset from the new footstep. Bounds are on the whole
+    step of the instant-transfer model (single support + DSP), and at least ``min_swing_left`` of
+    swing is kept after an adaptation (the foot must be able to get there). A disturbance toward
+    the stance side that starts past ``inward_late_phase`` of the swing leaves it unadapted: this
+    swing cannot catch it (no crossing), and shortening it would only hand the support to the far
+    foot sooner; the next swing (the other foot) adapts (measured: -15 N s recovered on 1/3 ->
+    3/3 seeds). QP failures leave the step as planned and are counted in ``failures``.
+    """
+
+    def __init__(self, omega: float, cfg: StepConfig, t_ds: float, ds_split: float, replan_steps: int):
+        self.omega = omega
+        self.cfg = cfg
+        self.replan_steps = replan_steps
+        self.qp = StepAdapter(omega, cfg.min_duration + t_ds, cfg.max_duration + t_ds, cfg.max_length, cfg.min_width,
+                              cfg.max_width, min_remaining=cfg.min_swing_left + ds_split * t_ds)
+        self.failures: list[tuple[float, str]] = []  # (t, message) of QPs that failed
+        self._onset: tuple[float, bool] | None = None  # (phase, inward) where this swing's disturbance began
+
+    def new_swing(self) -> None:
+        self._onset = None
+
+    def propose(self, t: float, phase: float, gait, plan, xi: np.ndarray) -> tuple[np.ndarray, float] | None:
+        """The new landing point (2,) and step end (s) of ``gait``'s swing under way at phase
+        ``phase`` for the estimated DCM ``xi``, or None to keep the step."""
+        from .dcm_planner import end_of_step_dcm
+
+        cfg, swing = self.cfg, gait.swing
+        if phase >= cfg.until_phase:
+            return None
+        yaw = float(gait.yaws[swing.stance])
+        error = xi - plan.dcm(t)[0]
+        if not outside_band(error, cfg.dead_band, yaw):
+            return None
+        fwd, lat = _frame(yaw)
+        inward = float(swing.side.sign * lat @ error) < -cfg.dead_band[1] and abs(float(fwd @ error)) < cfg.dead_band[0]
+        if self._onset is None:
+            self._onset = (phase, inward)
+        if inward and self._onset[1] and self._onset[0] > cfg.inward_late_phase:
+            return None
+        step = gait.k + 1  # the DCM-plan step of this swing
+        cops, durations, t_start = gait.steps_from(step, self.replan_steps)
+        u_nom = gait.positions[swing.dst, :2].copy()
+        b_nom = end_of_step_dcm(cops, durations, self.omega)[0] - u_nom
+        step_end = float(gait.bounds[step])
+        try:
+            res = self.qp.solve(t - t_start, xi, cops[0], yaw, swing.side.value, u_nom, step_end - t, b_nom,
+                                stance_foot=gait.positions[swing.stance, :2])
+        except SolverError as e:
+            self.failures.append((t, str(e)))
+            return None
+        if not res.changed:
+            return None
+        return res.u, t + res.T_remaining

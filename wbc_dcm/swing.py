@@ -1,9 +1,11 @@
-"""Swing-foot trajectory: smooth lift-off and touchdown, apex ``height`` above the straight path.
+"""Swing foot: its trajectory (smooth lift-off and touchdown, apex ``height`` above the straight
+path) and the swing in flight (phase, a landing target that moves smoothly when step adaptation
+retargets it, late descent on rough ground).
 
-Phase ``s`` in [0, 1] (``s = (t - t_lift) / (t_land - t_lift)``). Horizontal and height-difference
-blend by the quintic ``sigma(s) = 10 s^3 - 15 s^4 + 6 s^5`` (zero velocity and acceleration at both
-ends); the lift is ``16 height s^2 (1 - s)^2`` (zero velocity at both ends, ``height`` at s = 0.5).
-Positions in the world frame (m); pure numpy.
+Phase ``s`` in [0, 1]. Horizontal motion and height difference blend by the quintic
+``sigma(s) = 10 s^3 - 15 s^4 + 6 s^5`` (zero velocity and acceleration at both ends); the lift is
+``16 height s^2 (1 - s)^2`` (zero velocity at both ends, ``height`` at s = 0.5). Positions in the
+world frame (m); pure numpy.
 """
 
 from __future__ import annotations
@@ -11,33 +13,86 @@ from __future__ import annotations
 import numpy as np
 
 
-def _sigma(s):
-    return s * s * s * (10 - 15 * s + 6 * s * s), 30 * s * s * (1 - s) ** 2
+def _sigma(s: float) -> tuple[float, float]:
+    """The quintic blend and its derivative d/ds."""
+    return s**3 * (10 - 15 * s + 6 * s**2), 30 * s**2 * (1 - s) ** 2
+
+
+def swing_state(p0, p1, height: float, s: float, duration: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """Position (3,) and velocity (3,) (m/s, for a swing of ``duration`` s) at phase ``s`` from
+    ``p0`` to ``p1`` (3,)."""
+    s = min(max(float(s), 0.0), 1.0)
+    p0, p1 = np.asarray(p0, dtype=float), np.asarray(p1, dtype=float)
+    sig, dsig = _sigma(s)
+    lift = np.array([0.0, 0.0, 16 * height * s**2 * (1 - s) ** 2])
+    dlift = np.array([0.0, 0.0, 32 * height * s * (1 - s) * (1 - 2 * s)])
+    return p0 + sig * (p1 - p0) + lift, (dsig * (p1 - p0) + dlift) / duration
 
 
 def swing_position(p0, p1, height: float, s: float) -> np.ndarray:
     """Foot position (3,) at phase ``s`` from ``p0`` to ``p1`` (3,)."""
-    return swing_state(p0, p1, height, s, 1.0)[0]
+    return swing_state(p0, p1, height, s)[0]
 
 
-def swing_point(p0, p1, height: float, s: float) -> tuple[float, float, float]:
-    """:func:`swing_position` as Python floats (the controller's per-tick form)."""
-    return _swing(p0, p1, height, s)[0]
+class SwingFoot:
+    """The swing in flight.
 
+    ``start`` at lift-off; then every control period ``advance`` integrates the phase so that it
+    reaches 1 exactly at the (possibly adapted) touchdown time, ``retarget`` moves the landing
+    target toward the footstep at most ``retarget_speed`` (m/s), and ``target`` is the foot's
+    position now. On known rough ground a swing that finds no ground on time keeps descending at
+    ``late_descent`` (m/s), at most ``late_max`` (m) below its target (``descend``).
+    """
 
-def swing_state(p0, p1, height: float, s: float, duration: float) -> tuple[np.ndarray, np.ndarray]:
-    """Position (3,) and velocity (3,) (m/s, for a swing of ``duration`` s) at phase ``s``."""
-    p, v = _swing(p0, p1, height, s)
-    return np.array(p), np.array(v) / duration
+    def __init__(self, height: float, retarget_speed: float, late_descent: float, late_max: float, dt: float):
+        self.height = height
+        self.retarget_speed = retarget_speed
+        self.late_descent = late_descent
+        self.late_max = late_max
+        self.dt = dt
+        self.active = False
+        self.phase = 0.0
+        self.late = 0.0
 
+    def start(self, lift: np.ndarray, goal: np.ndarray, clearance: float = 0.0) -> None:
+        """Lift-off from ``lift`` (3,) toward ``goal`` (3,), with ``clearance`` (m) added to the apex."""
+        self.active = True
+        self.lift = np.array(lift, dtype=float)
+        self.goal = np.array(goal, dtype=float)
+        self.apex = self.height + clearance
+        self.phase = 0.0
+        self.late = 0.0
 
-def _swing(p0, p1, height: float, s: float) -> tuple[tuple, tuple]:
-    """Position and phase rate (d/ds) at phase ``s``, as Python floats (called every control tick)."""
-    s = min(max(float(s), 0.0), 1.0)
-    x0, y0, z0 = np.asarray(p0, float).tolist()
-    x1, y1, z1 = np.asarray(p1, float).tolist()
-    sig, dsig = _sigma(s)
-    dx, dy, dz = x1 - x0, y1 - y0, z1 - z0
-    lift = 16 * height * s * s * (1 - s) ** 2
-    dlift = 16 * height * (2 * s * (1 - s) ** 2 - 2 * s * s * (1 - s))
-    return (x0 + sig * dx, y0 + sig * dy, (z0 + sig * dz) + lift), (dsig * dx, dsig * dy, dsig * dz + dlift)
+    def advance(self, t: float, t_land: float) -> float:
+        """One control period later: the phase, reaching 1 at ``t_land``."""
+        self.phase += self.dt * (1.0 - self.phase) / max(t_land - t + self.dt, self.dt)
+        return min(self.phase, 1.0)
+
+    @property
+    def ended(self) -> bool:
+        """The phase has reached 1 (the planned touchdown time)."""
+        return self.phase >= 1.0 - 1e-9
+
+    def at_goal(self, footstep: np.ndarray, tol: float = 0.01) -> bool:
+        """The moving landing target has reached the footstep (within ``tol`` m)."""
+        return bool(np.linalg.norm(np.asarray(footstep) - self.goal) < tol)
+
+    def retarget(self, footstep: np.ndarray) -> None:
+        """Move the landing target toward the (possibly adapted) footstep, rate-limited."""
+        err = np.asarray(footstep, dtype=float) - self.goal
+        n = float(np.linalg.norm(err))
+        step = self.retarget_speed * self.dt
+        self.goal = self.goal + (err if n <= step else err * (step / n))
+
+    def can_descend(self) -> bool:
+        return self.late < self.late_max
+
+    def descend(self) -> None:
+        """No ground yet at the end of the swing: keep lowering the foot one control period more."""
+        self.late += self.late_descent * self.dt
+
+    def target(self) -> np.ndarray:
+        """The foot's position target now (3,), world."""
+        p = swing_position(self.lift, self.goal, self.apex, self.phase)
+        p[2] -= self.late
+        return p

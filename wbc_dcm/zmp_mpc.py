@@ -30,13 +30,14 @@ from .errors import ConfigError, SolverError
 from .mpc import pad_polygons
 
 _INF = 1e20
+ACTIVE_TOL = 1e-6  # m: a polygon row within this of equality counts as active
 
 
 @dataclass(frozen=True)
 class ZmpMpcSolution:
     """zmp: (N, 2) predicted ZMP z_1..z_N [m]; com: (N+1, 3, 2) states s_0..s_N, rows (c, cdot,
     cddot), columns (x, y); jerk: (N, 2) [m/s^3]; first_jerk: (2,) the command for this tick;
-    next_state: (3, 2) s_1; iterations; status."""
+    next_state: (3, 2) s_1; iterations; status; n_active: polygon rows active at the optimum."""
 
     zmp: np.ndarray
     com: np.ndarray
@@ -45,6 +46,7 @@ class ZmpMpcSolution:
     next_state: np.ndarray
     iterations: int
     status: str
+    n_active: int = 0
 
 
 def cart_table_matrices(omega: float, dt: float, horizon: int):
@@ -184,7 +186,8 @@ class ZmpMpc:
             self.reset()
             raise SolverError(f"zmp mpc: proxsuite returned {info.status.name} after {info.iter} iterations "
                               f"(primal residual {info.pri_res:.2e}); support polygons infeasible or problem ill-posed")
-        viol = float(np.max(C @ x - u))
+        slack = C @ x - u
+        viol = float(np.max(slack))
         if viol > 1e-4:
             self.reset()
             raise SolverError(f"zmp mpc: solution violates the support polygon by {viol:.2e} m")
@@ -194,4 +197,5 @@ class ZmpMpc:
         com = self.predict(s0, jerk)
         zmp = com[1:, 0, :] - com[1:, 2, :] / self.omega**2
         return ZmpMpcSolution(zmp=zmp, com=com, jerk=jerk, first_jerk=jerk[0].copy(), next_state=com[1].copy(),
-                              iterations=int(info.iter), status=info.status.name)
+                              iterations=int(info.iter), status=info.status.name,
+                              n_active=int(np.count_nonzero(slack > -ACTIVE_TOL)))

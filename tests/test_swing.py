@@ -1,0 +1,52 @@
+"""The swing foot: its trajectory, and the swing in flight (phase, retargeting, late descent)."""
+
+import numpy as np
+import pytest
+
+from wbc_dcm.swing import SwingFoot, swing_position, swing_state
+
+
+def test_swing_trajectory_ends_apex_and_velocity():
+    """The swing foot leaves and lands at rest, peaks at the swing height mid-way, and its velocity
+    is the derivative of its position."""
+    p0, p1, h, T = np.array([0.0, 0.07, 0.0]), np.array([0.2, 0.08, 0.03]), 0.025, 0.6
+    np.testing.assert_allclose(swing_position(p0, p1, h, 0.0), p0, atol=1e-15)
+    np.testing.assert_allclose(swing_position(p0, p1, h, 1.0), p1, atol=1e-15)
+    for s in (0.0, 1.0):
+        np.testing.assert_allclose(swing_state(p0, p1, h, s, T)[1], 0.0, atol=1e-12)
+    mid = swing_position(p0, p1, h, 0.5)
+    assert mid[2] == pytest.approx(0.5 * (p0[2] + p1[2]) + h)
+    for s in np.linspace(0.05, 0.95, 7):
+        ds = 1e-6
+        fd = (swing_position(p0, p1, h, s + ds) - swing_position(p0, p1, h, s - ds)) / (2 * ds * T)
+        np.testing.assert_allclose(swing_state(p0, p1, h, s, T)[1], fd, atol=1e-6)
+
+
+def test_phase_reaches_one_at_the_touchdown_time_even_when_retimed():
+    dt = 0.005
+    foot = SwingFoot(0.025, retarget_speed=3.0, late_descent=0.15, late_max=0.06, dt=dt)
+    foot.start(np.zeros(3), np.array([0.1, 0.0, 0.0]))
+    t, t_land = 0.0, 0.6
+    while not foot.ended:
+        t += dt
+        if abs(t - 0.3) < dt / 2:
+            t_land = 0.5  # step adaptation shortens the swing mid-way
+        foot.advance(t, t_land)
+    assert t == pytest.approx(0.5, abs=dt)
+
+
+def test_landing_target_moves_at_the_retarget_speed():
+    dt, v = 0.005, 3.0
+    foot = SwingFoot(0.025, retarget_speed=v, late_descent=0.15, late_max=0.06, dt=dt)
+    foot.start(np.zeros(3), np.array([0.1, 0.0, 0.0]))
+    new = np.array([0.25, 0.1, 0.0])
+    foot.retarget(new)
+    assert np.linalg.norm(foot.goal - [0.1, 0.0, 0.0]) == pytest.approx(v * dt)
+    for _ in range(100):
+        foot.retarget(new)
+    assert foot.at_goal(new, tol=1e-12)
+    # a late swing keeps descending, at most late_max below its target
+    foot.phase = 1.0
+    while foot.can_descend():
+        foot.descend()
+    assert foot.target()[2] == pytest.approx(-0.06, abs=0.15 * dt)
