@@ -35,6 +35,11 @@ def _f(default, lo=None, hi=None, *, lo_open=False, doc=""):
     return field(default=default, metadata={"lo": lo, "hi": hi, "lo_open": lo_open, "doc": doc})
 
 
+def _auto(default, lo=None, hi=None, *, lo_open=False, doc=""):
+    """Numeric field that may also be ``"auto"``: derived from the robot model (its doc says how)."""
+    return field(default=default, metadata={"lo": lo, "hi": hi, "lo_open": lo_open, "doc": doc, "auto": True})
+
+
 def _choice(default, choices, doc=""):
     return field(default=default, metadata={"choices": tuple(choices), "doc": doc})
 
@@ -70,6 +75,9 @@ class MpcConfig:
     """DCM-MPC (eqs. 15-25): horizon, sampling period and the weights q (DCM) and s (CoP)."""
 
     horizon: int = _f(30, 2, 400, doc="number of stages")
+    margin: float = _f(0.015, 0.0, 0.2, doc=(
+        "m: the stage polygons are the soles' hull shrunk by this much, so a CoP on an edge is still inside the "
+        "real sole by the CoP loop's tracking error and more"))
     dt: float = _f(0.02, 0.001, 0.5, lo_open=True, doc="s, stage period T of eq. 17")
     q: float = _f(1.0, 0.0, 1e9, lo_open=True, doc="DCM tracking weight (eq. 31)")
     s: float = _f(2.0, 0.0, 1e9, lo_open=True, doc="CoP deviation weight (eq. 31)")
@@ -113,6 +121,17 @@ class SwingConfig:
 
 
 @dataclass(frozen=True)
+class CopLoopConfig:
+    """The CoP tracking loop (``cop_mode = "tracking"``, :class:`wbc_dcm.cop_realisation.CopTracking`)."""
+
+    bandwidth: float | str = _auto("auto", 0.0, 200.0, lo_open=True, doc=(
+        "rad/s, closed-loop bandwidth of each sole's CoP; auto: 3 omega, three times the pendulum's (omega^2 = g / h)"))
+    release: float = _f(0.05, 0.001, 5.0, doc="s, time constant of a lifted sole's ankle offsets returning to zero")
+    limit: float = _f(0.15, 0.0, 1.0, lo_open=True, doc="rad, largest ankle offset of the loop per axis")
+    min_load: float = _f(0.05, 0.0, 1.0, doc="share of m g below which a sole's CoP is not tracked (its CoP is noise)")
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     """Closed-loop controller settings."""
 
@@ -121,8 +140,15 @@ class ControllerConfig:
     ekf: bool = field(default=True, metadata={"doc": "run the MPC on the EKF estimate (else raw)"})
     step_adaptation: bool = field(default=True, metadata={"doc": "adapt step duration and location"})
     weight_tuning: bool = field(default=False, metadata={"doc": "EKF tuning of q, s (eqs. 29-30)"})
-    cop_gain: float = _f(4.0, 0.0, 100.0, lo_open=True, doc="kappa (dimensionless): CoM offset -(p_cmd - p_ref)/kappa realising a CoP")
-    compliance_ff: float = _f(0.2, -1.0, 1.0, doc="feedforward k: CoM command + k (c_ref - p_ref) against servo sway")
+    cop_mode: str = _choice("tracking", ("tracking", "com_offset"), doc=(
+        "tracking: the measured CoP follows the balance part's command (foot damping on the sole sensors, "
+        "over the CoM-offset feedforward); com_offset: the open-loop CoM-offset mapping alone"))
+    cop_gain: float | str = _auto("auto", 0.0, 100.0, lo_open=True, doc=(
+        "kappa: CoM offset -(p_cmd - p_ref) / kappa realising a CoP change; auto: omega_s^2 / omega^2 - 1 with "
+        "omega_s^2 = kp_ankle / (m h^2), omega^2 = g / h (wbc_dcm.cop_realisation)"))
+    compliance_ff: float | str = _auto("auto", -1.0, 1.0, doc=(
+        "k_ff: CoM command + k_ff (c_ref - p_ref) against servo sway; auto: omega^2 / (omega_s^2 - omega^2)"))
+    cop_loop: CopLoopConfig = field(default_factory=lambda: CopLoopConfig())
     replan_steps: int = _f(12, 2, 1000, doc="steps kept in a replan of the DCM reference (truncation error ~exp(-omega 10 T))")
     anchor_hysteresis: float = _f(0.3, 0.0, 2.0, doc=(
         "double support: share of m g by which the other sole must carry more to become the kinematic anchor"))
@@ -210,6 +236,12 @@ class Scenario:
 
 
 def _check_value(key: str, value: Any, ftype: Any, meta: dict, default: Any) -> Any:
+    if meta.get("auto"):
+        if value == "auto":
+            return value
+        if isinstance(value, str):
+            raise ConfigError(f"{key}: expected a number or \"auto\", got {value!r}")
+        ftype = float
     if ftype is bool:
         if not isinstance(value, bool):
             raise ConfigError(f"{key}: expected true or false, got {value!r}")

@@ -34,13 +34,14 @@ import numpy as np
 from .balance import BalanceCommand, make_balance
 from .config import Scenario
 from .contacts import ContactSchedule
-from .cop_realisation import ComOffset
+from .cop_realisation import (ComOffset, CopTracking, FootState, Realised, ankle_axes, leg_stiffness, model_gains,
+                              sole_cop)
 from .dcm_planner import plan_from_gait, replan
 from .ekf import DcmEkf, Estimate, RawEstimator
 from .footsteps import plan_footsteps
 from .gait import GaitState, HeightMap, Side, Swing
 from .lipm import GRAVITY, omega as lipm_omega
-from .robot import RobotSpec, build_placo
+from .robot import KINDS, RobotSpec, build_placo
 from .sensors import Measurement, Processed, SensorProcessor
 from .step_adaptation import StepAdaptationPolicy
 from .swing import SwingFoot
@@ -48,7 +49,8 @@ from .task_stack import TaskStack
 
 EKF_SIGMA_ACC = 0.3  # m/s^2: 0.1 let a start-up jolt blow the estimate up; 1.0 noticed pushes too late
 SWING_CLEARANCE_SAMPLES = 12  # points along a swing's straight path checked against known terrain
-LANDING_MOVED = 1e-3  # m: a settling landing that moved more than this is re-measured
+LANDING_MOVED = 1e-3  # m: a settling landing that moved more than this moves its footstep at once
+LANDING_TAU = 0.02  # s, low-pass of a settling landing's measured position (encoder noise ~0.3 mm a tick)
 
 
 @dataclass(frozen=True)
@@ -99,7 +101,7 @@ class WalkingController:
         plan = plan_footsteps(sc.gait, sole_size=spec.sole_size,
                               height=None if self.height_map is None else self._ground_height)
         self.gait = GaitState(plan, spec.sole_size, self.height_map)
-        self.schedule = ContactSchedule(self.gait, rows=8)
+        self.schedule = ContactSchedule(self.gait, rows=8, margin=cfg.mpc.margin)
         self.nominal = self.plan = plan_from_gait(plan, self.omega)
         self.robot = build_placo(spec)
         self.stack = TaskStack.from_toml("walking", self.robot, name=spec.name)
@@ -111,7 +113,7 @@ class WalkingController:
         self.estimator = DcmEkf(cfg.tick, sigma_acc=EKF_SIGMA_ACC) if cfg.ekf else RawEstimator(cfg.tick)
         self.cop_cmd = self.plan.cops[0].copy()
         self.balance = make_balance(self.omega, cfg, self.cop_cmd)
-        self.realisation = ComOffset(cfg.cop_gain, cfg.compliance_ff)
+        self.realisation = self._make_realisation()
         self.adaptation = (StepAdaptationPolicy(self.omega, cfg.step, plan.t_ds, plan.ds_split, cfg.replan_steps)
                            if cfg.step_adaptation else None)
         self.swing_foot = SwingFoot(sc.gait.swing_height, cfg.swing.retarget_speed, cfg.swing.late_descent,
@@ -120,6 +122,7 @@ class WalkingController:
         self.anchor = Side(sc.gait.first_swing).other  # the sole the kinematics are anchored on
         self.settling: tuple[float, Side, int] | None = None  # (until, side, footstep) of a landing
         self._landing_moved = False  # the settling landing has moved since its touchdown
+        self._landing: np.ndarray | None = None  # its filtered measured position (2,)
         self.ground = 0.0  # low-passed support height (terrain)
         self.R_trunk = np.array([[np.cos(sc.gait.direction), -np.sin(sc.gait.direction), 0.0],
                                  [np.sin(sc.gait.direction), np.cos(sc.gait.direction), 0.0], [0.0, 0.0, 1.0]])
@@ -127,6 +130,22 @@ class WalkingController:
         self._estimate: Estimate | None = None
         self._last: ControlReport | None = None
         self._tables = (-1, None, None, None)  # (gait version, footsteps, touchdowns, adaptations)
+
+    def _make_realisation(self):
+        """The CoP realisation ``controller.cop_mode`` names, its gains from the robot model."""
+        cfg, spec = self.cfg, self.spec
+        ankle_kp = spec.actuators[spec.leg_joints[KINDS.index("ankle_pitch")]].kp
+        self.gains = model_gains(cfg, self.sensing.mass, self.z_c, ankle_kp)
+        kappa, k_ff = self.gains["cop_gain"], self.gains["compliance_ff"]
+        # the ankle (pitch, roll) servo targets the CoP loop offsets, per side
+        self.ankle_idx = {side: [6 * side.index + KINDS.index(k) for k in ("ankle_pitch", "ankle_roll")] for side in Side}
+        if cfg.cop_mode == "com_offset":
+            return ComOffset(kappa, k_ff)
+        loop = cfg.cop_loop
+        return CopTracking(kappa, k_ff, ankle_axes(spec, self.sensing.model), ankle_kp,
+                           leg_stiffness(spec, self.sensing.model), self.gains["bandwidth"],
+                           loop.release, loop.limit, spec.sole_size, cfg.mpc.margin, loop.min_load * self.weight,
+                           cfg.dt)
 
     # -- interface for the runner ------------------------------------------------------------
     def initial_q(self) -> np.ndarray:
@@ -169,9 +188,10 @@ class WalkingController:
         cmd = self.balance.command(t, est, self.plan, self.schedule)
         self.cop_cmd = cmd.cop
         com_ref = self.plan.com(t)[0]
-        com_cmd = self._com_command(com_ref, cmd)
-        q = self._solve_stack(com_cmd, swing)
-        return self._report(est, sensed, cmd, com_ref, com_cmd, q[self.leg_idx_q], swing)
+        realised = self.realisation.realise(com_ref, cmd.cop, cmd.cop_ref, self._feet(meas, sensed, cmd))
+        com_cmd = self._com_command(realised.com)
+        q = self._solve_stack(com_cmd, swing, realised.lift, sensed.trunk)
+        return self._report(est, sensed, cmd, com_ref, com_cmd, self._servo_targets(q, realised), swing)
 
     # -- the stages ---------------------------------------------------------------------------
     def _swing_at(self, t: float) -> Swing | None:
@@ -249,14 +269,19 @@ class WalkingController:
         self.settling = (t + self.cfg.swing.settle_time, swing.side, swing.dst)
 
     def _follow_landing(self, t: float, sensed: Processed) -> None:
-        """While a landing settles: follow the landed sole's measured position."""
+        """While a landing settles: follow the landed sole's measured position, low-passed over
+        ``LANDING_TAU`` against the encoders' noise; at the end of the window the footstep takes the
+        filtered measurement exactly and the plan continues from there."""
         until, side, i = self.settling
-        error = sensed.feet[side.frame][:2, 3] - self.gait.positions[i, :2]
-        if np.linalg.norm(error) > LANDING_MOVED:
+        measured = sensed.feet[side.frame][:2, 3]
+        self._landing = measured.copy() if self._landing is None else (
+            self._landing + (measured - self._landing) * min(1.0, self.cfg.tick / LANDING_TAU))
+        error = self._landing - self.gait.positions[i, :2]
+        if t >= until or np.linalg.norm(error) > LANDING_MOVED:
             self.gait.move_footsteps(i, error)
             self._landing_moved = True
         if t >= until:
-            self.settling = None
+            self.settling, self._landing = None, None
             if self._landing_moved:
                 self._replan(t)
             self._landing_moved = False
@@ -272,24 +297,48 @@ class WalkingController:
         self.plan = replan(t, xi_now, cops, durations, self.omega, self.gait.t_ds, self.gait.split,
                            t_first=t_first, com=self.plan.com(t)[0])
 
-    def _com_command(self, com_ref: np.ndarray, cmd: BalanceCommand) -> np.ndarray:
+    def _feet(self, meas: Measurement, sensed: Processed, cmd: BalanceCommand) -> dict[Side, FootState]:
+        """Each sole's pose, load and own CoP as measured, and whether the plan has it in contact now."""
+        planned = {self.gait.sides[i] for i in cmd.support.feet}
+        feet = {}
+        for side in Side:
+            pose = sensed.feet[side.frame]
+            cop, fz = sole_cop(pose, meas.force[side.frame], meas.torque[side.frame])
+            feet[side] = FootState(pose, fz, cop, side in planned)
+        return feet
+
+    def _servo_targets(self, q: np.ndarray, realised: Realised) -> np.ndarray:
+        """The leg joint targets: the task stack's, plus the CoP realisation's ankle offsets."""
+        ctrl = q[self.leg_idx_q]
+        for side, idx in self.ankle_idx.items():
+            ctrl[idx] += realised.ankle[side]
+        return ctrl
+
+    def _com_command(self, com_xy: np.ndarray) -> np.ndarray:
         """The task stack's CoM target: the CoP realisation's x-y at the LIPM height above the
         low-passed support height (``controller.ground_tau``)."""
         g = self.gait
         support = 0.5 * (g.positions[g.current[Side.LEFT], 2] + g.positions[g.current[Side.RIGHT], 2])
         self.ground += (support - self.ground) * min(1.0, self.cfg.dt / self.cfg.ground_tau)
-        xy = self.realisation.com_target(com_ref, cmd.cop, cmd.cop_ref)
-        return np.array([xy[0], xy[1], self.ground + self.z_c])
+        return np.array([com_xy[0], com_xy[1], self.ground + self.z_c])
 
-    def _solve_stack(self, com: np.ndarray, swing: Swing | None) -> np.ndarray:
-        """Targets of the soles (stance: where the controller believes them; swing: in flight),
-        CoM and trunk, and one task-stack solve."""
+    def _solve_stack(self, com: np.ndarray, swing: Swing | None, lift: dict, trunk: np.ndarray) -> np.ndarray:
+        """Targets of the soles (stance: where the controller believes them, raised by the CoP
+        realisation's ``lift``; swing: in flight), CoM and trunk, and one task-stack solve.
+
+        The swing sole's target is where the foot should be in the world, carried into the task
+        stack's model through the measured trunk pose ``trunk`` (4x4): the swing leg holds its joint
+        angles, so the real foot sits where the model's does relative to the trunk, and a body the
+        servos let tilt (a push) would otherwise put the foot down short."""
         feet = {side: self.gait.stance_pose(side) for side in Side}
+        for side in Side:
+            feet[side][2, 3] += lift[side]
         if swing is not None:
             self.swing_foot.retarget(self.gait.positions[swing.dst])
             T = self.gait.foot_pose(swing.dst)
             T[:3, 3] = self.swing_foot.target()
-            feet[swing.side] = T
+            model_trunk = self.robot.get_T_world_frame("trunk")
+            feet[swing.side] = model_trunk @ np.linalg.solve(trunk, T)
         self.stack.set_targets(com=com, left_foot=feet[Side.LEFT], right_foot=feet[Side.RIGHT], trunk_R=self.R_trunk)
         return self.stack.solve(self._ticks)
 

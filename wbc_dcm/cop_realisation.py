@@ -1,33 +1,189 @@
 """CoP realisation: how the balance part's CoP command becomes targets of a position-controlled robot.
 
-A kinematic task stack on stiff position servos cannot command a CoP: the real CoP follows from
-where the CoM target sits relative to the body, through a lightly damped servo compliance. An
-implementation of :class:`CopRealisation` turns the CoP command into the task stack's CoM target.
+A kinematic task stack on stiff position servos cannot command a CoP directly: the real CoP
+follows from where the CoM target sits relative to the body, through the servos' compliance, and
+from the torques the ankle servos apply. An implementation of :class:`CopRealisation` turns the CoP
+command into the task stack's CoM target and into offsets of the ankle servo targets.
 
-:class:`ComOffset` keeps the plan's (stable) LIPM CoM reference ``c_ref`` and commands
-``c_cmd = c_ref - (p_cmd - p_ref) / kappa + k_ff (c_ref - p_ref)``: the first term realises the
-CoP change the balance part asks for (``controller.cop_gain = kappa``, 1/m), the second
-pre-compensates the sway of the servo compliance (``controller.compliance_ff = k_ff``, about
-``omega^2 / omega_servo^2``). Integrating the LIPM under the commanded CoP, or re-anchoring the
-reference on the measured CoM, fell within seconds in our measurements. World frame x-y, m.
+:class:`ComOffset` (``controller.cop_mode = "com_offset"``) keeps the plan's (stable) LIPM CoM
+reference ``c_ref`` and commands ``c_cmd = c_ref - (p_cmd - p_ref) / kappa + k_ff (c_ref - p_ref)``:
+the first term realises the CoP change the balance part asks for, the second pre-compensates the
+sway of the servo compliance. Both gains come from one model, the body as an inverted pendulum of
+mass ``m`` at height ``h`` on its ankle servo of stiffness ``kp``: with ``omega^2 = g / h`` and
+``omega_s^2 = kp / (m h^2)``, a CoM reference offset ``delta`` pulls the body at ``omega_s`` and
+shifts the CoP by ``-(omega_s^2 - omega^2) / omega^2 delta``, so ``kappa = omega_s^2 / omega^2 - 1``
+(``controller.cop_gain = "auto"``), and the sway the servo lets through is
+``k_ff = omega^2 / (omega_s^2 - omega^2) = 1 / kappa`` (``controller.compliance_ff = "auto"``).
+It is open loop: nothing reads the measured CoP.
+
+:class:`CopTracking` (``controller.cop_mode = "tracking"``, the default) adds foot damping control
+on the measured CoP (Kajita et al. 2010; Caron et al. 2019, the LIPM stabilizer of mc_rtc): the CoP
+command is distributed between the loaded soles (:func:`distribute`), and each loaded sole's ankle
+pitch and roll servo targets integrate its CoP error. Loop model: an ankle target offset ``d`` adds
+the servo torque ``kp d`` about the joint axis, which the ground balances by moving that sole's CoP
+by ``kp J d / f_z`` (``J``: the ankle axes in the sole frame, ``f_z`` the sole's normal load); an
+integral law ``d_dot = (omega_c f_z / kp) J^-1 e`` then closes the CoP loop at the bandwidth
+``omega_c`` (``controller.cop_loop.bandwidth``). An unloaded (swinging) sole's offsets return to
+zero with the time constant ``controller.cop_loop.release`` so that it lands flat. The DCM feedback
+stays in the balance part: this loop only makes the measured CoP follow its command.
+
+World frame x-y (m) unless said; sole frames x forward, z out of the ground.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
 
+from .gait import Side
+from .lipm import GRAVITY
+
+
+@dataclass(frozen=True)
+class FootState:
+    """What the CoP realisation knows of one sole: its world ``pose`` (4x4, from kinematics), its
+    normal load ``fz`` (N), the ``cop`` (2,) of its own wrench on its sole plane (nan when
+    unloaded), and whether the plan has it in contact (``planned``)."""
+
+    pose: np.ndarray
+    fz: float
+    cop: np.ndarray
+    planned: bool
+
+
+@dataclass(frozen=True)
+class Realised:
+    """``com`` (2,): the task stack's horizontal CoM target; ``ankle`` (side -> (pitch, roll) rad):
+    offsets added to the ankle servo targets after the task stack; ``lift`` (side -> m): offsets of
+    the stance soles' height targets in the task stack (double-support load control);
+    ``cop_targets`` (side -> (2,)): the CoP each loaded sole is asked for (empty when open loop)."""
+
+    com: np.ndarray
+    ankle: dict
+    lift: dict
+    cop_targets: dict
+
 
 class CopRealisation(Protocol):
-    """Maps the CoP command to the task stack's horizontal CoM target."""
+    """Maps the CoP command to the task stack's CoM target and ankle servo offsets."""
 
-    def com_target(self, com_ref: np.ndarray, cop_cmd: np.ndarray, cop_ref: np.ndarray) -> np.ndarray:
-        """CoM target x-y (2,) from the reference CoM ``com_ref``, the CoP command and the reference CoP."""
+    def realise(self, com_ref: np.ndarray, cop_cmd: np.ndarray, cop_ref: np.ndarray,
+                feet: dict[Side, FootState]) -> Realised: ...
+
+
+def pendulum_gains(mass: float, height: float, ankle_kp: float) -> tuple[float, float]:
+    """``(kappa, k_ff)`` of the body as an inverted pendulum on its ankle servo (module docstring)."""
+    w2, ws2 = GRAVITY / height, ankle_kp / (mass * height**2)
+    if ws2 <= w2:
+        raise ValueError(f"ankle servo kp {ankle_kp} N m/rad cannot hold {mass:.1f} kg at {height} m "
+                         f"(kp / (m h^2) = {ws2:.2f} <= g / h = {w2:.2f})")
+    return ws2 / w2 - 1.0, w2 / (ws2 - w2)
+
+
+def ankle_axes(spec, model) -> dict:
+    """Side -> ``J`` (2, 2): the CoP shift (sole frame x, y) per unit ankle (pitch, roll) torque over
+    the sole's load, from the ankle joint axes of the Pinocchio ``model`` in its sole frame at the
+    standing posture (``Delta p_x = a_y tau / f_z``, ``Delta p_y = -a_x tau / f_z`` for an axis ``a``)."""
+    import pinocchio as pin
+
+    from .robot import KINDS, standing_q
+
+    data = model.createData()
+    q = standing_q(spec, model)
+    pin.forwardKinematics(model, data, q)
+    pin.updateFramePlacements(model, data)
+    out = {}
+    for side in Side:
+        R_sole = data.oMf[model.getFrameId(side.frame)].rotation
+        cols = []
+        for kind in ("ankle_pitch", "ankle_roll"):
+            name = spec.leg_joints[6 * side.index + KINDS.index(kind)]
+            jid = model.getJointId(name)
+            axis = R_sole.T @ data.oMi[jid].rotation @ _joint_axis(model.joints[jid])
+            cols.append((axis[1], -axis[0]))
+        out[side] = np.array(cols).T
+    return out
+
+
+def _joint_axis(joint) -> np.ndarray:
+    """The rotation axis (3,) of a revolute Pinocchio joint model, in its own frame."""
+    kind = joint.shortname()
+    axes = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0), "JointModelRZ": (0.0, 0.0, 1.0)}
+    if kind in axes:
+        return np.array(axes[kind])
+    if kind == "JointModelRevoluteUnaligned":
+        return np.asarray(joint.extract().axis, dtype=float)
+    raise ValueError(f"ankle joint of kind {kind} is not a revolute joint")
+
+
+def model_gains(cfg, mass: float, height: float, ankle_kp: float) -> dict:
+    """The CoP realisation's gains for a robot: ``cop_gain`` (kappa), ``compliance_ff`` and the CoP
+    loop's ``bandwidth`` (rad/s), each the configured number or, for ``"auto"``, the formula of the
+    module docstring and of :class:`~wbc_dcm.config.CopLoopConfig`."""
+    kappa, k_ff = pendulum_gains(mass, height, ankle_kp)
+    omega = float(np.sqrt(GRAVITY / height))
+
+    def pick(value, auto):
+        return float(auto) if value == "auto" else float(value)
+
+    return {"cop_gain": pick(cfg.cop_gain, kappa), "compliance_ff": pick(cfg.compliance_ff, k_ff),
+            "bandwidth": pick(cfg.cop_loop.bandwidth, BANDWIDTH_PER_OMEGA * omega)}
+
+
+RATE_FF = 0.0
+LIFT_LIMIT = 0.01  # m, largest height difference of the soles' targets the load control may ask
+BANDWIDTH_PER_OMEGA = 3.0  # the CoP loop's auto bandwidth in units of the pendulum's omega
+
+
+def leg_stiffness(spec, model) -> float:
+    """Vertical stiffness (N/m) of one leg on its servos at the standing posture: the sole's
+    vertical compliance ``e_z^T J K^-1 J^T e_z`` inverted (``J``: the sole position's Jacobian in
+    the leg joints, ``K``: their servo stiffnesses)."""
+    import pinocchio as pin
+
+    from .robot import standing_q
+
+    data = model.createData()
+    q = standing_q(spec, model)
+    pin.computeJointJacobians(model, data, q)
+    pin.updateFramePlacements(model, data)
+    J = pin.getFrameJacobian(model, data, model.getFrameId(Side.LEFT.frame), pin.LOCAL_WORLD_ALIGNED)[:3]
+    legs = spec.leg_joints[:6]
+    cols = [model.joints[model.getJointId(n)].idx_v for n in legs]
+    kp = np.array([spec.actuators[n].kp for n in legs])
+    compliance = J[:, cols] @ np.diag(1.0 / kp) @ J[:, cols].T
+    return float(1.0 / compliance[2, 2])
+
+
+def sole_cop(pose: np.ndarray, force: np.ndarray, torque: np.ndarray) -> tuple[np.ndarray, float]:
+    """CoP (2,) world x-y on the sole's plane and normal load (N) of one sole from its force-torque
+    reading (sole frame, about the sole centre; the ground's reaction is minus the reading). The
+    CoP is nan when the sole carries no load."""
+    R, o = pose[:3, :3], pose[:3, 3]
+    f, tau = -R @ force, -R @ torque  # the ground's reaction, world, about the sole centre
+    n = R[:, 2]
+    fn = float(n @ f)
+    if fn <= 0.0:
+        return np.full(2, np.nan), 0.0
+    return (o + np.cross(n, tau) / fn)[:2], fn
+
+
+def distribute(target: np.ndarray, centres: dict, weights_hint=None) -> tuple[dict, dict]:
+    """Split a desired CoP ``target`` (2,) between two loaded soles with centres ``centres`` (side ->
+    (2,)): the load share ``alpha`` of the left sole from the target's projection on the segment
+    between the centres (clamped to [0, 1]), and each sole's CoP target offset from its centre by
+    the residual, so that ``alpha p_L + (1 - alpha) p_R = target``. Returns (shares, CoP targets)."""
+    cl, cr = centres[Side.LEFT], centres[Side.RIGHT]
+    d = cl - cr
+    alpha = float(np.clip((target - cr) @ d / (d @ d), 0.0, 1.0))
+    residual = target - (alpha * cl + (1 - alpha) * cr)
+    return {Side.LEFT: alpha, Side.RIGHT: 1 - alpha}, {Side.LEFT: cl + residual, Side.RIGHT: cr + residual}
 
 
 class ComOffset:
-    """``c_cmd = c_ref - (p_cmd - p_ref) / kappa + k_ff (c_ref - p_ref)`` (see the module docstring)."""
+    """The open-loop CoM-offset mapping (see the module docstring)."""
 
     def __init__(self, kappa: float, k_ff: float):
         self.kappa = float(kappa)
@@ -35,3 +191,75 @@ class ComOffset:
 
     def com_target(self, com_ref: np.ndarray, cop_cmd: np.ndarray, cop_ref: np.ndarray) -> np.ndarray:
         return com_ref - (cop_cmd - cop_ref) / self.kappa + self.k_ff * (com_ref - cop_ref)
+
+    def realise(self, com_ref, cop_cmd, cop_ref, feet) -> Realised:
+        return Realised(self.com_target(com_ref, cop_cmd, cop_ref), {side: np.zeros(2) for side in Side},
+                        {side: 0.0 for side in Side}, {})
+
+
+class CopTracking(ComOffset):
+    """Foot damping on the measured CoP on top of the CoM-offset feedforward (module docstring).
+
+    ``axes`` (side -> (2, 2)): ``J``, the CoP shift per unit ankle (pitch, roll) torque over the
+    load, in the sole frame; ``ankle_kp`` (N m/rad); ``bandwidth`` (rad/s); ``release`` (s);
+    ``limit`` (rad) on each offset; ``sole`` (length, width) and ``margin`` (m): CoP targets stay
+    that far inside the sole; ``min_load`` (N): a sole carrying less is not tracked.
+    """
+
+    def __init__(self, kappa: float, k_ff: float, axes: dict, ankle_kp: float, leg_stiffness: float, bandwidth: float,
+                 release: float, limit: float, sole: tuple[float, float], margin: float, min_load: float, dt: float):
+        super().__init__(kappa, k_ff)
+        self.leg_stiffness = leg_stiffness
+        self.dz = 0.0  # height difference of the soles' targets, left minus right (m)
+        self.J_inv = {side: np.linalg.inv(J) for side, J in axes.items()}
+        self.ankle_kp, self.bandwidth, self.release, self.limit = ankle_kp, bandwidth, release, limit
+        self.half = np.array([0.5 * sole[0] - margin, 0.5 * sole[1] - margin])
+        self.min_load, self.dt = min_load, dt
+        self.offsets = {side: np.zeros(2) for side in Side}
+        self.memory = {side: np.zeros(2) for side in Side}  # each sole's offsets when it last lifted off
+        self._planned = {side: True for side in Side}
+        self._targets: dict = {}  # each tracked sole's CoP target at the last tick (sole frame)
+
+    def _inside(self, pose: np.ndarray, p: np.ndarray) -> np.ndarray:
+        """``p`` (2,) clamped into the sole rectangle shrunk by the margin."""
+        R2, c = pose[:2, :2], pose[:2, 3]
+        local = np.clip(R2.T @ (p - c), -self.half, self.half)
+        return c + R2 @ local
+
+    def realise(self, com_ref, cop_cmd, cop_ref, feet) -> Realised:
+        loaded = [s for s in Side if feet[s].planned and feet[s].fz > self.min_load]
+        if len(loaded) == 2:
+            shares, targets = distribute(cop_cmd, {s: feet[s].pose[:2, 3] for s in Side})
+            # foot force difference control: lower the sole that should carry more (its leg pushes harder)
+            total = feet[Side.LEFT].fz + feet[Side.RIGHT].fz
+            wanted = (shares[Side.LEFT] - shares[Side.RIGHT]) * total
+            measured = feet[Side.LEFT].fz - feet[Side.RIGHT].fz
+            self.dz = float(np.clip(self.dz - self.dt * self.bandwidth * (wanted - measured) / self.leg_stiffness,
+                                    -LIFT_LIMIT, LIFT_LIMIT))
+        else:
+            targets = {s: cop_cmd for s in loaded}
+            self.dz *= np.exp(-self.dt / self.release)
+        targets = {s: self._inside(feet[s].pose, p) for s, p in targets.items()}
+        for side in Side:
+            d = self.offsets[side]
+            if feet[side].planned and not self._planned[side]:  # touchdown: start where its last stance ended
+                d = self.memory[side].copy()
+            elif self._planned[side] and not feet[side].planned:  # lift-off
+                self.memory[side] = d.copy()
+            self._planned[side] = feet[side].planned
+            if side in targets and np.all(np.isfinite(feet[side].cop)):
+                R2, c = feet[side].pose[:2, :2], feet[side].pose[:2, 3]
+                target = R2.T @ (targets[side] - c)  # sole frame
+                error = target - R2.T @ (feet[side].cop - c)
+                moved = target - self._targets.get(side, target)  # the target's own motion: fed forward
+                self._targets[side] = target
+                scale = feet[side].fz / self.ankle_kp
+                d = np.clip(d + scale * (self.J_inv[side] @ (self.dt * self.bandwidth * error + RATE_FF * moved)),
+                            -self.limit, self.limit)
+            elif not feet[side].planned:  # swinging: back to zero, to land flat
+                d = d * np.exp(-self.dt / self.release)
+            if side not in targets:
+                self._targets.pop(side, None)
+            self.offsets[side] = d
+        lift = {Side.LEFT: 0.5 * self.dz, Side.RIGHT: -0.5 * self.dz}
+        return Realised(self.com_target(com_ref, cop_cmd, cop_ref), dict(self.offsets), lift, targets)

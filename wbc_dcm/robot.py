@@ -508,7 +508,8 @@ def pin_model(spec: RobotSpec):
     return pin.buildModelFromXML(urdf_text(spec), pin.JointModelFreeFlyer())
 
 
-def _standing_q(spec: RobotSpec, model) -> np.ndarray:
+def standing_q(spec: RobotSpec, model) -> np.ndarray:
+    """The standing posture of ``spec`` as a configuration of its Pinocchio ``model`` (base at the origin)."""
     import pinocchio as pin
 
     q = pin.neutral(model)
@@ -534,7 +535,7 @@ def standing_com_height(spec: RobotSpec, model=None) -> float:
 
     model = model if model is not None else pin_model(spec)
     data = model.createData()
-    q = _standing_q(spec, model)
+    q = standing_q(spec, model)
     c = pin.centerOfMass(model, data, q)
     pin.updateFramePlacements(model, data)
     z = np.mean([data.oMf[model.getFrameId(f)].translation[2] for f in ("left_foot", "right_foot")])
