@@ -176,8 +176,8 @@ def test_infeasible_timing_raises():
 
 
 def test_grid_scalar_and_unsorted_evaluations_agree():
-    """The evaluation paths (horizon grid, scalar, times out of order) give the same reference,
-    with and without a replan offset, and before the offset is set (replan evaluates the plan)."""
+    """A grid, scalars (Python and numpy) and times out of order give the same reference, with and
+    without a replan offset, and the shapes are (2,) for a scalar and (K, 2) otherwise."""
     gp = plan_footsteps(GaitConfig())
     plan = plan_from_gait(gp, W)
     t = gp.step_t0[5] + 0.3
@@ -202,13 +202,46 @@ def test_grid_scalar_and_unsorted_evaluations_agree():
             cs = np.array([np.concatenate(p.com(float(tt))) for tt in grid])
             np.testing.assert_allclose(cg, cs[:, :2], atol=1e-12)
             np.testing.assert_allclose(cvg, cs[:, 2:], atol=1e-12)
-            # the controller's float forms: the same numbers as the array forms, bit for bit
-            for tt in grid[::7].tolist():
-                assert p.dcm_at(tt) == tuple(np.concatenate(p.dcm(tt)).tolist())
-                assert p.com_at(tt) == tuple(np.concatenate(p.com(tt)).tolist())
     assert plan.dcm(0.5)[0].shape == (2,) and plan.dcm(np.float64(0.5))[1].shape == (2,)
     assert plan.dcm(np.array([]))[0].shape == (0, 2)
     assert np.isnan(plan.dcm(np.array([np.nan, 1.0]))[0][0]).all()
+    assert plan.com(0.5)[1].shape == (2,) and plan.com([0.5, 0.6])[0].shape == (2, 2)
+    assert plan.cop(0.5).shape == (2,) and plan.cop(np.zeros((2, 3))).shape == (6, 2)
+
+
+def test_plan_is_immutable_and_replan_leaves_it_unchanged():
+    """A built plan cannot be changed (fields nor arrays), and replanning returns a new plan
+    without touching the one it started from."""
+    import dataclasses
+
+    gp = plan_footsteps(GaitConfig())
+    plan = plan_from_gait(gp, W)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        plan.omega = 1.0
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        plan.cops = np.zeros((3, 2))
+    for name in ("cops", "step_t0", "step_t1", "xi_eos", "blend"):
+        with pytest.raises(ValueError, match="read-only"):
+            getattr(plan, name)[0] = 1.0
+    cops = gp.cops.copy()
+    plan2 = plan_from_gait(gp, W)
+    gp.cops[3] += 1.0  # the caller's arrays are copied
+    np.testing.assert_array_equal(plan2.cops, cops)
+    gp.cops[3] -= 1.0
+
+    tt = np.linspace(0.0, plan.t_end + 1, 997)
+    before = (*plan.dcm(tt), *plan.com(tt), plan.cops.copy(), plan.step_t1.copy(), plan.blend.copy())
+    t = gp.step_t0[5] + 0.3
+    xi, _ = plan.dcm(t)
+    c, _ = plan.com(t)
+    d = gp.durations[5:15].copy()
+    d[0] -= 0.1
+    rp = replan(t, xi + [0.04, -0.03], gp.cops[5:15] + 0.01, d, W, gp.t_ds, gp.ds_split, t_first=gp.step_t0[5], com=c + 0.01)
+    assert rp is not plan and rp.step_t1[0] == pytest.approx(gp.step_t1[5] - 0.1)
+    after = (*plan.dcm(tt), *plan.com(tt), plan.cops, plan.step_t1, plan.blend)
+    for a, b in zip(before, after):
+        np.testing.assert_array_equal(a, b)
+    assert np.abs(rp.dcm(t)[0] - plan.dcm(t)[0]).max() > 0.03  # (the replan differs)
 
 
 def test_swing_trajectory_ends_apex_and_velocity():

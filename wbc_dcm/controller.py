@@ -456,7 +456,7 @@ class WalkingController:
             p_cmd, status = self._zmp_cop(t, e)
         self.cop_cmd = p_cmd
         # --- 5. CoM reference with the CoP-realising offset
-        cx, cy, _, _ = self.plan.com_at(t)
+        cx, cy = self.plan.com(t)[0].tolist()
         px, py = p_cmd.tolist()
         rx, ry = cop_ref[0].tolist()
         ka, kf = self.kappa, self.k_ff
@@ -507,7 +507,8 @@ class WalkingController:
         """A tick between control periods: the estimate is new, the decision (joint targets, CoP
         command, CoM target, support) is the last control period's; the reference is the plan's now."""
         last = self._last_out
-        rx, ry, vx, vy = self.plan.dcm_at(t)
+        xi_r, xid_r = self.plan.dcm(t)
+        (rx, ry), (vx, vy) = xi_r.tolist(), xid_r.tolist()
         w = self.omega
         return ControlOutput(ctrl=last.ctrl, dcm_est=e.dcm, dcm_ref=np.array((rx, ry)),
                              cop_ref=np.array((rx - vx / w, ry - vy / w)), cop_cmd=last.cop_cmd, cop_meas=pr.cop,
@@ -571,7 +572,7 @@ class WalkingController:
         i = k + 1  # DCM-plan step of this swing
         stance = sw["stance"]
         yaw = float(self.fs_yaw[stance])
-        rx, ry, _, _ = self.plan.dcm_at(t)
+        rx, ry = self.plan.dcm(t)[0].tolist()
         mx, my = xi.tolist()
         if not outside_band(mx - rx, my - ry, self._band_fwd, self._band_lat, yaw):
             return
