@@ -236,7 +236,8 @@ def test_plan_is_immutable_and_replan_leaves_it_unchanged():
     c, _ = plan.com(t)
     d = gp.durations[5:15].copy()
     d[0] -= 0.1
-    rp = replan(t, xi + [0.04, -0.03], gp.cops[5:15] + 0.01, d, W, gp.t_ds, gp.ds_split, t_first=gp.step_t0[5], com=c + 0.01)
+    rp = replan(t, xi + [0.04, -0.03], gp.cops[5:15] + 0.01, d, W, gp.t_ds, gp.ds_split,
+                t_first=gp.step_t0[5], com=c + 0.01)
     assert rp is not plan and rp.step_t1[0] == pytest.approx(gp.step_t1[5] - 0.1)
     after = (*plan.dcm(tt), *plan.com(tt), plan.cops, plan.step_t1, plan.blend)
     for a, b in zip(before, after):

@@ -62,8 +62,9 @@ _GAP = np.maximum(np.arange(4)[None, :] - np.arange(4)[:, None], 0)  # [k, n]: n
 
 
 def _piece_index(ts: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Piece of each time: the last ``s`` with ``ts[s] <= t`` (piece 0 before the first start)."""
-    return np.maximum(ts.searchsorted(t, "right") - 1, 0)
+    """Piece of each time: the last ``s`` with ``ts[s] <= t``, 0 before the first start (the number
+    of later starts ``<= t``)."""
+    return ts[1:].searchsorted(t, "right")
 
 
 def _basis(ts: np.ndarray, T: np.ndarray, omega: float, j: np.ndarray, t: np.ndarray) -> np.ndarray:
@@ -77,7 +78,9 @@ def _basis(ts: np.ndarray, T: np.ndarray, omega: float, j: np.ndarray, t: np.nda
     return basis
 
 
-def _evaluate(table: np.ndarray, ts: np.ndarray, T: np.ndarray, omega: float, j: np.ndarray, t: np.ndarray) -> np.ndarray:
+def _evaluate(
+    table: np.ndarray, ts: np.ndarray, T: np.ndarray, omega: float, j: np.ndarray, t: np.ndarray
+) -> np.ndarray:
     """The function of a piece table (S, 6, C) at times ``t`` (K,) on pieces ``j`` (K,): (K, C)."""
     return (_basis(ts, T, omega, j, t)[:, None, :] @ table[j])[:, 0]
 
@@ -96,11 +99,13 @@ def _hermite(xa: np.ndarray, va: np.ndarray, xb: np.ndarray, vb: np.ndarray, T: 
     """Eqs. 12-14: the cubic from (xa, va) to (xb, vb) in time T, coefficients a_0 .. a_3 on axis 1.
 
     ``xa .. vb`` are (B, 2), ``T`` (B, 1); the result is (B, 4, 2)."""
+    # eq. 14: a_2 = 3 (xb - xa) / T^2 - (2 va + vb) / T,  a_3 = 2 (xa - xb) / T^3 + (va + vb) / T^2
+    slope = (xb - xa) / T
     a = np.empty((len(xa), 4, 2))
     a[:, 0] = xa
     a[:, 1] = va
-    a[:, 2] = 3 * (xb - xa) / T**2 - (2 * va + vb) / T
-    a[:, 3] = 2 * (xa - xb) / T**3 + (va + vb) / T**2
+    a[:, 2] = (3 * slope - 2 * va - vb) / T
+    a[:, 3] = (va + vb - 2 * slope) / (T * T)
     return a
 
 
@@ -119,7 +124,7 @@ def _com_particular(dcm: np.ndarray, omega: float) -> np.ndarray:
     P = dcm[:, :4]
     P1 = _DERIV @ P
     P2 = _DERIV @ P1
-    part = np.zeros_like(dcm)
+    part = np.zeros(dcm.shape)
     part[:, :4] = P - P1 / omega + P2 / omega**2 - (_DERIV @ P2) / omega**3
     part[:, _GROW] = 0.5 * dcm[:, _GROW]
     return part
@@ -144,7 +149,9 @@ def _com_table(ts: np.ndarray, T: np.ndarray, dcm: np.ndarray, omega: float, t: 
     jump = np.zeros((S, 2))
     jump[j] = (com - p[0]) * math.exp(omega * (t - ts[j]))  # (as an amplitude at ts_j)
     jump[j + 1 :] = p[1 : S - j] - p[S - j :]
-    k = np.tril(np.exp(-omega * np.maximum(ts[:, None] - ts[None, :], 0.0))) @ jump
+    since = ts[:, None] - ts[None, :]  # [s, m]: ts_s - ts_m, used for m <= s
+    index = np.arange(S)
+    k = np.where(index[:, None] >= index, np.exp(-omega * np.maximum(since, 0.0)), 0.0) @ jump
     table[:, _DECAY, :2] = k
     table[:, _DECAY, 2:] = -omega * k
     return table
@@ -180,9 +187,10 @@ class DcmPlan:
     _com: np.ndarray | None = field(default=None, repr=False)
 
     def __post_init__(self) -> None:
-        for a in (self.cops, self.step_t0, self.step_t1, self.xi_eos, self.blend, self._ts, self._T, self._dcm, self._com):
-            if a is not None:
-                a.flags.writeable = False
+        for a in (self.cops, self.step_t0, self.step_t1, self.xi_eos, self.blend, self._ts, self._T, self._dcm):
+            a.flags.writeable = False
+        if self._com is not None:
+            self._com.flags.writeable = False
 
     def _at(self, table: np.ndarray, t) -> np.ndarray:
         """``table`` at time(s) ``t``: (4,) for a scalar, (K, 4) for any other ``t`` (raveled)."""
@@ -258,9 +266,9 @@ def _dcm_pieces(omega: float, cops, bounds, t_first: float, t_ds: float, split: 
         raise PlanError("the CoP references and step times must be finite")
     t0 = np.concatenate([[t_first], bounds])
     t1 = np.concatenate([bounds, [math.inf]])
-    short = np.flatnonzero(t1[1:-1] - t0[1:-1] <= t_ds) + 1
-    if len(short):
-        i = int(short[0])
+    short = t1[1:-1] - t0[1:-1] <= t_ds
+    if short.any():
+        i = int(np.argmax(short)) + 1
         raise PlanError(f"step {i}: duration {t1[i] - t0[i]:.3f} s is not longer than the double support {t_ds:.3f} s")
     xi_eos = end_of_step_dcm(cops, t1 - t0, omega)
     d = xi_eos - cops  # eq. 10: xi = r_i + exp(omega (t - t1_i)) d_i
