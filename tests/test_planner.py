@@ -173,6 +173,14 @@ def test_infeasible_timing_raises():
 
     with pytest.raises(PlanError, match="double support"):
         replan(0.0, np.zeros(2), np.zeros((4, 2)), np.array([0.5, 0.1, 0.5, np.inf]), W, 0.2)
+    dur = np.array([0.5, 0.6, 0.6, np.inf])
+    for bad in (0.0, -0.1, np.inf, np.nan):
+        with pytest.raises(PlanError, match="converge"):
+            replan(0.1, np.zeros(2), np.zeros((4, 2)), dur, W, 0.2, converge=bad)
+    with pytest.raises(PlanError, match="not finite"):
+        replan(0.1, np.array([np.nan, 0.0]), np.zeros((4, 2)), dur, W, 0.2)
+    with pytest.raises(PlanError, match="com="):
+        replan(0.1, np.zeros(2), np.zeros((4, 2)), dur, W, 0.2).com(0.2)
 
 
 def test_grid_scalar_and_unsorted_evaluations_agree():
