@@ -21,8 +21,9 @@ def pair(request):
 
 def test_every_shipped_robot_compiles():
     for name in list_robots():
-        m = build_model(load_robot(name)).model
-        assert m.nu == 12 and m.nv == 18 and m.opt.timestep == TIMESTEP
+        spec = load_robot(name)
+        m = build_model(spec).model
+        assert m.nu == len(spec.joints) == 12 + len(spec.free) and m.nv == 6 + m.nu and m.opt.timestep == TIMESTEP
         assert m.opt.integrator == mujoco.mjtIntegrator.mjINT_IMPLICITFAST
 
 

@@ -13,8 +13,9 @@ trunk frames added) through ``mujoco.MjSpec`` with ``fusestatic="false"`` (frame
 - contact filtering: soles collide with the floor and with each other; every other collision geom
   collides with the floor only (so a fall is detectable as a non-foot contact, see
   :meth:`MjRobot.non_foot_floor_contacts`), never with the robot itself;
-- one position servo per leg joint, in ``spec.leg_joints`` order: torque = kp (ctrl - q) - kv qdot,
-  clipped to +-force_limit (N m); joint armature and damping from ``robot.toml``;
+- one position servo per actuated joint, in ``spec.joints`` order (the 12 leg joints, then the
+  ``[free]`` ones): torque = kp (ctrl - q) - kv qdot, clipped to +-force_limit (N m); joint
+  armature and damping from ``robot.toml``;
 - sensors: site ``imu`` on the trunk frame with ``imu_gyro`` (rad/s, site frame), ``imu_acc``
   (m/s^2, site frame, includes -gravity: reads +9.81 z at rest) and ``imu_quat`` (world, wxyz);
   sites ``left_foot_ft`` / ``right_foot_ft`` at the sole centres with ``<side>_foot_force`` (N) and
@@ -26,7 +27,11 @@ trunk frames added) through ``mujoco.MjSpec`` with ``fusestatic="false"`` (frame
 
 Locked joints (Talos upper body) are removed rather than held by stiff servos or equality
 constraints: the controller's Pinocchio model is then exactly the plant's, the state is 18-DoF on
-both sides, and no stiff locking dynamics cost step time or compliance.
+both sides (plus the free joints), and no stiff locking dynamics cost step time or compliance.
+
+Every URDF link and every ``robot.toml`` frame is a body of the same name whose frame is the
+link's: :meth:`MjRobot.frame_pose` reads the true pose of any of them (e.g. the ``left_hand`` frame
+a task acts on), the same frame the task stack's Pinocchio model names.
 """
 
 from __future__ import annotations
@@ -36,6 +41,7 @@ from dataclasses import dataclass, field
 import mujoco
 import numpy as np
 
+from .errors import ConfigError
 from .robot import JointMap, RobotSpec, urdf_text
 
 TIMESTEP = 0.001
@@ -49,19 +55,37 @@ class MjRobot:
 
     model: mujoco.MjModel
     spec: RobotSpec
-    joint_names: tuple[str, ...]  # leg joints = actuator order = spec.leg_joints
+    joint_names: tuple[str, ...]  # actuated joints = actuator order = spec.joints (legs, then free)
     qpos_adr: dict[str, int]  # joint name -> qpos address
     dof_adr: dict[str, int]  # joint name -> qvel address
     sensor_adr: dict[str, tuple[int, int]]  # sensor name -> (sensordata address, dimension)
     sole_geom_ids: dict[str, int]  # "left_foot" / "right_foot" -> sole box geom id
     foot_body_ids: dict[str, frozenset[int]]  # side -> bodies from the ankle-roll link down
-    frame_body_ids: dict[str, int]  # "trunk" / "left_foot" / "right_foot" -> body id
+    frame_body_ids: dict[str, int]  # robot.toml frame ("trunk", "left_foot", ...) -> body id
     floor_geom_id: int
     site_ids: dict[str, int] = field(default_factory=dict)
 
     @property
     def all_foot_body_ids(self) -> frozenset[int]:
         return self.foot_body_ids["left_foot"] | self.foot_body_ids["right_foot"]
+
+    def body_id(self, name: str) -> int:
+        """Id of the body of a frame or URDF link (ConfigError if the model has none)."""
+        b = self.frame_body_ids.get(name)
+        if b is None:
+            b = mujoco.mj_name2id(self.model, mujoco.mjtObj.mjOBJ_BODY, name)
+            if b < 0:
+                raise ConfigError(f"{self.spec.name}: no body or frame {name!r} in the MuJoCo model")
+        return b
+
+    def frame_pose(self, data: mujoco.MjData, name: str) -> np.ndarray:
+        """True world pose ``T_world_frame`` (4, 4) of a frame or URDF link (after ``mj_forward`` or
+        a step: ``xpos`` / ``xmat`` of its body)."""
+        b = self.body_id(name)
+        T = np.eye(4)
+        T[:3, :3] = data.xmat[b].reshape(3, 3)
+        T[:3, 3] = data.xpos[b]
+        return T
 
     def sensor(self, data: mujoco.MjData, name: str) -> np.ndarray:
         adr, dim = self.sensor_adr[name]
@@ -135,7 +159,7 @@ def build_spec(spec: RobotSpec, terrain=None) -> mujoco.MjSpec:
         b.add_site(name=f"{side}_ft", pos=[0, 0, 0])
     mjs.body("trunk").add_site(name="imu", pos=[0, 0, 0])
 
-    for n in spec.leg_joints:
+    for n in spec.joints:
         a, j = spec.actuators[n], mjs.joint(n)
         j.armature, j.frictionloss = a.armature, 0.0
         j.damping = [a.damping, 0.0, 0.0]  # MuJoCo 4: damping polynomial, linear term first
@@ -175,20 +199,20 @@ def build_model(spec: RobotSpec, terrain=None) -> MjRobot:
     mjs = build_spec(spec, terrain)
     m = mjs.compile()
     J = mujoco.mjtObj
-    jid = {n: mujoco.mj_name2id(m, J.mjOBJ_JOINT, n) for n in spec.leg_joints}
+    jid = {n: mujoco.mj_name2id(m, J.mjOBJ_JOINT, n) for n in spec.joints}
     sensors = {m.sensor(i).name: (int(m.sensor_adr[i]), int(m.sensor_dim[i])) for i in range(m.nsensor)}
     feet = {}
     for side, k in (("left_foot", 5), ("right_foot", 11)):
         top = int(m.jnt_bodyid[jid[spec.leg_joints[k]]])
         feet[side] = frozenset(b for b in range(m.nbody) if _is_descendant(m, b, top))
     return MjRobot(
-        model=m, spec=spec, joint_names=tuple(spec.leg_joints),
+        model=m, spec=spec, joint_names=spec.joints,
         qpos_adr={n: int(m.jnt_qposadr[i]) for n, i in jid.items()},
         dof_adr={n: int(m.jnt_dofadr[i]) for n, i in jid.items()},
         sensor_adr=sensors,
         sole_geom_ids={s: mujoco.mj_name2id(m, J.mjOBJ_GEOM, f"{s}_sole") for s in ("left_foot", "right_foot")},
         foot_body_ids=feet,
-        frame_body_ids={f: mujoco.mj_name2id(m, J.mjOBJ_BODY, f) for f in ("trunk", "left_foot", "right_foot")},
+        frame_body_ids={f: mujoco.mj_name2id(m, J.mjOBJ_BODY, f) for f in spec.frames},
         floor_geom_id=mujoco.mj_name2id(m, J.mjOBJ_GEOM, "floor"),
         site_ids={s: mujoco.mj_name2id(m, J.mjOBJ_SITE, s) for s in ("imu", "left_foot_ft", "right_foot_ft")},
     )

@@ -150,7 +150,7 @@ class MujocoPlant:
     def reset(self, qpos: np.ndarray) -> None:
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[:] = qpos
-        self.data.ctrl[:] = qpos[self.qadr]
+        self.data.ctrl[:] = qpos[[self.mj.qpos_adr[n] for n in self.mj.joint_names]]
         mujoco.mj_forward(self.model, self.data)
 
     def settle(self, duration: float) -> None:
@@ -176,7 +176,8 @@ class MujocoPlant:
         return self.push is not None and self.push.time <= t < self.push.time + self.push.duration
 
     def step(self, ctrl: np.ndarray, n: int = 1) -> None:
-        """Hold the joint targets ``ctrl`` (12,) for ``n`` physics steps."""
+        """Hold the joint targets ``ctrl`` (``spec.joints``: 12 legs, then any free joints) for ``n``
+        physics steps."""
         ctrl = np.asarray(ctrl, dtype=float)
         if not math.isfinite(sum(ctrl.tolist())) and not np.all(np.isfinite(ctrl)):  # (the sum: 1 us)
             raise StateError(f"t={self.t:.3f} s: non-finite joint command refused by the plant")

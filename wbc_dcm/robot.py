@@ -4,12 +4,16 @@ A robot is a folder with a ``robot.toml`` (see ``robots/biped12/robot.toml`` for
 points at a URDF. Nothing here is robot specific: a new humanoid needs only a new ``robot.toml``.
 
 - The 12 leg joints are ordered left then right, each ``hip_yaw, hip_roll, hip_pitch, knee,
-  ankle_pitch, ankle_roll`` (:data:`KINDS`). Every other movable joint must be listed under
-  ``[locked]`` with its angle (rad); :func:`urdf_text` turns locked joints into fixed ones, so both
-  Pinocchio/PlaCo and MuJoCo see the same 18-DoF floating-base model.
+  ankle_pitch, ankle_roll`` (:data:`KINDS`). Every other movable joint is listed either under
+  ``[locked]`` or under ``[free]``, with its angle (rad). :func:`urdf_text` turns locked joints into
+  fixed ones, so both Pinocchio/PlaCo and MuJoCo see the same floating-base model: 18 DoF, plus one
+  per free joint. A free joint (e.g. Talos's arms in ``robots/talos_arms``) starts at its ``[free]``
+  angle, is driven by a position servo in the plant and moved by the task stack's extra tasks;
+  :attr:`RobotSpec.joints` is the actuated order, the 12 leg joints then the free ones.
 - Frames ``trunk``, ``left_foot``, ``right_foot`` (what ``placo.HumanoidRobot`` needs): the foot
   frames sit at the sole centre, z up (normal out of the ground), x forward. A frame is an existing
   URDF link, or a new massless link fixed to ``parent`` at ``xyz`` (m) / ``rpy`` (rad, URDF order).
+  More frames may be named the same way (e.g. ``left_hand``), for tasks to act on.
 - Units SI; world z up, x forward, y left.
 
 Also here, once: the MuJoCo <-> Pinocchio state conventions (:func:`wxyz_to_xyzw`,
@@ -38,8 +42,8 @@ from .resources import data_dir
 KINDS = ("hip_yaw", "hip_roll", "hip_pitch", "knee", "ankle_pitch", "ankle_roll")
 FRAME_KEYS = ("trunk", "left_foot", "right_foot")
 ACTUATOR_KEYS = ("kp", "kv", "force_limit", "armature", "damping")
-_TOP_KEYS = {"name", "urdf", "mesh_dir", "com_height", "sole_size", "legs", "frames", "locked", "standing", "actuators",
-             "controller", "mujoco"}
+_TOP_KEYS = {"name", "urdf", "mesh_dir", "com_height", "sole_size", "legs", "frames", "locked", "free", "standing",
+             "actuators", "controller", "mujoco"}
 CONES = ("pyramidal", "elliptic")
 
 
@@ -85,19 +89,25 @@ class RobotSpec:
     urdf_path: Path
     mesh_dir: Path  # directory that ``package://`` URIs (and placo's model_directory) resolve in
     leg_joints: tuple[str, ...]  # 12 names: left 6 then right 6, hip_yaw .. ankle_roll
-    frames: dict[str, FrameSpec]  # keys "trunk", "left_foot", "right_foot"
+    frames: dict[str, FrameSpec]  # "trunk", "left_foot", "right_foot", then any further frames
     sole_size: tuple[float, float]  # (length_x, width_y), m
     com_height: float  # nominal CoM height above the soles, m
     locked: dict[str, float] = field(default_factory=dict)  # joint -> angle (rad)
     standing: dict[str, float] = field(default_factory=dict)  # leg joint -> angle (rad), all 12
-    actuators: dict[str, ActuatorSpec] = field(default_factory=dict)  # leg joint -> servo
-    limits: dict[str, JointLimits] = field(default_factory=dict)  # leg joint -> URDF limits
+    actuators: dict[str, ActuatorSpec] = field(default_factory=dict)  # actuated (leg and free) joint -> servo
+    limits: dict[str, JointLimits] = field(default_factory=dict)  # actuated joint -> URDF limits
     # this robot's controller settings (a scenario's [controller] keys), under the scenario's own:
     # see robot_controller_defaults
     controller: dict = field(default_factory=dict)
     # MuJoCo contact options of the plant (robot.toml [mujoco]): friction cone and impratio
     cone: str = "pyramidal"
     impratio: float = 1.0
+    free: dict[str, float] = field(default_factory=dict)  # non-leg joint left free -> initial angle (rad)
+
+    @property
+    def joints(self) -> tuple[str, ...]:
+        """The actuated joints: the 12 leg joints, then the free ones (``[free]`` order)."""
+        return self.leg_joints + tuple(self.free)
 
     def kind(self, joint: str) -> str:
         """``"hip_yaw"`` ... ``"ankle_roll"`` for a leg joint."""
@@ -230,21 +240,22 @@ def load_robot(name_or_path: str | Path) -> RobotSpec:
     if len(set(leg_joints)) != 12:
         raise _fail(toml, "legs", "the 12 leg joints must be distinct")
 
-    # locked joints: exactly the movable joints that are not leg joints
-    locked_raw = _table(toml, "locked", raw.get("locked", {}))
-    locked = {}
-    for n, a in locked_raw.items():
-        if n not in movable or n in leg_joints:
-            raise _fail(toml, f"locked.{n}", f"is not a non-leg movable joint of {urdf_path.name}")
-        locked[n] = _num(toml, f"locked.{n}", a)
-    free = movable - set(leg_joints) - set(locked)
-    if free:
-        raise _fail(toml, "locked", f"joint {sorted(free)[0]!r} is neither a leg joint nor locked ({len(free)} such)")
+    # locked and free joints: between them, exactly the movable joints that are not leg joints
+    locked, free = {}, {}
+    for table, out in (("locked", locked), ("free", free)):
+        for n, a in _table(toml, table, raw.get(table, {})).items():
+            if n not in movable or n in leg_joints or n in locked:
+                raise _fail(toml, f"{table}.{n}", f"is not a non-leg movable joint of {urdf_path.name}"
+                            + (" (it is locked)" if n in locked else ""))
+            out[n] = _num(toml, f"{table}.{n}", a)
+    rest = movable - set(leg_joints) - set(locked) - set(free)
+    if rest:
+        raise _fail(toml, "locked", f"joint {sorted(rest)[0]!r} is neither a leg joint, locked nor free ({len(rest)} such)")
 
     # frames
     ftab = _table(toml, "frames", raw.get("frames"))
     frames = {}
-    for key in FRAME_KEYS:
+    for key in (*FRAME_KEYS, *(k for k in ftab if k not in FRAME_KEYS)):
         f = ftab.get(key)
         where = f"frames.{key}"
         if f is None:
@@ -271,7 +282,10 @@ def load_robot(name_or_path: str | Path) -> RobotSpec:
     if not com_height > 0:
         raise _fail(toml, "com_height", f"must be positive, got {com_height}")
 
-    limits = {n: _urdf_limits(joints[n]) for n in leg_joints}
+    limits = {n: _urdf_limits(joints[n]) for n in (*leg_joints, *free)}
+    for n, a in free.items():
+        if not limits[n].lower <= a <= limits[n].upper:
+            raise _fail(toml, f"free.{n}", f"{a} outside the URDF limits [{limits[n].lower}, {limits[n].upper}]")
     standing = {n: 0.0 for n in leg_joints}
     for n, a in _table(toml, "standing", raw.get("standing", {})).items():
         if n not in standing:
@@ -280,9 +294,10 @@ def load_robot(name_or_path: str | Path) -> RobotSpec:
         if not limits[n].lower <= standing[n] <= limits[n].upper:
             raise _fail(toml, f"standing.{n}", f"{standing[n]} outside the URDF limits [{limits[n].lower}, {limits[n].upper}]")
 
-    actuators = _actuators(toml, _table(toml, "actuators", raw.get("actuators", {})), leg_joints, limits)
+    actuators = _actuators(toml, _table(toml, "actuators", raw.get("actuators", {})), leg_joints, list(free), limits)
     return RobotSpec(name, toml, urdf_path, mesh_dir, tuple(leg_joints), frames, (sole[0], sole[1]), com_height,
-                     locked, standing, actuators, limits, _controller_table(toml, raw), *_mujoco_options(toml, raw))
+                     locked, standing, actuators, limits, _controller_table(toml, raw), *_mujoco_options(toml, raw),
+                     free=free)
 
 
 def _mujoco_options(toml: Path, raw: dict) -> tuple[str, float]:
@@ -329,26 +344,31 @@ def robot_controller_defaults(name_or_path: str | Path) -> dict:
     return _controller_table(toml, raw)
 
 
-def _actuators(toml, tab, leg_joints, limits) -> dict[str, ActuatorSpec]:
-    """Resolve defaults <- ``[actuators.kind.<kind>]`` <- ``[actuators.joint.<name>]`` per leg joint."""
-    base = {"kp": 3000.0, "kv": 100.0, "armature": 0.0, "damping": 0.0}
+def _actuators(toml, tab, leg_joints, free_joints, limits) -> dict[str, ActuatorSpec]:
+    """Resolve a servo per actuated joint. Leg joints: defaults <- ``[actuators]`` <-
+    ``[actuators.kind.<kind>]`` <- ``[actuators.joint.<name>]``; free joints: defaults <-
+    ``[actuators.free]`` <- ``[actuators.joint.<name>]``. Without a ``force_limit``, the URDF effort."""
+    defaults = {"kp": 3000.0, "kv": 100.0, "armature": 0.0, "damping": 0.0}
+    base = dict(defaults)
     for k, v in tab.items():
         if k in ACTUATOR_KEYS:
             base[k] = _num(toml, f"actuators.{k}", v)
-        elif k not in ("kind", "joint"):
-            raise _fail(toml, f"actuators.{k}", f"unknown key (allowed: {', '.join(ACTUATOR_KEYS)}, kind, joint)")
+        elif k not in ("kind", "joint", "free"):
+            raise _fail(toml, f"actuators.{k}", f"unknown key (allowed: {', '.join(ACTUATOR_KEYS)}, kind, free, joint)")
     kinds = _table(toml, "actuators.kind", tab.get("kind", {}))
     per_joint = _table(toml, "actuators.joint", tab.get("joint", {}))
     for k in kinds:
         if k not in KINDS:
             raise _fail(toml, f"actuators.kind.{k}", f"unknown kind (allowed: {', '.join(KINDS)})")
     for n in per_joint:
-        if n not in leg_joints:
-            raise _fail(toml, f"actuators.joint.{n}", "is not a leg joint")
+        if n not in leg_joints and n not in free_joints:
+            raise _fail(toml, f"actuators.joint.{n}", "is not a leg or free joint")
+    groups = [(f"actuators.kind.{KINDS[i % 6]}", kinds.get(KINDS[i % 6], {})) for i in range(len(leg_joints))]
+    groups += [("actuators.free", tab.get("free", {}))] * len(free_joints)
     out = {}
-    for i, n in enumerate(leg_joints):
-        vals = dict(base)
-        for where, t in ((f"actuators.kind.{KINDS[i % 6]}", kinds.get(KINDS[i % 6], {})), (f"actuators.joint.{n}", per_joint.get(n, {}))):
+    for n, group in zip([*leg_joints, *free_joints], groups):
+        vals = dict(base if n in leg_joints else defaults)
+        for where, t in (group, (f"actuators.joint.{n}", per_joint.get(n, {}))):
             for k, v in _table(toml, where, t).items():
                 if k not in ACTUATOR_KEYS:
                     raise _fail(toml, f"{where}.{k}", f"unknown key (allowed: {', '.join(ACTUATOR_KEYS)})")
@@ -487,7 +507,7 @@ def build_placo(spec: RobotSpec, collisions: bool = False):
     flags = 0 if collisions else placo.Flags.ignore_collisions
     with _quiet_placo_warnings():
         robot = placo.HumanoidRobot(str(spec.mesh_dir), flags, urdf_text(spec))
-    for n, a in spec.standing.items():
+    for n, a in (*spec.standing.items(), *spec.free.items()):
         robot.set_joint(n, a)
     robot.update_kinematics()
     T_lr = np.linalg.inv(robot.get_T_world_frame("left_foot")) @ robot.get_T_world_frame("right_foot")
@@ -512,7 +532,7 @@ def _standing_q(spec: RobotSpec, model) -> np.ndarray:
     import pinocchio as pin
 
     q = pin.neutral(model)
-    for n, a in spec.standing.items():
+    for n, a in (*spec.standing.items(), *spec.free.items()):
         q[model.joints[model.getJointId(n)].idx_q] = a
     return q
 
