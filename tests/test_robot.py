@@ -16,7 +16,7 @@ BIPED_DIR = data_dir("robots") / "biped12"
 
 
 def test_shipped_robots_listed():
-    assert {"biped12", "talos"} <= set(list_robots())
+    assert {"biped12", "talos", "talos_arms"} <= set(list_robots())
 
 
 def test_biped_dimensions_and_masses_from_pinocchio():
@@ -73,6 +73,42 @@ def test_standing_posture_in_placo(name):
         y = [robot.get_T_world_frame(f)[1, 3] for f in ("left_foot", "right_foot")]
         assert y == pytest.approx([0.07, -0.07], abs=1e-12)
         assert c[2] == pytest.approx(0.78, abs=2e-3)
+
+
+def test_talos_arms_free_joints_and_hand_frames():
+    """robots/talos_arms: the arms free (14 actuated joints after the legs), torso/head/grippers
+    locked, hand frames on the grippers; standing like talos (same arm angles)."""
+    spec, talos = load_robot("talos_arms"), load_robot("talos")
+    assert len(spec.free) == 14 and len(spec.locked) == 6 and spec.joints[:12] == spec.leg_joints
+    assert set(spec.free) | set(spec.locked) == set(talos.locked)
+    assert {"left_hand", "right_hand"} <= set(spec.frames) and spec.frames["left_hand"].parent == "gripper_left_base_link"
+    model = pin_model(spec)
+    assert model.nv == 6 + 26 and [model.names[i] for i in range(2, model.njoints)] == list(spec.leg_joints) + list(spec.free)
+    assert pin.computeTotalMass(model) == pytest.approx(pin.computeTotalMass(pin_model(talos)), abs=1e-9)
+    assert standing_com_height(spec, model) == pytest.approx(standing_com_height(talos), abs=1e-9)
+    a = spec.actuators
+    assert a["arm_left_1_joint"].force_limit == pytest.approx(44.64) and a["arm_left_5_joint"].force_limit == 3.0  # URDF effort
+    assert a["leg_left_1_joint"].force_limit == 200.0 and a["leg_left_4_joint"].force_limit == 400.0
+    robot = build_placo(spec)
+    T = np.linalg.inv(robot.get_T_world_frame("gripper_left_base_link")) @ robot.get_T_world_frame("left_hand")
+    assert np.allclose(T[:3, 3], [0.0, 0.0, -0.10]) and robot.get_joint("arm_left_4_joint") == pytest.approx(-0.525366)
+
+
+@pytest.mark.parametrize("edit,key", [
+    (lambda t: t.replace("[free]\narm_left_1_joint = 0.25847\n", "[free]\n"), "locked"),  # neither locked nor free
+    (lambda t: t.replace("[free]\n", "[free]\ntorso_1_joint = 0.0\n"), "free.torso_1_joint"),  # locked and free
+    (lambda t: t.replace("[free]\n", "[free]\nleg_left_1_joint = 0.0\n"), "free.leg_left_1_joint"),
+    (lambda t: t.replace("arm_left_4_joint = -0.525366", "arm_left_4_joint = 0.5"), "free.arm_left_4_joint"),  # limits
+    (lambda t: t.replace("[actuators.free]\n", "[actuators.free]\nstiffness = 1.0\n"), "actuators.free.stiffness"),
+])
+def test_bad_free_joints_name_the_key(tmp_path, edit, key):
+    text = (data_dir("robots") / "talos_arms" / "robot.toml").read_text()
+    p = tmp_path / "robot.toml"
+    p.write_text(edit(text))
+    assert p.read_text() != text
+    with pytest.raises(ConfigError) as e:
+        load_robot(p)
+    assert f"[{key}]" in str(e.value) and "\n" not in str(e.value)
 
 
 def test_talos_locked_joints_removed():

@@ -400,3 +400,21 @@ def test_plant_frame_poses_give_the_same_errors(talos_arms):
         plant = stack.pose_error(name, {f: mj.frame_pose(d, f) for f in stack.task_frames(name)})
         for k, v in plant.items():
             assert v == pytest.approx(e[k], abs=1e-9) and v > 0.05
+    from wbc_dcm.task_stack import PeakPoseErrors
+
+    peak = PeakPoseErrors(stack, ["left_hand", "right_hand"])
+    assert peak.frames == ["left_hand", "right_hand", "trunk"]
+    peak.add({f: mj.frame_pose(d, f) for f in peak.frames})
+    peak.add({f: robot.get_T_world_frame(f) for f in peak.frames})  # the same again: the peak holds
+    assert set(peak.worst) == {"left_hand", "left_hand_rot", "right_hand"}
+    assert all(peak.worst[k] == pytest.approx(e[k], abs=1e-9) for k in peak.worst)
+    with pytest.raises(ConfigError, match="not about frames"):
+        PeakPoseErrors(stack, ["com"])
+
+
+def test_cli_ik_tasks_error_is_one_line():
+    from conftest import run_cli
+
+    code, out, err = run_cli("ik", "--scenario", "flat", "--robot", "talos", "--tasks", "walking_hands", "--out", "/dev/null")
+    assert code == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert "walking_hands.toml: task 'left_hand': frame 'left_hand' is not in robot 'talos'" in err

@@ -177,13 +177,23 @@ def cmd_ik(args) -> int:
     from .config import validate
 
     validate(sc, sole_size=robot.sole_size)
-    res = run_ik(sc, robot)
+    tasks = None
+    if args.tasks:
+        from .task_stack import read_tasks
+
+        read_tasks(args.tasks)  # checked before any work starts
+        tasks = args.tasks
+    res = run_ik(sc, robot, tasks=tasks)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez(out, **res)
     ce, le, re = (float(np.max(res[k])) for k in ("com_error", "left_foot_error", "right_foot_error"))
     print(f"ik {sc.name} on {robot.name}: {len(res['t'])} ticks, max CoM error {1e3 * ce:.3f} mm, "
           f"max foot error {1e3 * max(le, re):.3f} mm -> {out}")
+    ss = res["single_support"]
+    for name in res.get("task_names", ()):
+        rot = f", {1e3 * res[f'task_error_{name}_rot'][ss].max():.3f} mrad" if f"task_error_{name}_rot" in res else ""
+        print(f"  task {name}: max error over single support {1e3 * res[f'task_error_{name}'][ss].max():.3f} mm{rot}")
     if args.plot:
         from .plots import plot_ik
 
@@ -251,6 +261,8 @@ def build_parser() -> argparse.ArgumentParser:
     _add_scenario_args(p)
     p.add_argument("--out", "-o", default="ik.npz", help="output .npz (default ik.npz)")
     p.add_argument("--plot", help="also plot the tracking into this image (png)")
+    p.add_argument("--tasks", help="extra tasks on the walking stack: a tasks file (path) or a shipped name "
+                   "(tasks/NAME.toml, e.g. walking_hands on --robot talos_arms)")
 
     for register in _EXTRA:
         register(sub)

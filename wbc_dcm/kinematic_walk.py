@@ -26,7 +26,7 @@ from .footsteps import plan_footsteps
 from .lipm import omega as lipm_omega
 from .robot import RobotSpec, build_placo
 from .swing import swing_position
-from .task_stack import TaskDef, TaskStack, read_tasks
+from .task_stack import TaskDef, TaskStack, load_tasks
 
 PREP = 1.0  # s, move from the standing posture to the plan's initial stance
 
@@ -82,7 +82,7 @@ def run_ik(scenario, robot_spec: RobotSpec, dt: float | None = None,
 
     robot = build_placo(robot_spec)
     stack = TaskStack.from_toml("walking", robot, name=robot_spec.name)
-    extra = stack.add_tasks(read_tasks(tasks) if isinstance(tasks, (str, Path)) else (tasks or []))
+    extra = load_tasks(tasks, stack) if isinstance(tasks, (str, Path)) else stack.add_tasks(tasks or [])
     trunk_R = _T(np.zeros(3), gait.direction)[:3, :3]
 
     def targets(t):

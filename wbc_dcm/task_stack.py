@@ -39,6 +39,10 @@ tables) and any ``[tasks.NAME]`` tables; :func:`read_tasks` / :func:`load_tasks`
 holds ``kind`` and the keyword arguments of :meth:`TaskStack.add` (arrays as TOML arrays, joint
 dictionaries as tables).
 
+Errors from other poses: :meth:`TaskStack.pose_error` computes a frame task's error from world
+poses given to it (the plant's truth: ``MjRobot.frame_pose``; or any model), the same numbers as
+:meth:`TaskStack.errors` at the same configuration; :class:`PeakPoseErrors` keeps their maxima.
+
 A failed QP (PlaCo raises, or a non-finite result) raises SolverError naming the robot, the tick
 and the cause; the robot's configuration is left as it was. No MuJoCo.
 
@@ -304,20 +308,20 @@ class TaskStack:
 
     # ---- composing ---------------------------------------------------------------------------
 
-    def _unknown(self, what: str, name: str, known) -> ConfigError:
+    def _unknown(self, what: str, name: str, known, which: str) -> ConfigError:
         close = difflib.get_close_matches(name, list(known), n=3)
         hint = f"; did you mean {', '.join(map(repr, close))}?" if close else ""
-        return ConfigError(f"{what} {name!r} is not in robot {self.name!r}{hint}")
+        return ConfigError(f"{what} {name!r} is not in robot {self.name!r} ({which}){hint}")
 
     def _check_frame(self, where: str, frame: str) -> str:
-        if frame not in self._links:
-            raise self._unknown(f"{where}: frame", frame, self._links)
+        if frame not in self._links:  # (links only: the plant has a body of each)
+            raise self._unknown(f"{where}: frame", frame, self._links, "frames: its robot.toml [frames] and URDF links")
         return frame
 
     def _check_joints(self, where: str, joints) -> None:
         for j in joints:
             if j not in self._joints:
-                raise self._unknown(f"{where}: joint", j, self._joints)
+                raise self._unknown(f"{where}: joint", j, self._joints, "joints: its leg and free joints")
 
     def _now(self, kind: str, f: dict, axis=None):
         """The current value of a kind's target (a task added without one holds where it is)."""
@@ -626,6 +630,33 @@ class TaskStack:
         except ConfigError as e:
             raise ConfigError(f"{p}: {e}") from None
         return s
+
+
+class PeakPoseErrors:
+    """The largest :meth:`TaskStack.pose_error` of some tasks over the ticks it is given poses for,
+    e.g. the plant's true frame poses over single support (``summary.json``'s ``task_errors``).
+
+        peak = PeakPoseErrors(stack, ["left_hand", "right_hand"])
+        ...every tick in single support:
+        peak.add({f: mj.frame_pose(data, f) for f in peak.frames})
+        peak.worst  # {"left_hand": m, "right_hand": m} (and NAME_rot, rad, for frame tasks)
+
+    Errors are against each task's target at the time of :meth:`add` (moving targets included).
+    """
+
+    def __init__(self, stack: TaskStack, names):
+        self.stack, self.names = stack, list(names)
+        self.frames = sorted({f for n in self.names for f in stack.task_frames(n)})
+        for n in self.names:
+            if not stack.task_frames(n):
+                raise ConfigError(f"task {n!r} ({stack.tasks[n].kind}) is not about frames: it has no pose error")
+        self.worst: dict[str, float] = {}
+
+    def add(self, poses: Mapping[str, np.ndarray]) -> None:
+        """Take the errors at world poses ``{frame: T_world_frame}`` (at least :attr:`frames`)."""
+        for n in self.names:
+            for k, v in self.stack.pose_error(n, poses).items():
+                self.worst[k] = max(self.worst.get(k, 0.0), v)
 
 
 def tasks_path(path_or_name: str | Path) -> Path:
