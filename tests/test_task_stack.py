@@ -418,3 +418,17 @@ def test_cli_ik_tasks_error_is_one_line():
     code, out, err = run_cli("ik", "--scenario", "flat", "--robot", "talos", "--tasks", "walking_hands", "--out", "/dev/null")
     assert code == 2 and "Traceback" not in err and len(err.strip().splitlines()) == 1
     assert "walking_hands.toml: task 'left_hand': frame 'left_hand' is not in robot 'talos'" in err
+
+
+def test_converge_gives_a_start_posture_meeting_new_tasks(arms_stack):
+    from wbc_dcm.task_stack import load_tasks
+
+    stack, robot = arms_stack, arms_stack.robot
+    feet0 = {f: robot.get_T_world_frame(f).copy() for f in ("left_foot", "right_foot")}
+    load_tasks("walking_hands", stack)
+    assert stack.errors()["left_hand"] > 0.3  # the hands start 0.36 m from their targets
+    q = stack.converge()
+    e = stack.errors()
+    assert e["left_hand"] < 1e-3 and e["right_hand"] < 1e-3 and e["com"] < 1e-4  # measured 0.51 mm, 0.01 mm
+    assert all(np.allclose(robot.get_T_world_frame(f), T, atol=1e-6) for f, T in feet0.items())
+    assert np.array_equal(q, robot.state.q) and np.abs(stack.solve() - q).max() < 1e-6  # at rest

@@ -70,6 +70,8 @@ from .resources import data_dir
 PRIORITIES = ("soft", "hard")
 ROTATION_TOL = 1e-6  # max |R^T R - I| of a rotation target: PlaCo would silently track a non-rotation
 _I3 = np.eye(3)
+CONVERGE_TICKS = 1000  # converge(): at most this many QP steps (Talos's hands reach 0.36 m away in ~50)
+CONVERGE_TOL = 1e-7  # converge(): stop when a step moves q less than this (m / rad)
 _LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
 
 # What each kind's target is: its shape, and what it means (documentation and checks).
@@ -525,6 +527,19 @@ class TaskStack:
             robot.state.q = q_prev
             raise SolverError(f"task stack of robot {self.name!r}: non-finite configuration at tick {tick}")
         return q
+
+    def converge(self, max_ticks: int = CONVERGE_TICKS, tol: float = CONVERGE_TOL) -> np.ndarray:
+        """Solve with the targets held until one step moves the configuration by less than ``tol``
+        (max over ``q``, m / rad), at most ``max_ticks`` steps; returns ``q``. A start posture that
+        already meets new tasks: the walking controller's arms start at the hand targets instead of
+        jumping to them in the first tick (0.36 m in 5 ms unloaded a foot of Talos, measured)."""
+        q = self.robot.state.q.copy()
+        for k in range(max_ticks):
+            q_new = self.solve(k)
+            if np.abs(q_new - q).max() < tol:
+                break
+            q = q_new
+        return self.robot.state.q.copy()
 
     # ---- errors ------------------------------------------------------------------------------
 
