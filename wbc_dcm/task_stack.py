@@ -12,6 +12,7 @@ PlaCo sees it (frames and joints against the model, target shapes, rotations, we
     stack.add("relative_position", "left_hand", frame="left_hand", relative_to="trunk",
               target=[0.35, 0.20, -0.20], weight=10.0)
     stack.set_target("left_hand", [0.35, 0.25, -0.20])      # or target=lambda t: ... + update_targets(t)
+    q0 = stack.converge()   # a start posture that already meets the new tasks
     q = stack.solve(tick)
     stack.errors()          # {"left_hand": m, "com": m, "left_foot": m, "left_foot_rot": rad, ...}
 
@@ -70,6 +71,8 @@ from .resources import data_dir
 PRIORITIES = ("soft", "hard")
 ROTATION_TOL = 1e-6  # max |R^T R - I| of a rotation target: PlaCo would silently track a non-rotation
 _I3 = np.eye(3)
+DEFAULT_WEIGHT = 1.0  # a soft task's weight unless given (the walking stack's feet and hands set theirs)
+REGULARIZATION_WEIGHT = 1e-4  # a regularization task's magnitude unless given (PlaCo's documented example)
 CONVERGE_TICKS = 1000  # converge(): at most this many QP steps (Talos's hands reach 0.36 m away in ~50)
 CONVERGE_TOL = 1e-7  # converge(): stop when a step moves q less than this (m / rad)
 _LAST_ROW = np.array([0.0, 0.0, 0.0, 1.0])
@@ -354,8 +357,9 @@ class TaskStack:
         distance): frame names of the model; ``target`` (default: the current value, so the task
         holds; ``joints`` needs one), or a callable ``t -> target`` evaluated by
         :meth:`update_targets`; ``priority`` ``"soft"`` (default) or ``"hard"``; ``weight`` > 0
-        (default 1; the position part for frame kinds, the magnitude for regularization);
-        ``orientation_weight`` (frame kinds, default 1); ``mask`` (position, orientation, CoM,
+        (default :data:`DEFAULT_WEIGHT`; the position part for frame kinds; for regularization the
+        magnitude, default :data:`REGULARIZATION_WEIGHT`); ``orientation_weight`` (frame kinds,
+        default :data:`DEFAULT_WEIGHT`); ``mask`` (position, orientation, CoM,
         momentum kinds); ``axis`` (axis_align, in the frame); ``joint_weights`` (regularization).
         All are checked here: ConfigError names the task and the parameter at fault.
         """
@@ -394,12 +398,12 @@ class TaskStack:
             "distance": lambda: s.add_distance_task(a, b, target),
             "joints": lambda: s.add_joints_task(),
             "centroidal_momentum": lambda: s.add_centroidal_momentum_task(target),
-            "regularization": lambda: s.add_regularization_task(p.get("weight", 1.0)),
+            "regularization": lambda: s.add_regularization_task(p.get("weight", REGULARIZATION_WEIGHT)),
         }
         t = make[kind]()
-        priority, weight = p.get("priority", "soft"), p.get("weight", 1.0)
+        priority, weight = p.get("priority", "soft"), p.get("weight", DEFAULT_WEIGHT)
         if kind in ("frame", "relative_frame"):
-            t.configure(name, priority, weight, p.get("orientation_weight", 1.0))
+            t.configure(name, priority, weight, p.get("orientation_weight", DEFAULT_WEIGHT))
         elif kind != "regularization":
             t.configure(name, priority, weight)
         if "mask" in p:
