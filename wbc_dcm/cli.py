@@ -138,6 +138,11 @@ def cmd_run(args) -> int:
     from .config import validate
 
     validate(sc, sole_size=robot.sole_size)
+    tasks = None
+    if args.tasks:
+        from .task_stack import read_tasks
+
+        tasks = read_tasks(args.tasks)  # checked before any work starts
     out = _run_dir(args, sc)
     on_frame, close = (None, lambda: None)
     if getattr(args, "viz", False) or getattr(args, "record", None) or getattr(args, "realtime", False):
@@ -145,7 +150,7 @@ def cmd_run(args) -> int:
 
         on_frame, close = frame_sink(args, robot, sc)
     try:
-        res = simulate(sc, robot, duration=args.duration, progress=not args.quiet, on_frame=on_frame)
+        res = simulate(sc, robot, duration=args.duration, progress=not args.quiet, on_frame=on_frame, tasks=tasks)
     finally:
         close()
     out.mkdir(parents=True, exist_ok=True)
@@ -245,6 +250,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--duration", type=float, help="simulated seconds (default: the whole scenario)")
     p.add_argument("--out", "-o", help="output folder (default runs/<scenario>-<time>)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
+    p.add_argument("--tasks", help="extra tasks the task stack carries while walking: a shipped task file name "
+                   "(e.g. walking_hands) or a path to a .toml of [tasks.NAME] tables")
     try:
         from .viz.commands import add_run_viz_args
 

@@ -28,6 +28,7 @@ known terrain it reads the height map it is given (:class:`~wbc_dcm.gait.HeightM
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -45,7 +46,7 @@ from .robot import KINDS, RobotSpec, build_placo
 from .sensors import Measurement, Processed, SensorProcessor
 from .step_adaptation import StepAdaptationPolicy
 from .swing import SwingFoot
-from .task_stack import TaskStack
+from .task_stack import TaskDef, TaskStack, read_tasks
 
 EKF_SIGMA_ACC = 0.3  # m/s^2: 0.1 let a start-up jolt blow the estimate up; 1.0 noticed pushes too late
 SWING_CLEARANCE_SAMPLES = 12  # points along a swing's straight path checked against known terrain
@@ -57,7 +58,7 @@ LANDING_TAU = 0.02  # s, low-pass of a settling landing's measured position (enc
 class ControlReport:
     """What one tick measured and decided (world frame, SI). Arrays are fresh or read-only.
 
-    ``ctrl`` (12,) joint position targets; ``dcm_est`` (2,), ``com_est`` (3,) the estimate;
+    ``ctrl`` joint position targets (the robot's actuated joints, ``RobotSpec.joints``); ``dcm_est`` (2,), ``com_est`` (3,) the estimate;
     the reference now: ``dcm_ref``, ``cop_ref``, ``com_ref`` (2,) of the current plan, which every
     replan re-anchors (the plan made before walking is :attr:`WalkingController.nominal`); the
     commands: ``cop_cmd`` (2,) the balance part's CoP, ``com_cmd`` (3,) the task stack's CoM target;
@@ -90,9 +91,12 @@ class ControlReport:
 
 class WalkingController:
     """The paper's controller on a robot (see the module docstring). ``height_map``: the ground the
-    controller may read (known terrain), or None."""
+    controller may read (known terrain), or None. ``tasks``: extra tasks the task stack carries
+    while walking (a task file's name or path, or :class:`~wbc_dcm.task_stack.TaskDef` s), e.g.
+    hands held in front of the trunk; the walk starts from a posture that already meets them."""
 
-    def __init__(self, sc: Scenario, spec: RobotSpec, height_map: HeightMap | None = None):
+    def __init__(self, sc: Scenario, spec: RobotSpec, height_map: HeightMap | None = None,
+                 tasks: str | list[TaskDef] | None = None):
         cfg = self.cfg = sc.controller
         self.sc, self.spec = sc, spec
         self.z_c = sc.gait.com_height if sc.gait.com_height > 0 else spec.com_height
@@ -105,9 +109,12 @@ class WalkingController:
         self.nominal = self.plan = plan_from_gait(plan, self.omega)
         self.robot = build_placo(spec)
         self.stack = TaskStack.from_toml("walking", self.robot, name=spec.name)
+        extra = read_tasks(tasks) if isinstance(tasks, (str, Path)) else list(tasks or [])
+        self.extra_tasks = self.stack.add_tasks(extra)
         model = self.robot.model
-        self.leg_idx_q = np.array([model.joints[model.getJointId(n)].idx_q for n in spec.leg_joints])
-        self.q_stand = self.robot.state.q.copy()
+        # the servo targets: the actuated joints (the 12 leg joints, then a robot's free joints)
+        self.joint_idx_q = np.array([model.joints[model.getJointId(n)].idx_q for n in spec.joints])
+        self.q_stand = self.stack.converge() if self.extra_tasks else self.robot.state.q.copy()
         self.sensing = SensorProcessor(spec)
         self.weight = self.sensing.mass * GRAVITY
         self.estimator = DcmEkf(cfg.tick, sigma_acc=EKF_SIGMA_ACC) if cfg.ekf else RawEstimator(cfg.tick)
@@ -190,7 +197,7 @@ class WalkingController:
         com_ref = self.plan.com(t)[0]
         realised = self.realisation.realise(com_ref, cmd.cop, cmd.cop_ref, self._feet(meas, sensed, cmd))
         com_cmd = self._com_command(realised.com)
-        q = self._solve_stack(com_cmd, swing, realised.lift, sensed.trunk)
+        q = self._solve_stack(t, com_cmd, swing, realised.lift, sensed.trunk)
         return self._report(est, sensed, cmd, com_ref, com_cmd, self._servo_targets(q, realised), swing)
 
     # -- the stages ---------------------------------------------------------------------------
@@ -308,8 +315,8 @@ class WalkingController:
         return feet
 
     def _servo_targets(self, q: np.ndarray, realised: Realised) -> np.ndarray:
-        """The leg joint targets: the task stack's, plus the CoP realisation's ankle offsets."""
-        ctrl = q[self.leg_idx_q]
+        """The joint targets: the task stack's, plus the CoP realisation's ankle offsets."""
+        ctrl = q[self.joint_idx_q]
         for side, idx in self.ankle_idx.items():
             ctrl[idx] += realised.ankle[side]
         return ctrl
@@ -322,7 +329,7 @@ class WalkingController:
         self.ground += (support - self.ground) * min(1.0, self.cfg.dt / self.cfg.ground_tau)
         return np.array([com_xy[0], com_xy[1], self.ground + self.z_c])
 
-    def _solve_stack(self, com: np.ndarray, swing: Swing | None, lift: dict, trunk: np.ndarray) -> np.ndarray:
+    def _solve_stack(self, t: float, com: np.ndarray, swing: Swing | None, lift: dict, trunk: np.ndarray) -> np.ndarray:
         """Targets of the soles (stance: where the controller believes them, raised by the CoP
         realisation's ``lift``; swing: in flight), CoM and trunk, and one task-stack solve.
 
@@ -339,7 +346,10 @@ class WalkingController:
             T[:3, 3] = self.swing_foot.target()
             model_trunk = self.robot.get_T_world_frame("trunk")
             feet[swing.side] = model_trunk @ np.linalg.solve(trunk, T)
-        self.stack.set_targets(com=com, left_foot=feet[Side.LEFT], right_foot=feet[Side.RIGHT], trunk_R=self.R_trunk)
+        self.stack.set_targets(com=com, left_foot=feet[Side.LEFT], right_foot=feet[Side.RIGHT], trunk_R=self.R_trunk,
+                               check=False)
+        if self.extra_tasks:
+            self.stack.update_targets(t)
         return self.stack.solve(self._ticks)
 
     def _clearance(self, p0: np.ndarray, p1: np.ndarray) -> float:

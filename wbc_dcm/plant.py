@@ -164,6 +164,10 @@ class MujocoPlant:
     def t(self) -> float:
         return float(self.data.time)
 
+    def frame_pose(self, name: str) -> np.ndarray:
+        """True world pose (4x4) of a frame or link of the robot now."""
+        return self.mj.frame_pose(self.data, name)
+
     def push_active(self, t: float | None = None) -> bool:
         t = self.t if t is None else t
         return self.push is not None and self.push.time <= t < self.push.time + self.push.duration

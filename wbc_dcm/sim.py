@@ -36,6 +36,7 @@ from .errors import WbcError
 from .lipm import halfspaces, margin, support_polygon
 from .robot import RobotSpec, load_robot
 from .sensors import Measurement
+from .task_stack import PeakPoseErrors
 from .terrain import Terrain, make_terrain
 
 FALL_TILT = math.radians(30.0)
@@ -72,6 +73,9 @@ class Plant(Protocol):
         """Trunk tilt (rad), CoM height (m), names of the bodies other than the feet touching the ground."""
 
     def push_active(self, t: float) -> bool: ...
+
+    def frame_pose(self, name: str) -> np.ndarray:
+        """True world pose (4x4) of a frame of the robot now (for the extra tasks' errors)."""
 
 
 @dataclass
@@ -146,17 +150,21 @@ def simulate(
     on_tick: Callable[[TickState], None] | None = None,
     on_frame: Callable[[dict], None] | None = None,
     frame_period: float = 1 / 30,
+    tasks=None,
 ) -> RunResult:
     """Run scenario ``sc`` on ``robot`` (a :class:`RobotSpec`, a robot name or ``robot.toml`` path;
     None: the scenario's own) over ``terrain`` (default: the scenario's), for ``duration`` s (default:
     the scenario's, or the whole plan and its settle). ``on_tick(state: TickState)`` is called every
-    control tick; ``on_frame(frame: dict)`` (the viewer) every ``frame_period`` of simulated time."""
+    control tick; ``on_frame(frame: dict)`` (the viewer) every ``frame_period`` of simulated time.
+    ``tasks``: extra tasks of the task stack (see :class:`~wbc_dcm.controller.WalkingController`);
+    the summary's ``task_errors`` gives each one's largest error on the plant over single support."""
     from .plant import MujocoPlant
 
     spec = robot if isinstance(robot, RobotSpec) else load_robot(robot or sc.robot)
     rng = np.random.default_rng(sc.seed)
     terrain = make_terrain(sc.terrain, sc.seed) if terrain is None else terrain
-    ctrl = WalkingController(sc, spec, height_map=_height_map(terrain))
+    ctrl = WalkingController(sc, spec, height_map=_height_map(terrain), tasks=tasks)
+    peak = PeakPoseErrors(ctrl.stack, ctrl.extra_tasks) if ctrl.extra_tasks else None
     plant: Plant = MujocoPlant(spec, sc.noise, rng, terrain=terrain, push=sc.push, dt=sc.sim.dt)
     plant.start(ctrl.initial_q(), ctrl.robot.model, SETTLE)
     T_end = duration if duration is not None else (sc.duration if sc.duration > 0 else ctrl.walk_end + sc.gait.final_settle)
@@ -186,6 +194,8 @@ def simulate(
             pushes.append(pushing)
             if on_tick is not None:
                 on_tick(TickState(t, meas, report, plant, row))
+            if peak is not None and report.swing_side:  # the extra tasks' errors on the plant, single support
+                peak.add({f: plant.frame_pose(f) for f in peak.frames})
             pushed_since_frame |= pushing
             if on_frame is not None and t >= next_frame:
                 next_frame += frame_period
@@ -230,6 +240,8 @@ def simulate(
     summary = _summary(sc, spec, log, fell, fall_time, fall_reason, wall, plant, error)
     summary["stop_time"] = stop_time
     summary["adaptations"] = len(log["adaptations"])
+    if peak is not None:
+        summary["task_errors"] = dict(peak.worst)
     summary["adaptation_failures"] = last.adaptation_failures if last else 0
     return RunResult(log, summary, gait=ctrl.gait.nominal, terrain=terrain)
 
