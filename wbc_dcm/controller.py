@@ -51,6 +51,7 @@ from .task_stack import TaskDef, TaskStack, read_tasks
 EKF_SIGMA_ACC = 0.3  # m/s^2: 0.1 let a start-up jolt blow the estimate up; 1.0 noticed pushes too late
 SWING_CLEARANCE_SAMPLES = 12  # points along a swing's straight path checked against known terrain
 LANDING_MOVED = 1e-3  # m: a settling landing that moved more than this moves its footstep at once
+SWING_CORRECTION_MAX = (0.3, 0.1)  # rad, m: a larger measured-to-model trunk discrepancy is a kinematics glitch
 LANDING_TAU = 0.02  # s, low-pass of a settling landing's measured position (encoder noise ~0.3 mm a tick)
 
 
@@ -117,7 +118,7 @@ class WalkingController:
         self.q_stand = self.stack.converge() if self.extra_tasks else self.robot.state.q.copy()
         self.sensing = SensorProcessor(spec)
         self.weight = self.sensing.mass * GRAVITY
-        self.estimator = DcmEkf(cfg.tick, sigma_acc=EKF_SIGMA_ACC) if cfg.ekf else RawEstimator(cfg.tick)
+        self.estimator = DcmEkf(cfg.tick, sigma_acc=EKF_SIGMA_ACC, sigma_acc_model=float(__import__("os").environ.get("XSAM", 0.5))) if cfg.ekf else RawEstimator(cfg.tick)
         self.cop_cmd = self.plan.cops[0].copy()
         self.balance = make_balance(self.omega, cfg, self.cop_cmd)
         self.realisation = self._make_realisation()
@@ -136,6 +137,7 @@ class WalkingController:
         self._ticks = 0
         self._estimate: Estimate | None = None
         self._last: ControlReport | None = None
+        self._correction = np.eye(4)  # measured trunk -> model trunk (see _trunk_correction)
         self._tables = (-1, None, None, None)  # (gait version, footsteps, touchdowns, adaptations)
 
     def _make_realisation(self):
@@ -197,7 +199,7 @@ class WalkingController:
         com_ref = self.plan.com(t)[0]
         realised = self.realisation.realise(com_ref, cmd.cop, cmd.cop_ref, self._feet(meas, sensed, cmd))
         com_cmd = self._com_command(realised.com)
-        q = self._solve_stack(t, com_cmd, swing, realised.lift, sensed.trunk)
+        q = self._solve_stack(t, com_cmd, swing, realised.lift, self._trunk_correction(sensed, loads))
         return self._report(est, sensed, cmd, com_ref, com_cmd, self._servo_targets(q, realised), swing)
 
     # -- the stages ---------------------------------------------------------------------------
@@ -226,16 +228,22 @@ class WalkingController:
 
     def _early_liftoff(self, t: float) -> None:
         """In double support after a swing: when the estimated DCM has left the support polygon
-        forward or backward by more than half the forward dead band, lift the next foot now."""
+        forward or backward, or sideways toward the foot that swings next, by more than half the
+        dead band of that direction, lift that foot now: waiting for the planned lift-off would let
+        the DCM run away before the next step can catch it."""
         sw = self.gait.swing
         if (self.adaptation is None or not self.cfg.step.early_liftoff or sw is None or t >= sw.t_lift
                 or self.gait.k == 0 or self._estimate is None):
             return
         poly = self.schedule.at(t)
-        fwd = np.array([np.cos(self.sc.gait.direction), np.sin(self.sc.gait.direction)])
+        yaw = self.sc.gait.direction
+        fwd = np.array([np.cos(yaw), np.sin(yaw)])
+        outward = sw.side.sign * np.array([-np.sin(yaw), np.cos(yaw)])
+        band = self.cfg.step.dead_band
+        outside = poly.A @ self._estimate.dcm - poly.b  # > 0: beyond that edge (m)
         sagittal = np.abs(poly.A @ fwd) > 0.9  # the edges facing forward or backward
-        outside = poly.A[sagittal] @ self._estimate.dcm - poly.b[sagittal]
-        if np.any(outside > 0.5 * self.cfg.step.dead_band[0]):
+        lateral = poly.A @ outward > 0.9  # the edges facing the swing foot's side
+        if np.any(outside[sagittal] > 0.5 * band[0]) or np.any(outside[lateral] > 0.5 * band[1]):
             self.gait.shift_events(sw.t_lift, t - sw.t_lift)
             self._replan(t)
 
@@ -329,12 +337,24 @@ class WalkingController:
         self.ground += (support - self.ground) * min(1.0, self.cfg.dt / self.cfg.ground_tau)
         return np.array([com_xy[0], com_xy[1], self.ground + self.z_c])
 
-    def _solve_stack(self, t: float, com: np.ndarray, swing: Swing | None, lift: dict, trunk: np.ndarray) -> np.ndarray:
+    def _trunk_correction(self, sensed: Processed, loads: dict) -> np.ndarray:
+        """The transform (4x4) from where the measured trunk is to where the task stack's model has
+        it: what carries a world target of the swing sole into the model. Updated only while the
+        anchor sole carries load (else the kinematic trunk pose is unanchored) and bounded
+        (``SWING_CORRECTION_MAX``)."""
+        if loads[self.anchor] > self.cfg.cop_loop.min_load * self.weight:
+            C = self.robot.get_T_world_frame("trunk") @ np.linalg.inv(sensed.trunk)
+            angle = float(np.arccos(np.clip(0.5 * (np.trace(C[:3, :3]) - 1.0), -1.0, 1.0)))
+            if angle <= SWING_CORRECTION_MAX[0] and np.linalg.norm(C[:3, 3]) <= SWING_CORRECTION_MAX[1]:
+                self._correction = C
+        return self._correction
+
+    def _solve_stack(self, t: float, com: np.ndarray, swing: Swing | None, lift: dict, correction: np.ndarray) -> np.ndarray:
         """Targets of the soles (stance: where the controller believes them, raised by the CoP
         realisation's ``lift``; swing: in flight), CoM and trunk, and one task-stack solve.
 
         The swing sole's target is where the foot should be in the world, carried into the task
-        stack's model through the measured trunk pose ``trunk`` (4x4): the swing leg holds its joint
+        stack's model through the measured trunk pose (``correction``, :meth:`_trunk_correction`): the swing leg holds its joint
         angles, so the real foot sits where the model's does relative to the trunk, and a body the
         servos let tilt (a push) would otherwise put the foot down short."""
         feet = {side: self.gait.stance_pose(side) for side in Side}
@@ -344,8 +364,7 @@ class WalkingController:
             self.swing_foot.retarget(self.gait.positions[swing.dst])
             T = self.gait.foot_pose(swing.dst)
             T[:3, 3] = self.swing_foot.target()
-            model_trunk = self.robot.get_T_world_frame("trunk")
-            feet[swing.side] = model_trunk @ np.linalg.solve(trunk, T)
+            feet[swing.side] = correction @ T
         self.stack.set_targets(com=com, left_foot=feet[Side.LEFT], right_foot=feet[Side.RIGHT], trunk_R=self.R_trunk,
                                check=False)
         if self.extra_tasks:

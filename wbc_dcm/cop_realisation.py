@@ -216,8 +216,6 @@ class CopTracking(ComOffset):
         self.half = np.array([0.5 * sole[0] - margin, 0.5 * sole[1] - margin])
         self.min_load, self.dt = min_load, dt
         self.offsets = {side: np.zeros(2) for side in Side}
-        self.memory = {side: np.zeros(2) for side in Side}  # each sole's offsets when it last lifted off
-        self._planned = {side: True for side in Side}
         self._targets: dict = {}  # each tracked sole's CoP target at the last tick (sole frame)
 
     def _inside(self, pose: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -242,11 +240,6 @@ class CopTracking(ComOffset):
         targets = {s: self._inside(feet[s].pose, p) for s, p in targets.items()}
         for side in Side:
             d = self.offsets[side]
-            if feet[side].planned and not self._planned[side]:  # touchdown: start where its last stance ended
-                d = self.memory[side].copy()
-            elif self._planned[side] and not feet[side].planned:  # lift-off
-                self.memory[side] = d.copy()
-            self._planned[side] = feet[side].planned
             if side in targets and np.all(np.isfinite(feet[side].cop)):
                 R2, c = feet[side].pose[:2, :2], feet[side].pose[:2, 3]
                 target = R2.T @ (targets[side] - c)  # sole frame
