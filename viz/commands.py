@@ -1,12 +1,16 @@
 """CLI hooks of the viewer, called from :mod:`wbc_dcm.cli` (which owns the parser and the run loop).
 
-- :func:`add_run_viz_args` adds ``--viz --realtime --port --host --record`` to ``wbc-dcm run``.
+- :func:`add_run_viz_args` adds ``--viz --realtime --port --host --allow-remote --record`` to
+  ``wbc-dcm run``; :func:`check_args` checks them before any work (a ``--host`` other than loopback
+  needs ``--allow-remote``; ``--record`` must be a writable ``.html`` file).
 - :func:`frame_sink` turns those options into ``(on_frame, close)`` for :func:`wbc_dcm.sim.simulate`:
   ``--viz`` starts a :class:`~wbc_dcm.viz.viewer.Viewer` (server on ``--host``, default 127.0.0.1)
-  and prints ``viewer: http://127.0.0.1:PORT/static/`` on one stdout line; ``--realtime`` sleeps
+  and prints ``viewer: http://HOST:PORT/static/`` (the address it listens on) on one stdout line,
+  and, for a host other than loopback, a warning on stderr naming the interfaces it listens on; ``--realtime`` sleeps
   in ``on_frame`` so simulated time tracks wall time; ``--record FILE.html`` records the frames and
-  ``close()`` writes the self-contained replay. ``close()`` stops the server and its process; it is
-  idempotent and also runs at exit, on SIGTERM (turned into ``SystemExit(143)`` while a server runs)
+  ``close()`` writes the self-contained replay (whole or not at all). ``close()`` stops the server and
+  its process; it is idempotent and also runs at exit, on SIGTERM (turned into ``SystemExit(143)``
+  while a server runs, unless the caller handles SIGTERM itself, as ``wbc-dcm run`` does)
   and after Ctrl-C (KeyboardInterrupt unwinds to the caller, which should call ``close()`` in a
   ``finally``).
 - :func:`register_replay` adds ``wbc-dcm replay RUN_DIR [--viz | --record walk.html]``, built from
@@ -26,24 +30,62 @@ def add_run_viz_args(parser) -> None:
     """``--viz``, ``--realtime``, ``--port P``, ``--host H``, ``--record FILE.html`` (for ``wbc-dcm run``)."""
     g = parser.add_argument_group("viewer (Meshcat)")
     g.add_argument("--viz", action="store_true",
-                   help="stream the run to a Meshcat page; prints its URL (server on 127.0.0.1 only)")
+                   help="stream the run to a Meshcat page; prints its URL (server on --host, 127.0.0.1 by default)")
     g.add_argument("--realtime", action="store_true", help="pace the simulation to wall-clock time (with --viz)")
     g.add_argument("--port", type=int, default=None,
                    help="web port of the viewer (default: first free from 7000; a given port in use is an error)")
-    g.add_argument("--host", default="127.0.0.1",
-                   help="interface the viewer listens on (default 127.0.0.1; 0.0.0.0 exposes it to the network)")
+    _add_host_args(g)
     g.add_argument("--record", metavar="FILE.html", help="also write a self-contained HTML replay of the run")
 
 
-def _validate(args) -> None:
+def _add_host_args(g) -> None:
+    g.add_argument("--host", default="127.0.0.1",
+                   help="IP address the viewer listens on (default 127.0.0.1; '' and localhost mean 127.0.0.1; "
+                        "any other than loopback needs --allow-remote)")
+    g.add_argument("--allow-remote", action="store_true",
+                   help="allow a --host other than loopback (e.g. 0.0.0.0: every interface), which lets anyone "
+                        "who can reach this machine watch")
+
+
+def check_args(args) -> str:
+    """Check the viewer options before any work; returns the address to listen on. ConfigError
+    (one line) for a bad port, a ``--record`` that is not a writable .html file, a host that is
+    not an IP address, or one other than loopback without ``--allow-remote``."""
     from wbc_dcm.errors import ConfigError
+    from wbc_dcm.outputs import check_file_target
+
+    from .server import bind_address, is_loopback
 
     port = getattr(args, "port", None)
     if port is not None and not (0 < port < 65536):
         raise ConfigError(f"--port: must be in 1..65535, got {port}")
     rec = getattr(args, "record", None)
-    if rec and not str(rec).lower().endswith((".html", ".htm")):
-        raise ConfigError(f"--record: expected a .html file name, got {rec!r}")
+    if rec is not None:
+        if not str(rec).lower().endswith((".html", ".htm")):
+            raise ConfigError(f"--record: expected a .html file name, got {rec!r}")
+        check_file_target(rec, "--record")
+    address = bind_address(getattr(args, "host", None))
+    if getattr(args, "viz", False) and not is_loopback(address) and not getattr(args, "allow_remote", False):
+        raise ConfigError(f"--host {address}: not a loopback address, so the viewer would be open to the network; "
+                          "add --allow-remote if that is meant")
+    return address
+
+
+def _warn_if_remote(address: str, url: str) -> None:
+    from .server import is_loopback, listening_on
+
+    if not is_loopback(address):
+        print(f"wbc-dcm: warning: the viewer at {url} listens on {listening_on(address)}: anyone who can reach "
+              "it can watch", file=sys.stderr, flush=True)
+
+
+def _save_html(viewer, path) -> str:
+    """The viewer's HTML replay at ``path``, whole or not at all."""
+    from wbc_dcm.outputs import atomic_file
+
+    with atomic_file(path) as tmp:
+        viewer.save_html(tmp)
+    return str(path)
 
 
 class _SignalGuard:
@@ -51,6 +93,8 @@ class _SignalGuard:
 
     def __init__(self):
         self.old = None
+        if signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL:
+            return  # the caller handles SIGTERM itself (wbc-dcm run: a SignalGuard that stops the loop)
         try:
             self.old = signal.signal(signal.SIGTERM, self._handler)
         except ValueError:  # not the main thread
@@ -86,7 +130,7 @@ def frame_sink(args, spec, scenario, out=None):
     ``close()`` writes the HTML (``--record``), stops the server; returns the HTML path or None.
     Without ``--viz`` and ``--record`` returns ``(None, close)`` and starts nothing.
     """
-    _validate(args)
+    address = check_args(args)
     viz, record = bool(getattr(args, "viz", False)), getattr(args, "record", None)
     realtime = bool(getattr(args, "realtime", False))
     out = out if out is not None else sys.stdout
@@ -98,7 +142,7 @@ def frame_sink(args, spec, scenario, out=None):
 
     guard = _SignalGuard() if viz else None
     try:
-        viewer = Viewer(spec, host=getattr(args, "host", "127.0.0.1") or "127.0.0.1", port=getattr(args, "port", None),
+        viewer = Viewer(spec, host=address, port=getattr(args, "port", None),
                         open_server=viz, terrain=_terrain(scenario), record=bool(record))
     except BaseException:
         if guard:
@@ -106,6 +150,7 @@ def frame_sink(args, spec, scenario, out=None):
         raise
     if viz:
         print(f"viewer: {viewer.url}", file=out, flush=True)
+        _warn_if_remote(address, viewer.url)
     pace = _pacer() if realtime else None
     state = {"closed": False}
 
@@ -121,7 +166,7 @@ def frame_sink(args, spec, scenario, out=None):
         path = None
         try:
             if record:
-                path = viewer.save_html(record)
+                path = _save_html(viewer, record)
                 print(f"replay -> {path}", file=out, flush=True)
         finally:
             viewer.close()
@@ -168,7 +213,7 @@ def register_replay(subparsers) -> None:
     p.add_argument("--viz", action="store_true", help="stream the replay to a Meshcat page (prints its URL)")
     p.add_argument("--record", metavar="FILE.html", help="write the HTML replay here")
     p.add_argument("--port", type=int, default=None, help="web port (default: first free from 7000)")
-    p.add_argument("--host", default="127.0.0.1", help="interface to listen on (default 127.0.0.1)")
+    _add_host_args(p)
     p.add_argument("--robot", help="robot to draw (default: the log's `robot`, else biped12)")
     p.add_argument("--fps", type=float, default=30.0, help="frames per simulated second (default 30)")
     p.add_argument("--speed", type=float, default=1.0, help="--viz playback speed (default 1 = real time)")
@@ -176,19 +221,23 @@ def register_replay(subparsers) -> None:
     p.set_defaults(func=cmd_replay)
 
 
+MAX_FPS = 240.0  # replay frames per simulated second: 8x the default 30, more than any display shows
+MAX_SPEED = 100.0  # --viz playback speed: a 20 s run in 0.2 s
+
+
 def cmd_replay(args) -> int:
-    from wbc_dcm.errors import ConfigError
+    from wbc_dcm.config import check_number
 
     from .replay import frames_from_log, load_log, robot_from_log, terrain_from_log, write_replay
 
-    _validate(args)
-    if not (args.fps > 0) or not (args.speed > 0):
-        raise ConfigError("--fps and --speed must be > 0")
-    log = load_log(args.run_dir)
     record = args.record
     if not args.viz and not record:
         base = Path(args.run_dir)
-        record = str((base if base.is_dir() else base.parent) / "replay.html")
+        record = args.record = str((base if base.is_dir() else base.parent) / "replay.html")
+    check_number("--fps", args.fps, 0.0, MAX_FPS, lo_open=True)
+    check_number("--speed", args.speed, 0.0, MAX_SPEED, lo_open=True)
+    log = load_log(args.run_dir)  # (before check_args, which creates --record's folder)
+    address = check_args(args)
     if record and not args.viz:
         path = write_replay(log, record, robot=args.robot, fps=args.fps)
         n = len(log["t"])
@@ -200,9 +249,10 @@ def cmd_replay(args) -> int:
     guard = _SignalGuard()
     sole = log.get("sole_size")
     try:
-        with Viewer(spec, host=args.host, port=args.port, terrain=terrain_from_log(log), record=bool(record),
+        with Viewer(spec, host=address, port=args.port, terrain=terrain_from_log(log), record=bool(record),
                     fps=args.fps, sole_size=sole) as v:
             print(f"viewer: {v.url}", flush=True)
+            _warn_if_remote(address, v.url)
             first = True
             while first or args.loop:
                 pace = _pacer()
@@ -210,7 +260,7 @@ def cmd_replay(args) -> int:
                     v.update(f)
                     pace({"t": f["t"] / args.speed})
                 if first and record:
-                    print(f"replay -> {v.save_html(record)}", flush=True)
+                    print(f"replay -> {_save_html(v, record)}", flush=True)
                 first = False
             v.flush()
             if not args.loop:

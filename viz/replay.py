@@ -11,7 +11,10 @@ Log keys used (see :mod:`wbc_dcm.sim`); each is optional, a missing one drops it
 ``cop_ref``, ``support`` (K, V, 2, NaN-padded), ``footsteps_nominal`` (drawn as the plan; else
 ``footsteps_planned``), ``footsteps_executed``, ``push_active`` (K,) (else from ``push_time``/
 ``push_duration``), ``push_force``, ``push_point_world`` (K, 3) (else the arrow points at the CoM), ``terrain_heights``/
-``terrain_cell``/``terrain_origin`` (absent: a floor), ``sole_size``.
+``terrain_cell``/``terrain_origin`` (absent: a floor), ``sole_size``. :func:`load_log` checks each
+present key's dtype and shape (:data:`LOG_SCHEMA`), ``t`` non-empty, finite, non-decreasing and at
+most a run long, ``qpos`` finite with one row per ``t``: a bad log is refused with one line naming
+the key, never drawn half.
 
 Also here: :func:`fake_frame` / :func:`fake_log`, synthetic data (a robot swaying forward, not a
 walk) for tests and demos that must not depend on the controller.
@@ -124,8 +127,96 @@ def build_replay(log, robot=None, fps: float = 30.0):
     return v
 
 
+# Keys a replay reads: (shape, dtype kinds). In a shape, "K" is len(t), None any length, an int
+# that length exactly; "*7" means any array of a multiple of 7 numbers (reshaped to rows of 7).
+_NUM = "biuf"
+LOG_SCHEMA = {
+    "t": (("K",), "iuf"),
+    "qpos": (("K", None), "iuf"),
+    "joint_names": ((None,), "US"),
+    "robot": ((), "US"),
+    "com": (("K", 3), "iuf"),
+    "com_ref": (("K", 3), "iuf"),
+    **{k: (("K", 2), "iuf") for k in ("dcm", "dcm_est", "dcm_ref", "cop", "cop_ref")},
+    "support": (("K", None, 2), "iuf"),
+    "footsteps_nominal": ("*7", "iuf"),
+    "footsteps_planned": ("*7", "iuf"),
+    "footsteps_executed": ("*5", "iuf"),
+    "push_time": ((), "iuf"),
+    "push_duration": ((), "iuf"),
+    "push_force": ((3,), "iuf"),
+    "push_point_world": (("K", 3), "iuf"),
+    "push_active": (("K",), _NUM),
+    "push_body": ((), "US"),
+    "push_point": ((3,), "iuf"),
+    "sole_size": ((2,), "iuf"),
+    "terrain_heights": ((None, None), "iuf"),
+    "terrain_cell": ((), "iuf"),
+    "terrain_origin": ((2,), "iuf"),
+}
+
+
+def _check_log(p: Path, log: dict) -> None:
+    """WbcError (one line naming ``p`` and the key) unless ``log`` fits :data:`LOG_SCHEMA` and the
+    module docstring's rules."""
+    from wbc_dcm.config import MAX_RUN_DURATION
+    from wbc_dcm.errors import WbcError
+    from wbc_dcm.terrain import MAX_POINTS
+
+    def bad(key, why):
+        return WbcError(f"{p}: log key {key!r} {why}")
+
+    missing = [k for k in ("t", "qpos") if k not in log]
+    if missing:
+        raise WbcError(f"{p}: log has no {', '.join(missing)}")
+    t = log["t"]
+    if t.ndim != 1 or len(t) == 0:
+        raise bad("t", f"must be a non-empty 1-D array of times, got shape {t.shape}")
+    K = len(t)
+    for key, (shape, kinds) in LOG_SCHEMA.items():
+        if key not in log:
+            continue
+        a = log[key]
+        if a.dtype.kind not in kinds:
+            raise bad(key, f"has dtype {a.dtype}")
+        if isinstance(shape, str):  # "*n": any array of a multiple of n numbers
+            if a.size % int(shape[1:]):
+                raise bad(key, f"must hold rows of {shape[1:]} numbers, got shape {a.shape}")
+            continue
+        want = tuple(K if d == "K" else d for d in shape)
+        if a.ndim != len(want) or any(w is not None and w != n for w, n in zip(want, a.shape)):
+            raise bad(key, f"has shape {a.shape}, expected {tuple('any' if w is None else w for w in want)}")
+    if not np.all(np.isfinite(t)) or np.any(np.diff(t) < 0):
+        raise bad("t", "must be finite and non-decreasing")
+    if t[-1] - t[0] > MAX_RUN_DURATION:
+        raise bad("t", f"spans {t[-1] - t[0]:.3g} s, more than a run's {MAX_RUN_DURATION:.0f} s")
+    q = log["qpos"]
+    names = log.get("joint_names")
+    if q.shape[1] < 7 or (names is not None and q.shape[1] != 7 + len(names)):
+        n = "7 + len(joint_names)" if names is not None else "at least 7"
+        raise bad("qpos", f"has {q.shape[1]} columns, expected {n} (free joint, then the joints)")
+    rows = ~np.all(np.isfinite(q), axis=1)
+    if rows.any():
+        raise bad("qpos", f"has {int(rows.sum())} of {K} rows not finite (the first at t = {float(t[np.argmax(rows)]):.3f} s)")
+    for key in ("push_time", "push_duration", "push_force", "push_point", "sole_size", "terrain_cell",
+                "terrain_origin", "terrain_heights"):
+        if key in log and not np.all(np.isfinite(log[key])):
+            raise bad(key, "must be finite")
+    if "sole_size" in log and not np.all(log["sole_size"] > 0):
+        raise bad("sole_size", "must be positive")
+    terrain = [k for k in ("terrain_heights", "terrain_cell", "terrain_origin") if k in log]
+    if terrain and len(terrain) != 3:
+        raise WbcError(f"{p}: log has {', '.join(terrain)} but not all of terrain_heights, terrain_cell, terrain_origin")
+    if terrain:
+        h = log["terrain_heights"]
+        if min(h.shape) < 2 or h.size > MAX_POINTS or not float(log["terrain_cell"]) > 0:
+            raise bad("terrain_heights", f"must be a grid of 2 x 2 to {MAX_POINTS} points with a positive cell, "
+                                         f"got shape {h.shape}")
+
+
 def load_log(path) -> dict:
-    """``RUN_DIR`` or ``RUN_DIR/log.npz`` -> dict of arrays. Raises WbcError if missing or unreadable."""
+    """``RUN_DIR`` or ``RUN_DIR/log.npz`` -> dict of arrays. Raises WbcError (one line) if missing,
+    unreadable or not a log a replay can draw (:func:`_check_log`)."""
     from wbc_dcm.errors import WbcError
 
     p = Path(path)
@@ -137,19 +228,24 @@ def load_log(path) -> dict:
         with np.load(p, allow_pickle=False) as z:
             log = {k: z[k] for k in z.files}
     except Exception as e:  # noqa: BLE001
-        raise WbcError(f"{p}: cannot read the log ({type(e).__name__}: {e})") from None
-    missing = [k for k in ("t", "qpos") if k not in log]
-    if missing:
-        raise WbcError(f"{p}: log has no {', '.join(missing)}")
+        why = " ".join(str(e).split())[:120]
+        raise WbcError(f"{p}: cannot read the log ({type(e).__name__}: {why})") from None
+    _check_log(p, log)
     return log
 
 
 def write_replay(log_or_path, out, robot=None, fps: float = 30.0, title: str | None = None) -> str:
     """Write the self-contained HTML replay of a log (dict) or ``RUN_DIR``; returns the output path."""
+    import html
+
+    from wbc_dcm.outputs import atomic_file
+
     log = load_log(log_or_path) if isinstance(log_or_path, (str, os.PathLike)) else log_or_path
     v = build_replay(log, robot, fps)
     try:
-        return v.save_html(out, title=title or f"wbc-dcm replay: {Path(str(out)).stem}")
+        with atomic_file(out) as tmp:  # whole or not at all
+            v.save_html(tmp, title=html.escape(title or f"wbc-dcm replay: {Path(str(out)).stem}"))
+        return str(out)
     finally:
         v.close()
 

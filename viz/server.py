@@ -4,9 +4,12 @@ meshcat-python's own server (``meshcat.Visualizer()`` / ``meshcat-server``) list
 on every interface. :class:`MeshcatServer` starts meshcat 0.3.2's ``ZMQWebSocketBridge`` logic in a
 child process (``python -m wbc_dcm.viz.server``) with:
 
-- the web page (HTTP + WebSocket) listening on ``host`` only (default ``127.0.0.1``; a wider host
-  such as ``0.0.0.0`` is an explicit choice of the caller), and the ZMQ command socket always on
-  ``127.0.0.1`` at a port the kernel picks;
+- the web page (HTTP + WebSocket) listening on ``host`` only: an IP address (default ``127.0.0.1``;
+  ``""`` and ``localhost`` mean ``127.0.0.1``; a wider one such as ``0.0.0.0`` is an explicit choice
+  of the caller, see :func:`bind_address`), never a name to look up (a bad host fails at once); the
+  ZMQ command socket always on ``127.0.0.1`` at a port the kernel picks;
+- ``web_url`` names the address it listens on (``http://0.0.0.0:7000/static/`` for every IPv4
+  interface; :func:`listening_on` says which interfaces those are);
 - ``port=None``: the first free port from 7000 (100 tried, then any free port); an explicit port in
   use is a :class:`~wbc_dcm.errors.WbcError` that says so (never a hang: binding fails at once,
   and the parent waits for the child's ready line at most ``timeout`` s);
@@ -18,9 +21,11 @@ child process (``python -m wbc_dcm.viz.server``) with:
 
 from __future__ import annotations
 
+import ipaddress
 import os
 import selectors
 import signal
+import socket
 import subprocess
 import sys
 import tempfile
@@ -28,6 +33,45 @@ import time
 
 DEFAULT_PORT = 7000
 PORT_TRIES = 100
+
+
+LOOPBACK = "127.0.0.1"
+
+
+def bind_address(host: str | None) -> str:
+    """The IP address the page will listen on for ``host``: ``""``/None/``localhost`` -> 127.0.0.1,
+    an IPv4/IPv6 literal as it is (IPv6 may be bracketed); anything else a WbcError at once (names
+    are not looked up: a resolver can take 15 s to fail)."""
+    h = (host or "").strip()
+    if h in ("", "localhost"):
+        return LOOPBACK
+    try:
+        return str(ipaddress.ip_address(h[1:-1] if h.startswith("[") and h.endswith("]") else h))
+    except ValueError:
+        raise _wbc_error(f"--host: {host!r} is not an IP address of this machine (e.g. 127.0.0.1, ::1, 0.0.0.0); "
+                         "host names are not looked up") from None
+
+
+def is_loopback(address: str) -> bool:
+    return ipaddress.ip_address(address).is_loopback
+
+
+def url_host(address: str) -> str:
+    """``address`` as the host part of a URL (IPv6 in brackets)."""
+    return f"[{address}]" if ":" in address else address
+
+
+def listening_on(address: str) -> str:
+    """Which interfaces a page bound to ``address`` is reachable on, in words: the wildcard
+    addresses name every interface of the machine (``socket.if_nameindex``)."""
+    ip = ipaddress.ip_address(address)
+    if ip.is_unspecified:
+        try:
+            names = ", ".join(n for _, n in socket.if_nameindex())
+        except OSError:
+            names = "unknown"
+        return f"every IPv{ip.version} interface of this machine ({names})"
+    return f"{address} only" + (" (loopback)" if ip.is_loopback else "")
 
 
 class ServerError(Exception):
@@ -48,6 +92,7 @@ class MeshcatServer:
     """
 
     def __init__(self, host: str = "127.0.0.1", port: int | None = None, timeout: float = 15.0):
+        host = bind_address(host)
         self.host = host
         self._log = tempfile.TemporaryFile()
         cmd = [sys.executable, "-u", "-m", "wbc_dcm.viz.server", "--host", host, "--port", str(port or 0)]
@@ -168,8 +213,7 @@ def _make_bridge(host: str, port: int):
             self.zmq_socket, self.zmq_stream, _ = self.setup_zmq("tcp://127.0.0.1:*")
             self.zmq_url = self.zmq_socket.getsockopt_string(zmq.LAST_ENDPOINT)
             self.fileserver_port = self._listen(port)
-            shown = "127.0.0.1" if host in ("", "0.0.0.0", "::") else host
-            self.web_url = f"http://{shown}:{self.fileserver_port}/static/"
+            self.web_url = f"http://{url_host(host)}:{self.fileserver_port}/static/"  # where it listens
             self.tree = SceneTree()
 
         def _listen(self, port: int) -> int:

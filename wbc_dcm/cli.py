@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import ConfigError, WbcError
+from .outputs import atomic_file, check_file_target, write_json
 
 EXAMPLES = """\
 examples:
@@ -44,11 +45,11 @@ def _subcommand(sub, name: str, func, help: str, description: str, epilog: str |
     return p
 
 
-def _add_scenario_args(p: argparse.ArgumentParser, positional: bool = False) -> None:
+def _add_scenario_args(p: argparse.ArgumentParser, positional: bool = False, required: bool = True) -> None:
     if positional:
         p.add_argument("scenario", help="shipped scenario name (flat, push, terrain) or path to a .toml")
     else:
-        p.add_argument("--scenario", "-s", required=True, help="shipped scenario name or path to a .toml")
+        p.add_argument("--scenario", "-s", required=required, help="shipped scenario name or path to a .toml")
     p.add_argument(
         "--set",
         dest="overrides",
@@ -65,7 +66,9 @@ def _scenario(args):
     from .config import load_scenario
 
     overrides = list(args.overrides)
-    if getattr(args, "robot", None):
+    if getattr(args, "robot", None) is not None:
+        if not args.robot.strip():
+            raise ConfigError("--robot: empty name")
         overrides.append(f"robot={_toml_str(args.robot)}")
     if getattr(args, "seed", None) is not None:
         overrides.append(f"seed={args.seed}")
@@ -73,7 +76,10 @@ def _scenario(args):
 
 
 def _toml_str(s: str) -> str:
-    return '"' + s.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    """``s`` as a TOML basic string (JSON's string escapes are TOML's)."""
+    import json
+
+    return json.dumps(s)
 
 
 def _robot(sc):
@@ -82,43 +88,66 @@ def _robot(sc):
     return load_robot(sc.robot)
 
 
+# ---- outputs ------------------------------------------------------------------------------------
+
+
+PLOT_FORMATS = ("png", "pdf", "svg", "jpg", "jpeg")  # what --plot writes (matplotlib's Agg, PDF, SVG)
+
+
+def _plot_target(path: str | None, what: str = "--plot") -> Path | None:
+    """``--plot FILE`` checked before any work: a known image type, in a writable folder."""
+    if not path:
+        return None
+    suffix = Path(path).suffix.lower().lstrip(".")
+    if suffix not in PLOT_FORMATS:
+        raise ConfigError(f"{what}: {path!r} must end in one of .{', .'.join(PLOT_FORMATS)}")
+    return check_file_target(path, what)
+
+
+def _save_npz(path: Path, data: dict) -> None:
+    """``data`` as an .npz at exactly ``path`` (numpy appends .npz to a name; not to an open file), whole or not at all."""
+    with atomic_file(path) as tmp, open(tmp, "wb") as f:
+        np.savez(f, **data)
+
+
+def _save_plot(path: Path, draw, *args) -> None:
+    with atomic_file(path) as tmp:
+        draw(tmp, *args)
+
+
 # ---- subcommands --------------------------------------------------------------------------------
 
 
 def cmd_plan(args) -> int:
-    from .plan_export import export
+    from .config import check_number
+    from .plan_export import DT_RANGE, export
 
-    if not (args.dt > 0):
-        raise ConfigError(f"--dt: must be > 0, got {args.dt}")
     sc = _scenario(args)
     robot = _robot(sc)
+    check_number("--dt", args.dt, *DT_RANGE)
+    out = check_file_target(args.out, "--out")
+    plot = _plot_target(args.plot)
     data = export(sc, robot, dt=args.dt)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(out, **data)
+    _save_npz(out, data)
     n = len(data["swings"])
     print(
         f"plan {sc.name} on {robot.name}: {n} steps, {data['t'][-1]:.2f} s, omega {float(data['omega']):.3f} 1/s, "
         f"CoM height {float(data['com_height']):.3f} m, {len(data['t'])} samples -> {out}"
     )
-    if args.plot:
+    if plot:
         from .plots import plot_plan
 
-        plot_plan(args.plot, data, robot.sole_size)
-        print(f"plot -> {args.plot}")
+        _save_plot(plot, plot_plan, data, robot.sole_size)
+        print(f"plot -> {plot}")
     return 0
 
 
-def _run_dir(args, sc) -> Path:
-    if args.out:
-        return Path(args.out)
+def _default_run_dir(sc) -> Path:
+    import re
     import time as _time
 
-    base = Path("runs") / f"{sc.name}-{_time.strftime('%Y%m%d-%H%M%S')}"
-    out, i = base, 1
-    while out.exists():
-        out, i = Path(f"{base}-{i}"), i + 1
-    return out
+    name = re.sub(r"[^\w.-]", "_", sc.name) or "run"  # a scenario's name as one safe folder name
+    return Path("runs") / f"{name}-{_time.strftime('%Y%m%d-%H%M%S')}"
 
 
 SUMMARY_KEYS = ("fell", "fall_time", "steps", "distance", "max_dcm_error", "rms_dcm_error", "rms_com_error",
@@ -126,33 +155,51 @@ SUMMARY_KEYS = ("fell", "fall_time", "steps", "distance", "max_dcm_error", "rms_
 
 
 def cmd_run(args) -> int:
-    import json
-
-    from .plots import plot_run
-    from .sim import simulate
+    """Closed-loop run into a transactional folder (see wbc_dcm.outputs): every check first, then
+    the simulation under a SignalGuard, then the files, then the rename."""
+    from .outputs import RunFolder, SignalGuard
+    from .plan_export import preflight
 
     sc = _scenario(args)
     robot = _robot(sc)
-    if args.duration is not None and not (args.duration > 0):
-        raise ConfigError(f"--duration: must be > 0, got {args.duration}")
-    from .config import validate
+    _, duration = preflight(sc, robot, args.duration)
+    _check_viz_args(args)
+    folder = RunFolder(args.out or _default_run_dir(sc), force=args.force).prepare()
+    with SignalGuard() as guard:
+        try:
+            return _run_into(folder, guard, args, sc, robot, duration)
+        except BaseException as e:
+            guard.defer()
+            if folder.tmp is None:  # already committed or abandoned
+                raise
+            reason = guard.reason or (str(e).splitlines()[0] if isinstance(e, WbcError) and str(e)
+                                      else f"{type(e).__name__}: {e}")
+            where = folder.abandon(reason, {"scenario": sc.name, "robot": robot.name, "seed": sc.seed})
+            if guard.signum is not None:
+                print(f"wbc-dcm: {reason}; what the run had -> {where}/", file=sys.stderr)
+                return guard.exit_status
+            print(f"incomplete -> {where}/", file=sys.stderr)
+            raise
 
-    validate(sc, sole_size=robot.sole_size)
-    out = _run_dir(args, sc)
+
+def _run_into(folder, guard, args, sc, robot, duration: float) -> int:
+    from .plots import plot_run
+    from .sim import simulate
+
     on_frame, close = (None, lambda: None)
     if getattr(args, "viz", False) or getattr(args, "record", None) or getattr(args, "realtime", False):
         from .viz.commands import frame_sink
 
         on_frame, close = frame_sink(args, robot, sc)
     try:
-        res = simulate(sc, robot, duration=args.duration, progress=not args.quiet, on_frame=on_frame)
+        res = simulate(sc, robot, duration=duration, progress=not args.quiet, on_frame=on_frame)
     finally:
+        guard.defer()  # from here a first signal is recorded, not raised: each file is written whole
         close()
-    out.mkdir(parents=True, exist_ok=True)
-    np.savez(out / "log.npz", **res.log)
-    (out / "summary.json").write_text(json.dumps(res.summary, indent=2) + "\n")
-    plot_run(out / "plots.png", res.log, res.summary)
     s = res.summary
+    _save_npz(folder.file("log.npz"), res.log)
+    if guard.signum is None:
+        _save_plot(folder.file("plots.png"), plot_run, res.log, s)
     status = (f"FELL at {s['fall_time']:.2f} s: {s['fall_reason']}" if s["fell"]
               else f"STOPPED: {s['error']}" if s.get("error") else "upright")
     print(f"{sc.name} on {robot.name} (seed {sc.seed}): {status}")
@@ -162,40 +209,62 @@ def cmd_run(args) -> int:
     if s.get("push"):
         p = s["push"]
         print(f"  push                 {p['impulse']:.1f} N s on {p['body']} at {p['time']:.2f} s")
-    print(f"results -> {out}/ (log.npz, summary.json, plots.png)")
+    if guard.signum is not None:
+        at = s.get("stop_time")
+        reason = (f"{guard.reason} at t={at:.3f} s" if s.get("error") and at is not None
+                  else f"{guard.reason} while the results were written")
+        where = folder.abandon(reason, s)
+        print(f"wbc-dcm: {reason}; what the run had -> {where}/", file=sys.stderr)
+        return guard.exit_status
     if s.get("error"):
+        where = folder.abandon(s["error"], s)
+        print(f"incomplete -> {where}/ (log.npz, summary.json, plots.png)")
         print(f"wbc-dcm: error: {s['error']}", file=sys.stderr)
         return 2
+    write_json(folder.file("summary.json"), s)
+    out = folder.commit()
+    note = "" if out == folder.target else f"; {folder.target} holds an earlier run"
+    print(f"results -> {out}/ (log.npz, summary.json, plots.png){note}")
+    if guard.signum is not None:  # came after the last file: the run is whole
+        print(f"wbc-dcm: {guard.reason} after the results were written", file=sys.stderr)
+        return guard.exit_status
     return 0
+
+
+def _check_viz_args(args) -> None:
+    """The viewer's options (host, port, --record file) checked before any work."""
+    if getattr(args, "viz", False) or getattr(args, "record", None) or getattr(args, "realtime", False):
+        from .viz.commands import check_args
+
+        check_args(args)
 
 
 def cmd_ik(args) -> int:
     from .kinematic_walk import run_ik
+    from .plan_export import preflight
 
     sc = _scenario(args)
     robot = _robot(sc)
-    from .config import validate
-
-    validate(sc, sole_size=robot.sole_size)
+    preflight(sc, robot)
+    out = check_file_target(args.out, "--out")
+    plot = _plot_target(args.plot)
     res = run_ik(sc, robot)
-    out = Path(args.out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    np.savez(out, **res)
+    _save_npz(out, res)
     ce, le, re = (float(np.max(res[k])) for k in ("com_error", "left_foot_error", "right_foot_error"))
     print(f"ik {sc.name} on {robot.name}: {len(res['t'])} ticks, max CoM error {1e3 * ce:.3f} mm, "
           f"max foot error {1e3 * max(le, re):.3f} mm -> {out}")
-    if args.plot:
+    if plot:
         from .plots import plot_ik
 
-        plot_ik(args.plot, res)
-        print(f"plot -> {args.plot}")
+        _save_plot(plot, plot_ik, res)
+        print(f"plot -> {plot}")
     return 0
 
 
 def cmd_robots(args) -> int:
     from .robot import robots_report
 
-    print(robots_report())
+    print(robots_report([args.robot] if args.robot is not None else None))
     return 0
 
 
@@ -220,8 +289,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--plot", help="also draw the plan into this image (png)")
     p.add_argument("--dt", type=float, default=0.005, help="sampling period of the export, s (default 0.005)")
 
-    _subcommand(sub, "robots", cmd_robots, help="list and validate the shipped robots",
-                description="List the robots (DoF, mass, leg segments, CoM height) and validate each robot.toml.")
+    p = _subcommand(sub, "robots", cmd_robots, help="list and validate the shipped robots (or one robot.toml)",
+                    description="List the robots (DoF, mass, leg segments, CoM height) and validate each robot.toml; "
+                    "with --robot, only that one.",
+                    epilog="examples:\n  wbc-dcm robots\n  wbc-dcm robots --robot path/to/robot.toml")
+    p.add_argument("--robot", help="validate and list only this robot (name, folder or robot.toml)")
 
     p = _subcommand(
         sub, "run", cmd_run,
@@ -233,7 +305,9 @@ def build_parser() -> argparse.ArgumentParser:
     )
     _add_scenario_args(p, positional=True)
     p.add_argument("--duration", type=float, help="simulated seconds (default: the whole scenario)")
-    p.add_argument("--out", "-o", help="output folder (default runs/<scenario>-<time>)")
+    p.add_argument("--out", "-o", help="output folder (default runs/<scenario>-<time>); if it holds a run "
+                   "already, the results go to OUT-1, OUT-2 ... (printed)")
+    p.add_argument("--force", action="store_true", help="replace the run in --out (once this one is complete)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
     try:
         from .viz.commands import add_run_viz_args
@@ -257,16 +331,33 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _register_bench(sub) -> None:
+def cmd_bench(args) -> int:
     from . import bench
+    from .config import check_number
 
+    if args.overrides or args.robot is not None or args.seed is not None:
+        _scenario(args)  # bad input is still named
+        raise ConfigError("bench: --set, --robot and --seed are not applied by the benchmarks yet "
+                          "(they time the shipped scenario on its robot)")
+    if not 1 <= args.repeat <= MAX_BENCH_REPEAT:
+        raise ConfigError(f"--repeat: must be in 1..{MAX_BENCH_REPEAT}, got {args.repeat}")
+    check_number("--duration", args.duration, 0.0, BENCH_MAX_DURATION, lo_open=True)
+    return bench.run(args)
+
+
+MAX_BENCH_REPEAT = 20  # fastest of N: 3 already tames the shared machine's 2x spread
+BENCH_MAX_DURATION = 60.0  # s of simulated loop per repeat: 10x the default 6 s
+
+
+def _register_bench(sub) -> None:
     p = _subcommand(
-        sub, "bench", bench.run,
+        sub, "bench", cmd_bench,
         help="print timing figures (us per call, real-time factors)",
         description="Timing figures of the planner and the closed loop. Printed, never asserted.",
         epilog="examples:\n  wbc-dcm bench\n  wbc-dcm bench --only plan --json",
     )
-    p.add_argument("--scenario", default="flat", help="scenario to time (default flat)")
+    _add_scenario_args(p, required=False)
+    p.set_defaults(scenario="flat")
     p.add_argument("--only", action="append", choices=["plan", "stack", "loop", "reference"], help="restrict to a part (repeatable)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--duration", type=float, default=6.0, help="simulated seconds of the loop benchmark (default 6)")
@@ -274,14 +365,29 @@ def _register_bench(sub) -> None:
                    help="runs of the loop and the reference; the fastest is reported (default 3: a shared machine's spread)")
 
 
+MAX_WORKERS = 64  # processes of a study: each runs one simulation on one core
+
+
 def cmd_study(args) -> int:
     import json
 
     from . import studies
 
-    out = Path(args.out)
+    if args.workers is not None and not 1 <= args.workers <= MAX_WORKERS:
+        raise ConfigError(f"--workers: must be in 1..{MAX_WORKERS}, got {args.workers}")
+    if args.name != "push-map" and (args.overrides or args.robot is not None):
+        raise ConfigError(f"study {args.name}: --set and --robot apply to push-map only (this study fixes its runs)")
+    if args.robot is not None:
+        from .robot import load_robot
+
+        load_robot(args.robot)  # a bad robot named before the many runs start
+    if args.overrides:
+        from .config import load_scenario
+
+        load_scenario("push", list(args.overrides))  # likewise each override
+    out = check_file_target(Path(args.out) / f"{args.name}.json", "--out")
     if args.name == "push-map":
-        data = studies.push_map(args.robot or "biped12", workers=args.workers)
+        data = studies.push_map(args.robot or "biped12", workers=args.workers, overrides=tuple(args.overrides))
         print(f"push map on {data['robot']} ({data['runs']} runs): largest impulse (N s) recovered with every smaller one")
         print(f"{'dir':>4} {'phase':>5} {'adapt':>6} {'fixed':>6} {'LIPM 0-step':>11} {'LIPM 1-step':>11}")
         for r in data["table"]:
@@ -307,8 +413,8 @@ def cmd_study(args) -> int:
         for r in data["rows"]:
             print(f"seed {r['seed']} adaptation {str(r['step_adaptation']):5s}: fell {r['fell']} steps {r['steps']} "
                   f"distance {r['distance']:.2f} m max DCM error {r['max_dcm_error']:.3f} m")
-    studies.write(out, args.name, data)
-    print(f"-> {out / (args.name + '.json')}")
+    write_json(out, data)
+    print(f"-> {out}")
     return 0
 
 
@@ -321,8 +427,10 @@ def _register_study(sub) -> None:
     )
     p.add_argument("name", choices=["push-map", "ekf", "mpc", "terrain"])
     p.add_argument("--robot", help="robot (push-map only; default biped12)")
+    p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a dotted scenario key in every run (push-map only; repeatable)")
     p.add_argument("--out", default="runs/studies", help="folder for the JSON result (default runs/studies)")
-    p.add_argument("--workers", type=int, help="parallel processes (default: one per core)")
+    p.add_argument("--workers", type=int, help=f"parallel processes, 1..{MAX_WORKERS} (default: one per core)")
 
 
 def _register_replay(sub) -> None:

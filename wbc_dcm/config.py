@@ -30,6 +30,15 @@ from .errors import ConfigError
 from .resources import data_dir
 
 
+# ---- limits that keep every run's memory and time bounded (checked before any work) ----------
+# Simulated seconds of one run: the log grows by ~0.3 MB a simulated second (measured: peak RSS 185
+# MB at 2 s, 188 MB at 12 s), so 600 s stays well under 1 GB; 30x the shipped 20 s scenarios.
+MAX_RUN_DURATION = 600.0
+MAX_TERRAIN_SPAN = 100.0  # m, size and origin of a terrain: far beyond any walk of MAX_RUN_DURATION
+MAX_BODY_REACH = 2.0  # m, a push point in its body's frame: beyond any humanoid's link
+MAX_PUSH_FORCE = 1e6  # N a component: 10 kN s in 10 ms, 100x more than any push is recovered from
+
+
 def _f(default, lo=None, hi=None, *, lo_open=False, doc=""):
     """Field with a numeric range checked at load time."""
     return field(default=default, metadata={"lo": lo, "hi": hi, "lo_open": lo_open, "doc": doc})
@@ -86,7 +95,7 @@ class StepConfig:
     max_length: float = _f(0.35, 0.0, 1.0, lo_open=True, doc="m, largest forward/backward step")
     min_width: float = _f(0.13, 0.0, 1.0, doc="m, narrowest lateral foot distance (no crossing; > the sole width)")
     max_width: float = _f(0.40, 0.0, 1.5, lo_open=True, doc="m, widest lateral foot distance")
-    dead_band: tuple = _f((0.08, 0.04), doc="m (forward, lateral) DCM error ignored by adaptation")
+    dead_band: tuple = _f((0.08, 0.04), 0.0, 1.0, doc="m (forward, lateral) DCM error ignored by adaptation")
 
 
 @dataclass(frozen=True)
@@ -131,10 +140,10 @@ class PushConfig:
     enabled: bool = False
     body: str = field(default="right_hip_roll", metadata={
         "doc": "a body of the robot, or <left|right>_<leg joint kind> for the body that joint moves"})
-    point: tuple = (0.0, 0.0, 0.0)
-    time: float = _f(9.0, 0.0, 1e6, doc="s, start of the push")
+    point: tuple = _f((0.0, 0.0, 0.0), -MAX_BODY_REACH, MAX_BODY_REACH, doc="m, point of application in the body's frame")
+    time: float = _f(9.0, 0.0, MAX_RUN_DURATION, doc="s, start of the push (the whole push must lie inside the run)")
     duration: float = _f(0.01, 0.0, 10.0, lo_open=True, doc="s")
-    force: tuple = (0.0, 1500.0, 0.0)
+    force: tuple = _f((0.0, 1500.0, 0.0), -MAX_PUSH_FORCE, MAX_PUSH_FORCE, doc="N, world frame")
 
 
 @dataclass(frozen=True)
@@ -145,8 +154,8 @@ class TerrainConfig:
     amplitude: float = _f(0.05, 0.0, 0.5, doc="m, heights span [-amplitude, +amplitude]")
     correlation: float = _f(0.4, 0.01, 10.0, doc="m, correlation length of the roughness")
     cell: float = _f(0.02, 0.001, 1.0, lo_open=True, doc="m, heightfield cell size")
-    size: tuple = (3.6, 1.0)
-    origin: tuple = (-0.6, -0.5)
+    size: tuple = _f((3.6, 1.0), 0.0, MAX_TERRAIN_SPAN, doc="m (x, y) of a random terrain (its grid: size / cell + 1 points a side)")
+    origin: tuple = _f((-0.6, -0.5), -MAX_TERRAIN_SPAN, MAX_TERRAIN_SPAN, doc="m, world x, y of the grid's first point")
     flat_radius: float = _f(0.3, 0.0, 10.0, doc="m, flat patch under the start stance")
     file: str = ""
     known: bool = True
@@ -167,7 +176,7 @@ class Scenario:
     description: str = ""
     robot: str = "biped12"
     seed: int = _f(0, 0, 2**32 - 1)
-    duration: float = _f(0.0, 0.0, 1e5, doc="s of simulated time; 0: the whole plan")
+    duration: float = _f(0.0, 0.0, MAX_RUN_DURATION, doc="s of simulated time; 0: the whole plan")
     gait: GaitConfig = field(default_factory=GaitConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
@@ -181,51 +190,84 @@ class Scenario:
 # loading and validation
 
 
+SHOWN_CHARS = 40  # a value in an error message is cut to this many characters (the line stays one line)
+
+
+def short_repr(value: Any) -> str:
+    """``repr`` of a user's value for a one-line message: numbers in short form, long values cut."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) > 10**15:
+        text = f"{float(value):.3e}" if abs(value) < 10**308 else f"an integer of {len(str(abs(value)))} digits"
+    else:
+        text = repr(value)
+    text = " ".join(text.split())
+    return text if len(text) <= SHOWN_CHARS else text[: SHOWN_CHARS - 3] + "..."
+
+
 def _check_value(key: str, value: Any, ftype: Any, meta: dict, default: Any) -> Any:
     if ftype is bool:
         if not isinstance(value, bool):
-            raise ConfigError(f"{key}: expected true or false, got {value!r}")
+            raise ConfigError(f"{key}: expected true or false, got {short_repr(value)}")
         return value
     if ftype in (int, float):
         if isinstance(value, bool) or not isinstance(value, (int, float)):
-            raise ConfigError(f"{key}: expected a number, got {value!r}")
-        if ftype is int and not (isinstance(value, int) or float(value).is_integer()):
-            raise ConfigError(f"{key}: expected an integer, got {value!r}")
-        value = ftype(value)
-        if not math.isfinite(value):
-            raise ConfigError(f"{key}: must be finite, got {value!r}")
+            raise ConfigError(f"{key}: expected a number, got {short_repr(value)}")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise ConfigError(f"{key}: must be finite, got {short_repr(value)}")
+        if ftype is int and not (isinstance(value, int) or value.is_integer()):
+            raise ConfigError(f"{key}: expected an integer, got {short_repr(value)}")
         lo, hi = meta.get("lo"), meta.get("hi")
+        # compared before any conversion: a 300-digit TOML integer is neither turned into a float
+        # (OverflowError) nor printed whole
         if lo is not None and (value < lo or (meta.get("lo_open") and value == lo)):
             op = ">" if meta.get("lo_open") else ">="
-            raise ConfigError(f"{key}: must be {op} {lo}, got {value!r}")
+            raise ConfigError(f"{key}: must be {op} {lo}, got {short_repr(value)}")
         if hi is not None and value > hi:
-            raise ConfigError(f"{key}: must be <= {hi}, got {value!r}")
+            raise ConfigError(f"{key}: must be <= {hi}, got {short_repr(value)}")
+        try:
+            value = ftype(value)
+        except OverflowError:
+            raise ConfigError(f"{key}: must be finite, got {short_repr(value)}") from None
+        if not math.isfinite(value):
+            raise ConfigError(f"{key}: must be finite, got {short_repr(value)}")
         return value
     if ftype is str:
         if not isinstance(value, str):
-            raise ConfigError(f"{key}: expected a string, got {value!r}")
+            raise ConfigError(f"{key}: expected a string, got {short_repr(value)}")
         choices = meta.get("choices")
         if choices and value not in choices:
-            raise ConfigError(f"{key}: must be one of {', '.join(choices)}, got {value!r}")
+            raise ConfigError(f"{key}: must be one of {', '.join(choices)}, got {short_repr(value)}")
         return value
     if ftype is tuple:
         if not isinstance(value, (list, tuple)):
-            raise ConfigError(f"{key}: expected a list of {len(default)} numbers, got {value!r}")
+            raise ConfigError(f"{key}: expected a list of {len(default)} numbers, got {short_repr(value)}")
         if len(value) != len(default):
             raise ConfigError(f"{key}: expected {len(default)} numbers, got {len(value)}")
         out = []
         for v in value:
-            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
-                raise ConfigError(f"{key}: expected finite numbers, got {value!r}")
+            try:
+                ok = not isinstance(v, bool) and isinstance(v, (int, float)) and math.isfinite(v)
+            except OverflowError:  # an integer beyond any float
+                ok = False
+            if not ok:
+                raise ConfigError(f"{key}: expected finite numbers, got {short_repr(value)}")
             out.append(float(v))
+        lo, hi = meta.get("lo"), meta.get("hi")
+        if (lo is not None and min(out) < lo) or (hi is not None and max(out) > hi):
+            raise ConfigError(f"{key}: each number must be in [{lo}, {hi}], got {short_repr(value)}")
         return tuple(out)
     raise TypeError(f"unsupported field type {ftype} for {key}")
+
+
+def check_number(key: str, value: Any, lo: float | None = None, hi: float | None = None, lo_open: bool = False) -> float:
+    """A finite number in [lo, hi] (``(lo, hi]`` with ``lo_open``) for a command-line option ``key``,
+    checked like a scenario field: ConfigError naming ``key`` otherwise."""
+    return _check_value(key, value, float, {"lo": lo, "hi": hi, "lo_open": lo_open}, None)
 
 
 def build(cls: type, data: dict, prefix: str = "") -> Any:
     """Build the dataclass ``cls`` from a dict, rejecting unknown keys, wrong types and bad ranges."""
     if not isinstance(data, dict):
-        raise ConfigError(f"{prefix.rstrip('.') or 'scenario'}: expected a table, got {data!r}")
+        raise ConfigError(f"{prefix.rstrip('.') or 'scenario'}: expected a table, got {short_repr(data)}")
     hints = typing.get_type_hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
     unknown = sorted(set(data) - set(fields))
@@ -260,6 +302,8 @@ def parse_override(text: str) -> tuple[list[str], Any]:
         value = tomllib.loads(f"v = {raw.strip()}")["v"]
     except tomllib.TOMLDecodeError:
         value = raw.strip()
+    except RecursionError:
+        raise ConfigError(f"--set {key}: value nested too deeply") from None
     return key.split("."), value
 
 
@@ -298,9 +342,13 @@ def load_scenario(name_or_path: str, overrides: list[str] | None = None) -> Scen
     """Load, override and validate a scenario (see module docstring)."""
     path = find_scenario(name_or_path)
     try:
-        data = tomllib.loads(path.read_text())
-    except tomllib.TOMLDecodeError as e:
-        raise ConfigError(f"scenario file {path}: invalid TOML: {e}") from None
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"scenario file {path}: not UTF-8 text (byte {e.start}); TOML files are UTF-8") from None
+    except OSError as e:
+        raise ConfigError(f"scenario file {path}: cannot read: {e.strerror}") from None
+    except (tomllib.TOMLDecodeError, RecursionError) as e:
+        raise ConfigError(f"scenario file {path}: invalid TOML: {e or 'nested too deeply'}") from None
     data = apply_overrides(data, overrides or [])
     data.setdefault("name", path.stem)
     robot = data.get("robot", Scenario.robot)
@@ -329,9 +377,15 @@ def _multiple(x: float, unit: float) -> bool:
     return x >= unit and math.isclose(x / unit, round(x / unit), abs_tol=1e-9)
 
 
-def validate(sc: Scenario, sole_size: tuple[float, float] | None = None) -> None:
-    """Cross-field checks; ``sole_size`` (length, width) of the robot enables the foot checks."""
+def validate(sc: Scenario, sole_size: tuple[float, float] | None = None, com_height: float | None = None) -> None:
+    """Cross-field checks; ``sole_size`` (length, width) of the robot enables the foot checks,
+    ``com_height`` (m, the robot's nominal) the check of the LIPM height the plan will use."""
     g = sc.gait
+    if com_height is not None and g.com_height == 0:
+        hi = _meta(GaitConfig, "com_height")["hi"]
+        if not (isinstance(com_height, (int, float)) and 0 < com_height <= hi):
+            raise ConfigError(f"robot com_height: the LIPM height must be in (0, {hi}] m (gait.com_height's range), "
+                              f"got {short_repr(com_height)}")
     if g.step_duration * (1 - g.double_support_ratio) < 0.1:
         raise ConfigError("gait.double_support_ratio: leaves less than 0.1 s of single support")
     if g.initial_double_support < g.double_support_ratio * g.step_duration * (1 - g.double_support_split):
@@ -347,14 +401,42 @@ def validate(sc: Scenario, sole_size: tuple[float, float] | None = None) -> None
         raise ConfigError("controller.step.min_duration: larger than controller.step.max_duration")
     if st.min_width > st.max_width:
         raise ConfigError("controller.step.min_width: larger than controller.step.max_width")
-    if sc.terrain.kind == "file" and not sc.terrain.file:
-        raise ConfigError("terrain.file: required when terrain.kind = \"file\"")
+    from .terrain import check_config
+
+    check_config(sc.terrain)
     if sole_size is not None:
         length, width = sole_size
         if g.step_width < width:
             raise ConfigError(
                 f"gait.step_width: {g.step_width} m is smaller than the foot width {width} m (the soles would overlap)"
             )
+
+
+def run_duration(sc: Scenario, plan_end: float, duration: float | None = None) -> float:
+    """The simulated seconds of a run (``duration`` given, else the scenario's, else the plan's end
+    ``plan_end`` plus ``gait.final_settle``), checked: at least one controller tick, at most
+    :data:`MAX_RUN_DURATION`, and any push wholly inside it. ConfigError naming the key."""
+    if duration is not None:
+        key = "--duration"
+        T = check_number(key, duration, 0.0, MAX_RUN_DURATION, lo_open=True)
+    elif sc.duration > 0:
+        key, T = "duration", sc.duration
+    else:
+        key, T = "gait.n_steps", plan_end + sc.gait.final_settle
+        if T > MAX_RUN_DURATION:
+            raise ConfigError(f"gait.n_steps: the plan lasts {T:.0f} s, more than a run's {MAX_RUN_DURATION:.0f} s "
+                              "(fewer steps, or set duration)")
+    tick = sc.controller.tick
+    if T < tick:
+        raise ConfigError(f"{key}: {T!r} s is shorter than one controller tick ({tick} s)")
+    p = sc.push
+    if p.enabled and p.time + p.duration > T + 1e-9:
+        raise ConfigError(f"push.time: the push ({p.time} s + {p.duration} s) ends after the run ({T:.3f} s)")
+    return T
+
+
+def _meta(cls: type, name: str) -> dict:
+    return dict(next(f for f in dataclasses.fields(cls) if f.name == name).metadata)
 
 
 def to_dict(sc: Scenario) -> dict:

@@ -14,10 +14,20 @@ from __future__ import annotations
 
 import numpy as np
 
-from .config import Scenario, validate
+import math
+
+from .config import Scenario, check_number, run_duration, validate
 from .dcm_planner import DcmPlan, plan_from_gait
+from .errors import ConfigError
 from .footsteps import GaitPlan, plan_footsteps
 from .lipm import omega as lipm_omega
+
+# Sampling period of the export (s): from a tenth of the physics step to a second (coarser than any
+# step's double support says nothing of the plan).
+DT_RANGE = (1e-4, 1.0)
+# Samples of one export: 1e6 (a 5000 s plan at the default 5 ms) peaked at 0.5 GB and took 4.5 s
+# (measured), so more is refused before any work.
+MAX_SAMPLES = 1_000_000
 
 
 def com_height(sc: Scenario, robot) -> float:
@@ -27,7 +37,7 @@ def com_height(sc: Scenario, robot) -> float:
 
 def make_plan(sc: Scenario, robot) -> tuple[GaitPlan, DcmPlan]:
     """Footsteps and DCM reference of a scenario for a robot (``RobotSpec``)."""
-    validate(sc, sole_size=robot.sole_size)
+    validate(sc, sole_size=robot.sole_size, com_height=robot.com_height)
     gait = plan_footsteps(sc.gait, sole_size=robot.sole_size)
     return gait, plan_from_gait(gait, lipm_omega(com_height(sc, robot)))
 
@@ -40,8 +50,13 @@ def footstep_array(gait: GaitPlan) -> np.ndarray:
 
 def export(sc: Scenario, robot, dt: float = 0.005) -> dict:
     """Arrays of the plan on a uniform grid of period ``dt`` from 0 to the end of the settle."""
+    check_number("--dt", dt, *DT_RANGE)
     gait, plan = make_plan(sc, robot)
     t_end = plan.t_end + sc.gait.final_settle
+    n = math.floor(t_end / dt + 0.5) + 1
+    if n > MAX_SAMPLES:
+        raise ConfigError(f"--dt: {dt} s samples the {t_end:.0f} s plan {n} times, more than {MAX_SAMPLES} "
+                          "(a longer --dt, or fewer steps)")
     t = np.arange(0.0, t_end + 0.5 * dt, dt)
     xi, xid = plan.dcm(t)
     c, cv = plan.com(t)
@@ -65,3 +80,18 @@ def export(sc: Scenario, robot, dt: float = 0.005) -> dict:
         ),
         "sole_size": np.array(robot.sole_size),
     }
+
+
+def preflight(sc: Scenario, robot, duration: float | None = None) -> tuple[GaitPlan, float]:
+    """Every check of a closed-loop or kinematic run that needs no simulation, before any work:
+    the scenario against the robot, the plan, the run's length and push (``config.run_duration``)
+    and the terrain (loaded, bounded, covering the planned soles). Returns the plan's footsteps
+    and the run's simulated seconds; raises ConfigError naming the key."""
+    from .terrain import check_covers, make_terrain
+
+    gait, plan = make_plan(sc, robot)
+    T = run_duration(sc, plan.t_end, duration)
+    terrain = make_terrain(sc.terrain, sc.seed)
+    if terrain is not None:
+        check_covers(terrain, footstep_array(gait), robot.sole_size)
+    return gait, T

@@ -72,6 +72,13 @@ def plot_run(path: str | Path, log: dict, summary: dict, compare: dict | None = 
     """
     plt = _plt()
     t = log["t"]
+    if len(t) == 0:  # stopped before its first tick: nothing to draw but why
+        fig = plt.figure(figsize=(8, 2))
+        fig.text(0.5, 0.5, f"{summary.get('scenario', '')}: no samples ({summary.get('error') or 'zero duration'})",
+                 ha="center", va="center")
+        fig.savefig(path, dpi=100)
+        plt.close(fig)
+        return
     fig, axes = plt.subplots(3, 3, figsize=(16, 11))
     title = (f"{summary.get('scenario', '')} on {summary.get('robot', '')}: {summary.get('steps', 0)} steps, "
              f"{summary.get('distance', 0):.2f} m, max DCM error {100 * summary.get('max_dcm_error', 0):.1f} cm"

@@ -32,6 +32,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .config import short_repr
 from .errors import ConfigError
 from .resources import data_dir
 
@@ -41,6 +42,21 @@ ACTUATOR_KEYS = ("kp", "kv", "force_limit", "armature", "damping")
 _TOP_KEYS = {"name", "urdf", "mesh_dir", "com_height", "sole_size", "legs", "frames", "locked", "standing", "actuators",
              "controller", "mujoco"}
 CONES = ("pyramidal", "elliptic")
+FRAME_TABLE_KEYS = ("parent", "xyz", "rpy")
+# Ranges of the position servos' settings (robot.toml [actuators]): gains that make a physical servo
+# on MuJoCo's 1 ms implicit step. kp > 0 (kp = -3000 pushed the joints away from their targets and
+# fell at 0.51 s); 1e5 N m/rad is 33x the shipped 3000; kv, damping up to 1e4 N m s/rad (100x);
+# force_limit up to 1e5 N m (250x Talos's 400); armature up to 10 kg m^2 (200x the shipped 0.05).
+ACTUATOR_RANGES = {  # key: (lo, hi, lo excluded)
+    "kp": (0.0, 1e5, True),
+    "kv": (0.0, 1e4, False),
+    "force_limit": (0.0, 1e5, True),
+    "armature": (0.0, 10.0, False),
+    "damping": (0.0, 1e4, False),
+}
+# A URDF link's mass (kg): finite and within [0, 1000] (1000 kg is 6x Talos's whole body, a link
+# beyond it is a unit error); the whole body must weigh more than nothing.
+MAX_LINK_MASS = 1000.0
 
 
 @dataclass(frozen=True)
@@ -112,14 +128,18 @@ def _fail(toml: Path, key: str, why: str) -> ConfigError:
 
 
 def _num(toml, key, value) -> float:
-    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
-        raise _fail(toml, key, f"must be a finite number, got {value!r}")
+    try:
+        ok = not isinstance(value, bool) and isinstance(value, (int, float)) and math.isfinite(value)
+    except OverflowError:  # an integer beyond any float
+        ok = False
+    if not ok:
+        raise _fail(toml, key, f"must be a finite number, got {short_repr(value)}")
     return float(value)
 
 
 def _vec(toml, key, value, n) -> tuple[float, ...]:
     if not isinstance(value, list) or len(value) != n:
-        raise _fail(toml, key, f"must be a list of {n} numbers, got {value!r}")
+        raise _fail(toml, key, f"must be a list of {n} numbers, got {short_repr(value)}")
     return tuple(_num(toml, key, v) for v in value)
 
 
@@ -127,6 +147,25 @@ def _table(toml, key, value) -> dict:
     if not isinstance(value, dict):
         raise _fail(toml, key, f"must be a table, got {type(value).__name__}")
     return value
+
+
+def _only(toml, key, tab: dict, allowed) -> None:
+    """ConfigError naming the first key of ``tab`` not in ``allowed``."""
+    unknown = sorted(set(tab) - set(allowed))
+    if unknown:
+        raise _fail(toml, f"{key}.{unknown[0]}", f"unknown key (allowed: {', '.join(allowed)})")
+
+
+def _read_toml(toml: Path) -> dict:
+    """A robot.toml's table; ConfigError naming the file if it is unreadable, not UTF-8 or not TOML."""
+    try:
+        return tomllib.loads(toml.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{toml}: not UTF-8 text (byte {e.start}); TOML files are UTF-8") from None
+    except OSError as e:
+        raise ConfigError(f"{toml}: cannot read: {e.strerror}") from None
+    except (tomllib.TOMLDecodeError, RecursionError) as e:
+        raise ConfigError(f"{toml}: not valid TOML: {e or 'nested too deeply'}") from None
 
 
 def package_data_dir(package: str) -> Path:
@@ -144,6 +183,8 @@ def package_data_dir(package: str) -> Path:
 
 
 def _find_toml(name_or_path: str | Path) -> Path:
+    if not str(name_or_path).strip():
+        raise ConfigError(f"robot: empty name (known: {', '.join(list_robots())}, or a path to a robot.toml)")
     p = Path(name_or_path)
     shipped = data_dir("robots") / str(name_or_path) / "robot.toml"
     bare_name = not isinstance(name_or_path, Path) and p.suffix != ".toml" and len(p.parts) == 1
@@ -167,10 +208,43 @@ def _parse_urdf(toml: Path, path: Path) -> ET.Element:
         raise _fail(toml, "urdf", f"cannot read URDF {path}: {e}") from None
 
 
-def _urdf_limits(j: ET.Element) -> JointLimits:
+def _urdf_number(toml: Path, urdf: Path, where: str, text) -> float:
+    """A finite number of a URDF attribute; ConfigError naming the file and element otherwise."""
+    try:
+        v = float(text)
+    except (TypeError, ValueError):
+        v = math.nan
+    if not math.isfinite(v):
+        raise _fail(toml, "urdf", f"{urdf.name}: {where} must be a finite number, got {text!r}")
+    return v
+
+
+def _urdf_limits(toml: Path, urdf: Path, j: ET.Element) -> JointLimits:
     lim = j.find("limit")
-    get = (lambda k, d: float(lim.get(k, d))) if lim is not None else (lambda k, d: float(d))
-    return JointLimits(get("lower", -math.pi), get("upper", math.pi), get("velocity", 10.0), get("effort", 0.0))
+    name = j.get("name")
+
+    def get(k, d):
+        return _urdf_number(toml, urdf, f"joint {name!r} limit {k}", lim.get(k, d)) if lim is not None else float(d)
+
+    out = JointLimits(get("lower", -math.pi), get("upper", math.pi), get("velocity", 10.0), get("effort", 0.0))
+    if out.lower > out.upper:
+        raise _fail(toml, "urdf", f"{urdf.name}: joint {name!r} has lower limit {out.lower} > upper {out.upper}")
+    return out
+
+
+def _check_masses(toml: Path, urdf: Path, root: ET.Element) -> None:
+    """Every link mass of the URDF finite and in [0, MAX_LINK_MASS] kg, their sum positive."""
+    total = 0.0
+    for link in root.findall("link"):
+        m = link.find("inertial/mass")
+        if m is None:
+            continue
+        v = _urdf_number(toml, urdf, f"link {link.get('name')!r} mass", m.get("value"))
+        if not 0.0 <= v <= MAX_LINK_MASS:
+            raise _fail(toml, "urdf", f"{urdf.name}: link {link.get('name')!r} mass {v} kg outside [0, {MAX_LINK_MASS}]")
+        total += v
+    if not total > 0:
+        raise _fail(toml, "urdf", f"{urdf.name}: the links weigh nothing (no positive <inertial><mass>)")
 
 
 def load_robot(name_or_path: str | Path) -> RobotSpec:
@@ -179,16 +253,13 @@ def load_robot(name_or_path: str | Path) -> RobotSpec:
     Raises :class:`ConfigError` with one line naming the file and the key at fault.
     """
     toml = _find_toml(name_or_path)
-    try:
-        raw = tomllib.loads(toml.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise ConfigError(f"{toml}: not valid TOML: {e}") from None
+    raw = _read_toml(toml)
     unknown = set(raw) - _TOP_KEYS
     if unknown:
         raise _fail(toml, sorted(unknown)[0], f"unknown key (allowed: {', '.join(sorted(_TOP_KEYS))})")
     name = raw.get("name", toml.parent.name)
     if not isinstance(name, str) or not name:
-        raise _fail(toml, "name", f"must be a non-empty string, got {name!r}")
+        raise _fail(toml, "name", f"must be a non-empty string, got {short_repr(name)}")
 
     # URDF and mesh folder
     u = raw.get("urdf")
@@ -201,28 +272,30 @@ def load_robot(name_or_path: str | Path) -> RobotSpec:
             raise _fail(toml, "urdf.package", str(e)) from None
         urdf_path, default_mesh = share / u["path"], share.parent
     else:
-        raise _fail(toml, "urdf", f'must be a path or {{package = "...", path = "..."}}, got {u!r}')
+        raise _fail(toml, "urdf", f'must be a path or {{package = "...", path = "..."}}, got {short_repr(u)}')
     if not urdf_path.is_file():
         raise _fail(toml, "urdf", f"URDF {urdf_path} not found")
     md = raw.get("mesh_dir")
     if md is not None and not isinstance(md, str):
-        raise _fail(toml, "mesh_dir", f"must be a path string, got {md!r}")
+        raise _fail(toml, "mesh_dir", f"must be a path string, got {short_repr(md)}")
     mesh_dir = (toml.parent / md).resolve() if md is not None else (default_mesh or urdf_path.parent)
     if not mesh_dir.is_dir():
         raise _fail(toml, "mesh_dir", f"folder {mesh_dir} not found")
 
     root = _parse_urdf(toml, urdf_path)
+    _check_masses(toml, urdf_path, root)
     links = {e.get("name") for e in root.findall("link")}
     joints = {e.get("name"): e for e in root.findall("joint")}
     movable = {n for n, e in joints.items() if e.get("type") not in ("fixed", "floating", "planar")}
 
     # legs
     legs = _table(toml, "legs", raw.get("legs"))
+    _only(toml, "legs", legs, ("left", "right"))
     leg_joints: list[str] = []
     for side in ("left", "right"):
         names = legs.get(side)
         if not isinstance(names, list) or len(names) != 6 or not all(isinstance(n, str) for n in names):
-            raise _fail(toml, f"legs.{side}", f"must list 6 joint names ({', '.join(KINDS)}), got {names!r}")
+            raise _fail(toml, f"legs.{side}", f"must list 6 joint names ({', '.join(KINDS)}), got {short_repr(names)}")
         for n in names:
             if n not in movable:
                 raise _fail(toml, f"legs.{side}", f"joint {n!r} is not a movable joint of {urdf_path.name}")
@@ -243,6 +316,7 @@ def load_robot(name_or_path: str | Path) -> RobotSpec:
 
     # frames
     ftab = _table(toml, "frames", raw.get("frames"))
+    _only(toml, "frames", ftab, FRAME_KEYS)
     frames = {}
     for key in FRAME_KEYS:
         f = ftab.get(key)
@@ -252,11 +326,12 @@ def load_robot(name_or_path: str | Path) -> RobotSpec:
         if isinstance(f, str):
             parent, xyz, rpy = f, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)
         elif isinstance(f, dict) and isinstance(f.get("parent"), str):
+            _only(toml, where, f, FRAME_TABLE_KEYS)
             parent = f["parent"]
             xyz = _vec(toml, where + ".xyz", f.get("xyz", [0, 0, 0]), 3)
             rpy = _vec(toml, where + ".rpy", f.get("rpy", [0, 0, 0]), 3)
         else:
-            raise _fail(toml, where, f"must be a link name or a table with 'parent', got {f!r}")
+            raise _fail(toml, where, f"must be a link name or a table with 'parent', got {short_repr(f)}")
         if parent not in links:
             raise _fail(toml, where, f"link {parent!r} not found in {urdf_path.name}")
         added = parent != key or xyz != (0.0, 0.0, 0.0) or rpy != (0.0, 0.0, 0.0)
@@ -271,7 +346,7 @@ def load_robot(name_or_path: str | Path) -> RobotSpec:
     if not com_height > 0:
         raise _fail(toml, "com_height", f"must be positive, got {com_height}")
 
-    limits = {n: _urdf_limits(joints[n]) for n in leg_joints}
+    limits = {n: _urdf_limits(toml, urdf_path, joints[n]) for n in leg_joints}
     standing = {n: 0.0 for n in leg_joints}
     for n, a in _table(toml, "standing", raw.get("standing", {})).items():
         if n not in standing:
@@ -293,7 +368,7 @@ def _mujoco_options(toml: Path, raw: dict) -> tuple[str, float]:
             raise _fail(toml, f"mujoco.{k}", "unknown key (allowed: cone, impratio)")
     cone = tab.get("cone", "pyramidal")
     if cone not in CONES:
-        raise _fail(toml, "mujoco.cone", f"must be one of {', '.join(CONES)}, got {cone!r}")
+        raise _fail(toml, "mujoco.cone", f"must be one of {', '.join(CONES)}, got {short_repr(cone)}")
     imp = _num(toml, "mujoco.impratio", tab.get("impratio", 1.0))
     if not imp >= 1.0:
         raise _fail(toml, "mujoco.impratio", f"must be >= 1, got {imp}")
@@ -321,12 +396,16 @@ def robot_controller_defaults(name_or_path: str | Path) -> dict:
     :func:`wbc_dcm.config.load_scenario` puts them under the scenario's own values:
     ``ControllerConfig`` defaults < robot.toml ``[controller]`` < scenario file < ``--set``.
     """
-    toml = _find_toml(name_or_path)
-    try:
-        raw = tomllib.loads(toml.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise ConfigError(f"{toml}: not valid TOML: {e}") from None
-    return _controller_table(toml, raw)
+    return _controller_table(_find_toml(name_or_path), _read_toml(_find_toml(name_or_path)))
+
+
+def _gain(toml, where: str, key: str, value) -> float:
+    """A servo setting checked against :data:`ACTUATOR_RANGES`."""
+    v = _num(toml, where, value)
+    lo, hi, lo_open = ACTUATOR_RANGES[key]
+    if v < lo or (lo_open and v == lo) or v > hi:
+        raise _fail(toml, where, f"must be in {'(' if lo_open else '['}{lo:g}, {hi:g}], got {v:g}")
+    return v
 
 
 def _actuators(toml, tab, leg_joints, limits) -> dict[str, ActuatorSpec]:
@@ -334,7 +413,7 @@ def _actuators(toml, tab, leg_joints, limits) -> dict[str, ActuatorSpec]:
     base = {"kp": 3000.0, "kv": 100.0, "armature": 0.0, "damping": 0.0}
     for k, v in tab.items():
         if k in ACTUATOR_KEYS:
-            base[k] = _num(toml, f"actuators.{k}", v)
+            base[k] = _gain(toml, f"actuators.{k}", k, v)
         elif k not in ("kind", "joint"):
             raise _fail(toml, f"actuators.{k}", f"unknown key (allowed: {', '.join(ACTUATOR_KEYS)}, kind, joint)")
     kinds = _table(toml, "actuators.kind", tab.get("kind", {}))
@@ -352,10 +431,12 @@ def _actuators(toml, tab, leg_joints, limits) -> dict[str, ActuatorSpec]:
             for k, v in _table(toml, where, t).items():
                 if k not in ACTUATOR_KEYS:
                     raise _fail(toml, f"{where}.{k}", f"unknown key (allowed: {', '.join(ACTUATOR_KEYS)})")
-                vals[k] = _num(toml, f"{where}.{k}", v)
-        vals.setdefault("force_limit", limits[n].effort)
-        if not vals["force_limit"] > 0:
-            raise _fail(toml, f"actuators.joint.{n}.force_limit", "must be positive (the URDF has no effort limit)")
+                vals[k] = _gain(toml, f"{where}.{k}", k, v)
+        if "force_limit" not in vals:
+            if not limits[n].effort > 0:
+                raise _fail(toml, f"actuators.joint.{n}.force_limit", "must be positive (the URDF has no effort limit)")
+            vals["force_limit"] = _gain(toml, f"actuators.joint.{n}.force_limit (the URDF effort)", "force_limit",
+                                        limits[n].effort)
         out[n] = ActuatorSpec(**vals)
     return out
 
@@ -555,8 +636,8 @@ def compliance_estimate(spec: RobotSpec, mass: float, g: float = 9.81) -> float:
     return w2 / (servo - w2)
 
 
-def robots_report() -> str:
-    """Table of the shipped robots: name, DoF, mass, thigh/shank, nominal and standing CoM height,
+def robots_report(robots: list | None = None) -> str:
+    """Table of the shipped robots (or of ``robots``: names or paths): name, DoF, mass, thigh/shank, nominal and standing CoM height,
     the compliance feedforward the robot runs with beside its pendulum estimate
     (:func:`compliance_estimate`), and the plant's friction cone / impratio.
 
@@ -568,8 +649,9 @@ def robots_report() -> str:
 
     rows = [("robot", "DoF", "mass kg", "thigh m", "shank m", "com_height m", "standing CoM m", "compliance_ff",
              "pendulum k", "contact")]
-    for name in list_robots():
-        spec = load_robot(name)
+    for which in robots or list_robots():
+        spec = load_robot(which)
+        name = spec.name
         model = pin_model(spec)
         thigh, shank = leg_lengths(spec, model)
         mass = pin.computeTotalMass(model)

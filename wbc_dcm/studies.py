@@ -39,8 +39,13 @@ def _run_one(job: tuple) -> dict:
 
 
 def run_parallel(jobs: list[tuple], workers: int | None = None) -> list[dict]:
-    """Summaries of ``(scenario, overrides, robot)`` jobs, in order, on ``workers`` processes."""
-    workers = workers or max(1, min(len(jobs), os.cpu_count() or 1))
+    """Summaries of ``(scenario, overrides, robot)`` jobs, in order, on ``workers`` processes (at
+    most one per job; default one per core)."""
+    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
+        from .errors import ConfigError
+
+        raise ConfigError(f"--workers: must be a whole number >= 1, got {workers!r}")
+    workers = max(1, min(len(jobs), workers or os.cpu_count() or 1))
     if workers == 1:
         return [_run_one(j) for j in jobs]
     with ProcessPoolExecutor(workers, max_tasks_per_child=1) as ex:

@@ -21,6 +21,24 @@ import numpy as np
 
 from .errors import ConfigError
 
+# ---- limits of a terrain (checked before any work: see check_config, load_terrain_file, check_covers)
+# Grid points (random or file): 1e6 points (1000 x 1000, e.g. 20 m x 20 m at 2 cm) are 8 MB of
+# float64 heights, and MuJoCo's heightfield of them builds in well under a second.
+MAX_POINTS = 1_000_000
+# Work of smoothing a random terrain, (padded grid points) x (kernel taps): the shipped terrain's is
+# 6.5e6 (0.05 s), a 20 m x 5 m one at 2 cm 7e7 (0.13 s, measured), so 3e8 stays under a second.
+MAX_SMOOTHING_WORK = 3e8
+# |height| of any grid point (m): a metre is beyond a leg length (biped12's 0.78 m CoM height), so
+# no gait here can walk a grid that exceeds it; 1e6 m heights stood the robot inside the ground.
+MAX_HEIGHT = 1.0
+# The soles of the start stance stand at z = 0 (the plant settles the robot there): the ground
+# under them must be within this of 0 m, else the robot starts inside or above the ground.
+START_TOLERANCE = 0.005
+# Margin (m) around each planned sole the grid must cover: step adaptation moves a footstep by a
+# few cm within a step's time (measured 4-9 cm in the push tests), and the plant has no ground
+# beyond the grid.
+COVER_MARGIN = 0.10
+
 
 @dataclass
 class Terrain:
@@ -68,6 +86,32 @@ class Terrain:
         return float(np.degrees(np.arctan(np.hypot(gx, gy)).max()))
 
 
+def random_grid(size: tuple[float, float], cell: float, correlation: float) -> tuple[int, int, int]:
+    """Grid points (nx, ny) of a random terrain and the padding (points a side) of its smoothing
+    kernel, which spans 3 correlation lengths either way."""
+    return int(round(size[0] / cell)) + 1, int(round(size[1] / cell)) + 1, int(math.ceil(3 * correlation / cell))
+
+
+def check_config(cfg) -> None:
+    """Bounds of a scenario's ``[terrain]`` table that keep the random grid's memory and smoothing
+    time bounded (:data:`MAX_POINTS`, :data:`MAX_SMOOTHING_WORK`); ConfigError naming the key."""
+    if cfg.kind == "file" and not cfg.file:
+        raise ConfigError("terrain.file: required when terrain.kind = \"file\"")
+    if cfg.kind != "random":
+        return
+    nx, ny, pad = random_grid(cfg.size, cfg.cell, cfg.correlation)
+    if min(nx, ny) < 2:
+        raise ConfigError(f"terrain.size: {list(cfg.size)} m is less than one cell ({cfg.cell} m) a side")
+    if nx * ny > MAX_POINTS:
+        raise ConfigError(f"terrain.size: {list(cfg.size)} m at terrain.cell = {cfg.cell} m is {nx} x {ny} points, "
+                          f"more than {MAX_POINTS}")
+    work = (nx + 2 * pad) * (ny + 2 * pad) * (2 * pad + 1)
+    if work > MAX_SMOOTHING_WORK:
+        raise ConfigError(f"terrain.correlation: {cfg.correlation} m is {pad} cells of {cfg.cell} m; smoothing "
+                          f"{nx} x {ny} points with it costs {work:.1e} > {MAX_SMOOTHING_WORK:.0e} (a larger cell or a "
+                          "shorter correlation)")
+
+
 def random_terrain(
     rng: np.random.Generator,
     amplitude: float,
@@ -81,9 +125,7 @@ def random_terrain(
 ) -> Terrain:
     """Seeded rough ground, flat near ``flat_center``; heights span exactly [-amplitude, +amplitude]
     over the walked band (``walk_halfwidth`` either side of the start's y) and stay within it elsewhere."""
-    nx = int(round(size[0] / cell)) + 1
-    ny = int(round(size[1] / cell)) + 1
-    pad = int(math.ceil(3 * correlation / cell))
+    nx, ny, pad = random_grid(size, cell, correlation)
     noise = rng.standard_normal((ny + 2 * pad, nx + 2 * pad))
     # kernel std = correlation / 1.2: the height autocorrelation is still 0.7 at one correlation
     # length, and slopes stay near the ~8 degrees of a step-scale +-5 cm ground (measured 8-10 deg)
@@ -109,17 +151,63 @@ def random_terrain(
 
 
 def load_terrain_file(path: str, cell: float, origin: tuple[float, float]) -> Terrain:
-    """A height grid from a ``.npy`` array (ny, nx) in m, with its cell size and origin."""
+    """A height grid from a ``.npy`` array (ny, nx) in m, with its cell size and origin.
+
+    Checked before the heights are read (the header only): one real-valued 2-D array of at most
+    :data:`MAX_POINTS` points; then every height finite and within :data:`MAX_HEIGHT`."""
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"terrain.file: {path} not found")
     try:
-        h = np.load(p)
+        h = np.load(p, mmap_mode="r", allow_pickle=False)
     except Exception as e:  # noqa: BLE001 - report any unreadable file as a config error
-        raise ConfigError(f"terrain.file: cannot read {path}: {e}") from None
-    if h.ndim != 2 or min(h.shape) < 2 or not np.all(np.isfinite(h)):
-        raise ConfigError(f"terrain.file: {path} must hold a finite 2-D array of heights, got shape {h.shape}")
-    return Terrain(h.astype(float), float(cell), (float(origin[0]), float(origin[1])))
+        why = " ".join(str(e).split())[:120]
+        raise ConfigError(f"terrain.file: cannot read {path} as a .npy array ({type(e).__name__}: {why})") from None
+    if not isinstance(h, np.ndarray):  # an .npz archive
+        h.close()
+        raise ConfigError(f"terrain.file: {path} is an archive; save one array with numpy.save")
+    if h.dtype.kind not in "iuf":
+        raise ConfigError(f"terrain.file: {path} must hold real numbers (heights in m), got dtype {h.dtype}")
+    if h.ndim != 2 or min(h.shape) < 2:
+        raise ConfigError(f"terrain.file: {path} must hold a 2-D grid (rows along y) of at least 2 x 2 heights, "
+                          f"got shape {h.shape}")
+    if h.size > MAX_POINTS:
+        raise ConfigError(f"terrain.file: {path} has {h.shape[0]} x {h.shape[1]} points, more than {MAX_POINTS}")
+    h = np.array(h, dtype=float)  # read (and leave the memory map)
+    bad = ~np.isfinite(h)
+    if bad.any():
+        i, j = np.argwhere(bad)[0]
+        raise ConfigError(f"terrain.file: {path} holds {int(bad.sum())} non-finite heights (the first at row {i}, "
+                          f"column {j})")
+    if np.abs(h).max() > MAX_HEIGHT:
+        i, j = np.unravel_index(np.argmax(np.abs(h)), h.shape)
+        raise ConfigError(f"terrain.file: {path} has a height of {h[i, j]:.3g} m (row {i}, column {j}); heights must "
+                          f"be within +-{MAX_HEIGHT} m")
+    return Terrain(h, float(cell), (float(origin[0]), float(origin[1])))
+
+
+def check_covers(terrain: Terrain, footsteps, sole_size: tuple[float, float], margin: float = COVER_MARGIN,
+                 start: int = 2) -> None:
+    """ConfigError unless the grid covers every planned sole (``footsteps`` rows: side, x, y, z, yaw,
+    ...) grown by ``margin`` on every side, and the ground under the first ``start`` soles (the standing start,
+    at z = 0) is within :data:`START_TOLERANCE` of 0."""
+    from .lipm import foot_corners
+
+    x0, x1, y0, y1 = terrain.extent
+    L, W = sole_size
+    fs = np.asarray(footsteps, float).reshape(-1, 7)
+    for k, f in enumerate(fs):
+        pts = foot_corners(f[1:3], f[4], L + 2 * margin, W + 2 * margin)
+        if pts[:, 0].min() < x0 or pts[:, 0].max() > x1 or pts[:, 1].min() < y0 or pts[:, 1].max() > y1:
+            raise ConfigError(
+                f"terrain: the grid (x {x0:.2f}..{x1:.2f} m, y {y0:.2f}..{y1:.2f} m) does not cover footstep {k} at "
+                f"({f[1]:.2f}, {f[2]:.2f}) m with its {margin} m margin (terrain.size / terrain.origin, or fewer steps)")
+    for k, f in enumerate(fs[:start]):
+        pts = foot_corners(f[1:3], f[4], L, W)
+        z = terrain.height_at(pts[:, 0], pts[:, 1])
+        if np.abs(z).max() > START_TOLERANCE:
+            raise ConfigError(f"terrain: the ground under start footstep {k} is {float(z[np.argmax(np.abs(z))]):.3f} m "
+                              f"high; the robot starts on z = 0 (within {START_TOLERANCE} m)")
 
 
 def make_terrain(cfg, seed: int) -> Terrain | None:
