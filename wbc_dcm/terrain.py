@@ -150,6 +150,12 @@ def random_terrain(
     return Terrain(h, cell, (float(origin[0]), float(origin[1])))
 
 
+def _read_header(f, version: tuple[int, int]):
+    """(shape, fortran_order, dtype) of an open .npy file after its magic string (numpy's public readers)."""
+    read = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+    return read(f)
+
+
 def load_terrain_file(path: str, cell: float, origin: tuple[float, float]) -> Terrain:
     """A height grid from a ``.npy`` array (ny, nx) in m, with its cell size and origin.
 
@@ -158,22 +164,26 @@ def load_terrain_file(path: str, cell: float, origin: tuple[float, float]) -> Te
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"terrain.file: {path} not found")
-    try:
-        h = np.load(p, mmap_mode="r", allow_pickle=False)
+    try:  # the header alone first: dtype and shape are checked before any height is read
+        with open(p, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            shape, _, dtype = _read_header(f, version)
     except Exception as e:  # noqa: BLE001 - report any unreadable file as a config error
         why = " ".join(str(e).split())[:120]
         raise ConfigError(f"terrain.file: cannot read {path} as a .npy array ({type(e).__name__}: {why})") from None
-    if not isinstance(h, np.ndarray):  # an .npz archive
-        h.close()
-        raise ConfigError(f"terrain.file: {path} is an archive; save one array with numpy.save")
-    if h.dtype.kind not in "iuf":
-        raise ConfigError(f"terrain.file: {path} must hold real numbers (heights in m), got dtype {h.dtype}")
-    if h.ndim != 2 or min(h.shape) < 2:
+    if dtype.kind not in "iuf":
+        raise ConfigError(f"terrain.file: {path} must hold real numbers (heights in m), got dtype {dtype}")
+    if len(shape) != 2 or min(shape) < 2:
         raise ConfigError(f"terrain.file: {path} must hold a 2-D grid (rows along y) of at least 2 x 2 heights, "
-                          f"got shape {h.shape}")
-    if h.size > MAX_POINTS:
-        raise ConfigError(f"terrain.file: {path} has {h.shape[0]} x {h.shape[1]} points, more than {MAX_POINTS}")
-    h = np.array(h, dtype=float)  # read (and leave the memory map)
+                          f"got shape {shape}")
+    if shape[0] * shape[1] > MAX_POINTS:
+        raise ConfigError(f"terrain.file: {path} has {shape[0]} x {shape[1]} points, more than {MAX_POINTS}")
+    try:
+        h = np.load(p, allow_pickle=False)
+    except Exception as e:  # noqa: BLE001 - e.g. a file shorter than its header says
+        why = " ".join(str(e).split())[:120]
+        raise ConfigError(f"terrain.file: cannot read {path} ({type(e).__name__}: {why})") from None
+    h = h.astype(float)
     bad = ~np.isfinite(h)
     if bad.any():
         i, j = np.argwhere(bad)[0]
