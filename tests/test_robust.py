@@ -178,3 +178,77 @@ def test_outward_push_on_the_stance_side_needs_the_capped_step_width(biped):
     assert s["adaptations"] > 0
     s = simulate(load_scenario("push", run + ["controller.step.max_width=0.4"]), biped).summary
     assert s["fell"] and 10.5 < s["fall_time"] < 12.5
+
+
+def _header_only_npy(path, shape, dtype="<f8"):
+    """A .npy whose header claims ``shape`` but holds no data (a huge grid without the disk space)."""
+    with open(path, "wb") as f:
+        np.lib.format.write_array_header_1_0(f, {"descr": dtype, "fortran_order": False, "shape": shape})
+
+
+def _npz_named_npy(path):
+    with open(path, "wb") as f:  # (savez appends .npz to a name, not to an open file)
+        np.savez(f, h=FLAT_120x300)
+
+
+FLAT_120x300 = np.zeros((60, 200))  # 1.2 m x 4 m at 2 cm from (-0.6, -0.5): covers the 22-step flat walk
+
+
+@pytest.mark.parametrize("make, words", [
+    (lambda p: np.save(p, np.array([["a", "b"], ["c", "d"]])), "real numbers"),
+    (lambda p: np.save(p, np.zeros((60, 200), dtype=[("a", "f8"), ("b", "i4")])), "real numbers"),
+    (lambda p: np.save(p, FLAT_120x300 + 1j), "got dtype complex128"),
+    (lambda p: np.save(p, np.zeros((60, 200), dtype=bool)), "real numbers"),
+    (lambda p: np.save(p, np.zeros(5)), "2-D grid"),
+    (lambda p: np.save(p, np.zeros((2, 2))), "does not cover footstep 0"),
+    (lambda p: np.save(p, FLAT_120x300[:, :100]), "does not cover footstep"),
+    (lambda p: np.save(p, np.full((60, 200), 1e6)), "height of 1e+06 m"),
+    (lambda p: np.save(p, np.where(np.arange(200) == 150, np.nan, FLAT_120x300)), "non-finite heights"),
+    (lambda p: np.save(p, FLAT_120x300 + 0.05), "ground under start footstep 0 is 0.050 m"),
+    (lambda p: _header_only_npy(p, (20000, 20000)), "20000 x 20000 points, more than 1000000"),
+    (lambda p: _npz_named_npy(p), "cannot read"),
+    (lambda p: p.write_bytes(b"not numpy"), "cannot read"),
+])
+def test_terrain_file_is_checked_before_any_work(biped, tmp_path, make, words):
+    """Every bad grid is one ConfigError naming it, from the preflight of a run (no simulation);
+    the NaN grid's message names the heights, not the shape."""
+    from wbc_dcm.errors import ConfigError
+    from wbc_dcm.plan_export import preflight
+
+    p = tmp_path / "ground.npy"
+    make(p)
+    sc = load_scenario("flat", ['terrain.kind="file"', f'terrain.file="{p}"', "terrain.cell=0.02",
+                                "terrain.origin=[-0.6, -0.5]"])
+    with pytest.raises(ConfigError, match="terrain") as e:
+        preflight(sc, biped)
+    assert words in str(e.value) and "\n" not in str(e.value)
+
+
+def test_terrain_file_that_covers_the_walk_passes(biped, tmp_path):
+    from wbc_dcm.plan_export import preflight
+    from wbc_dcm.terrain import COVER_MARGIN, check_covers
+
+    p = tmp_path / "ground.npy"
+    np.save(p, FLAT_120x300)
+    sc = load_scenario("flat", ['terrain.kind="file"', f'terrain.file="{p}"'])
+    gait, duration = preflight(sc, biped)
+    assert duration == pytest.approx(gait.t_end + sc.gait.final_settle)
+    # the last footstep's sole front edge plus the margin against the grid's end at x = 3.38 m
+    last = max(f.position[0] for f in gait.footsteps)
+    assert last + 0.5 * biped.sole_size[0] + COVER_MARGIN < -0.6 + 199 * 0.02
+    short = Terrain(FLAT_120x300[:, : int((last + 0.5 * biped.sole_size[0] + 0.6) / 0.02)], 0.02, (-0.6, -0.5))
+    from wbc_dcm.errors import ConfigError
+    from wbc_dcm.plan_export import footstep_array
+
+    with pytest.raises(ConfigError, match="does not cover footstep"):
+        check_covers(short, footstep_array(gait), biped.sole_size)
+
+
+def test_plots_of_a_run_stopped_before_its_first_tick(biped, tmp_path):
+    """plot_run draws a figure saying why when the log has no samples (was an IndexError)."""
+    from wbc_dcm.plots import plot_run
+
+    res = simulate(load_scenario("flat"), biped, duration=1e-9)
+    assert len(res.log["t"]) == 0
+    plot_run(tmp_path / "p.png", res.log, res.summary)
+    assert (tmp_path / "p.png").read_bytes()[:4] == b"\x89PNG"
