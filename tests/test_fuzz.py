@@ -253,9 +253,9 @@ def replay_logs(draw) -> dict:
             log.pop(key, None)
         elif action == "empty":
             log[key] = np.zeros((0,) + np.shape(log.get(key, np.zeros(0)))[1:])
-        elif action == "nan" and key in log and np.asarray(log[key]).dtype.kind == "f":
+        elif action == "nan" and key in log and log[key].dtype.kind == "f" and log[key].size:
             a = np.array(log[key], dtype=float)
-            a.flat[draw(st.integers(0, max(a.size - 1, 0)))] = np.nan if a.size else 0.0
+            a.flat[draw(st.integers(0, a.size - 1))] = np.nan
             log[key] = a
         else:
             side = st.sampled_from([K, K - 1, 0, 1, 2, 3, 7])

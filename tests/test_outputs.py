@@ -236,3 +236,20 @@ def test_two_runs_at_once_into_one_folder_do_not_mix(tmp_path):
         assert (folder / "plots.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
         scenarios.add(s["scenario"])
     assert scenarios == {"flat", "push"} and _hidden(tmp_path) == []
+
+
+def test_a_signalled_process_that_does_not_stop_is_ended():
+    """The first signal arms faulthandler's C watchdog: a process that keeps running after it
+    (here a busy loop; in life a native call that never returns) ends after STOP_GRACE s."""
+    code = ("import os, signal, time\n"
+            "from wbc_dcm import outputs\n"
+            "outputs.STOP_GRACE = 0.5\n"
+            "with outputs.SignalGuard() as g:\n"
+            "    g.defer()\n"
+            "    os.kill(os.getpid(), signal.SIGTERM)\n"
+            "    t = time.monotonic()\n"
+            "    while time.monotonic() - t < 60: pass\n")
+    t0 = time.monotonic()
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 1 and "Timeout" in r.stderr, r.stderr
+    assert time.monotonic() - t0 < 30

@@ -211,7 +211,7 @@ def _run_into(folder, guard, args, sc, robot, duration: float) -> int:
         print(f"  push                 {p['impulse']:.1f} N s on {p['body']} at {p['time']:.2f} s")
     if guard.signum is not None:
         at = s.get("stop_time")
-        reason = (f"{guard.reason} at t={at:.3f} s" if s.get("error") and at is not None
+        reason = (f"{guard.reason} at t={at:.3f} s" if guard.during_work and at is not None
                   else f"{guard.reason} while the results were written")
         where = folder.abandon(reason, s)
         print(f"wbc-dcm: {reason}; what the run had -> {where}/", file=sys.stderr)

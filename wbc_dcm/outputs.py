@@ -23,13 +23,17 @@ run's own name.
 :class:`SignalGuard` turns SIGTERM, SIGINT and SIGHUP into :class:`Interrupted` (a
 :class:`~wbc_dcm.errors.WbcError`): raised at once while the simulation runs (its loop stops on a
 ``WbcError`` and hands back the partial log), only recorded while results are written (a second
-signal then stops the writing too; files already written stay whole).
+signal then stops the writing too; files already written stay whole). Python runs a signal handler
+between bytecodes only, so a native call that never returns would make the signal ineffective: the
+first signal therefore also arms :data:`STOP_GRACE` seconds of ``faulthandler``'s C watchdog, which
+prints where the process was stuck and ends it (exit status 1) if it has not stopped by then.
 """
 
 from __future__ import annotations
 
 import contextlib
 import errno
+import faulthandler
 import json
 import os
 import shutil
@@ -40,6 +44,9 @@ from pathlib import Path
 
 from .errors import ConfigError, WbcError
 
+# s a signalled run has to stop and write what it had before the watchdog ends it: writing a 600 s
+# run's log and plots takes a few seconds; only a call stuck in native code needs the watchdog
+STOP_GRACE = 30.0
 MAX_SUFFIX = 1000  # NAME-1 ... NAME-999: more runs of one name than anyone keeps by hand
 INCOMPLETE = ".incomplete"
 TMP_MARK = ".tmp-"
@@ -212,6 +219,7 @@ class SignalGuard:
     def __init__(self):
         self.signum: int | None = None
         self.deferred = False
+        self.during_work = False  # the first signal came before defer(): it stopped the work
         self._old: dict = {}
 
     def __enter__(self) -> "SignalGuard":
@@ -224,12 +232,16 @@ class SignalGuard:
         for s, old in self._old.items():
             signal.signal(s, old)
         self._old = {}
+        if self.signum is not None:
+            faulthandler.cancel_dump_traceback_later()
         return False
 
     def _handler(self, signum, frame):
         first = self.signum is None
         if first:
             self.signum = signum
+            self.during_work = not self.deferred
+            faulthandler.dump_traceback_later(STOP_GRACE, exit=True)  # a C thread: runs without the GIL
         if not (first and self.deferred):
             raise Interrupted(signum)
 
