@@ -36,7 +36,7 @@ def _hidden(parent):
 def _write_run(target, text, force=False):
     f = RunFolder(target, force=force).prepare()
     assert f.tmp.parent == target.parent and f.tmp.name.startswith(f".{target.name}.tmp-")
-    (f.file("a.txt")).write_text(text)
+    (f.file("log.npz")).write_text(text)
     return f
 
 
@@ -45,10 +45,15 @@ def test_commit_never_overwrites_and_names_the_new_folder(tmp_path):
     assert _write_run(target, "first").commit() == target
     second = _write_run(target, "second")
     assert second.commit() == tmp_path / "prev-1"
-    assert (target / "a.txt").read_text() == "first" and (tmp_path / "prev-1" / "a.txt").read_text() == "second"
+    assert (target / "log.npz").read_text() == "first" and (tmp_path / "prev-1" / "log.npz").read_text() == "second"
     assert _write_run(target, "forced", force=True).commit() == target
-    assert (target / "a.txt").read_text() == "forced"
+    assert (target / "log.npz").read_text() == "forced"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["prev", "prev-1"]  # the replaced run's copy is gone
+    (tmp_path / "home").mkdir()
+    (tmp_path / "home" / "notes.txt").write_text("mine")
+    with pytest.raises(ConfigError, match="--force: .*home is not a run folder .*notes.txt"):
+        RunFolder(tmp_path / "home", force=True).prepare()
+    assert (tmp_path / "home" / "notes.txt").read_text() == "mine"
 
 
 def test_runs_committing_at_once_each_get_a_whole_folder(tmp_path):
@@ -70,7 +75,7 @@ def test_runs_committing_at_once_each_get_a_whole_folder(tmp_path):
         t.join()
     assert len(set(got.values())) == 8
     for i, where in got.items():
-        assert _tree(where) == {"a.txt": f"run {i}".encode()}
+        assert _tree(where) == {"log.npz": f"run {i}".encode()}
     assert _hidden(tmp_path) == []
 
 
@@ -81,7 +86,7 @@ def test_abandon_keeps_what_the_run_had_with_the_reason(tmp_path):
     assert where == tmp_path / "r.incomplete"
     s = json.loads((where / "summary.json").read_text())
     assert s == {"scenario": "flat", "incomplete": True, "reason": "interrupted by SIGTERM"}
-    assert (where / "a.txt").read_text() == "partial"
+    assert (where / "log.npz").read_text() == "partial"
     assert _write_run(target, "again").abandon("error") == tmp_path / "r.incomplete-1"
     assert not target.exists()
 

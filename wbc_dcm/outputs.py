@@ -12,7 +12,8 @@ A run folder (``wbc-dcm run --out NAME``) goes through :class:`RunFolder`:
   a non-empty folder fails instead of replacing it, so an existing run is never overwritten, and of
   two runs aimed at one ``NAME`` exactly one gets it; the other takes the first free ``NAME-1``,
   ``NAME-2`` ... (chosen by the same atomic rename, not by looking first) and says so. With
-  ``force`` the old ``NAME`` is first renamed aside, then deleted once the new one is in place.
+  ``force`` the old ``NAME`` is first renamed aside, then deleted once the new one is in place;
+  only a folder that holds nothing but a run's files (:data:`RUN_FILES`) is ever replaced.
 - :meth:`RunFolder.abandon` is for a run stopped by a signal or an error: what it had goes to
   ``NAME.incomplete`` (or ``NAME.incomplete-1`` ...) with a ``summary.json`` that says
   ``"incomplete": true`` and why.
@@ -49,6 +50,8 @@ from .errors import ConfigError, WbcError
 STOP_GRACE = 30.0
 MAX_SUFFIX = 1000  # NAME-1 ... NAME-999: more runs of one name than anyone keeps by hand
 INCOMPLETE = ".incomplete"
+# what a run folder may hold for --force to replace it: a run's files and the replay written beside them
+RUN_FILES = frozenset({"log.npz", "summary.json", "plots.png", "replay.html"})
 TMP_MARK = ".tmp-"
 # rename(2) onto a non-empty folder fails with ENOTEMPTY (Linux) or EEXIST (POSIX allows either);
 # onto a file, ENOTDIR: each means "that name is taken", try the next
@@ -147,6 +150,8 @@ class RunFolder:
             raise ConfigError(f"{self.what}: expected a folder name, got {str(t)!r}")
         if t.exists() and not t.is_dir():
             raise ConfigError(f"{self.what}: {t} is a file, not a folder")
+        if self.force:
+            self._check_replaceable()
         _creatable_dir(t.parent, self.what)
         try:
             self.tmp = Path(tempfile.mkdtemp(dir=t.parent, prefix=f".{t.name}{TMP_MARK}"))
@@ -154,6 +159,15 @@ class RunFolder:
         except OSError as e:
             raise ConfigError(f"{self.what}: cannot write in {t.parent}: {_why(e)}") from None
         return self
+
+    def _check_replaceable(self) -> None:
+        """--force replaces a run, never a folder of anything else (``--out ~ --force``)."""
+        if not self.target.is_dir():
+            return
+        other = sorted(p.name for p in self.target.iterdir() if p.name not in RUN_FILES or not p.is_file())
+        if other:
+            raise ConfigError(f"--force: {self.target} is not a run folder (it holds {other[0]!r}"
+                              f"{f' and {len(other) - 1} more' if len(other) > 1 else ''}); not replacing it")
 
     def file(self, name: str) -> Path:
         """Path of ``name`` inside the temporary folder."""
@@ -163,6 +177,7 @@ class RunFolder:
         """Rename the temporary folder to the target (or a free ``target-k``); returns the name."""
         aside = None
         if self.force and self.target.is_dir():
+            self._check_replaceable()
             aside = Path(tempfile.mkdtemp(dir=self.target.parent, prefix=f".{self.target.name}.old-"))
             try:
                 os.rename(self.target, aside / "run")
@@ -241,7 +256,8 @@ class SignalGuard:
         if first:
             self.signum = signum
             self.during_work = not self.deferred
-            faulthandler.dump_traceback_later(STOP_GRACE, exit=True)  # a C thread: runs without the GIL
+            # a C thread, which runs without the GIL; writes to fd 2 (sys.stderr may be no file)
+            faulthandler.dump_traceback_later(STOP_GRACE, exit=True, file=2)
         if not (first and self.deferred):
             raise Interrupted(signum)
 
