@@ -2,6 +2,9 @@
 
 Any :class:`~wbc_dcm.errors.WbcError` (bad scenario, unknown key, unknown robot, infeasible gait,
 solver failure) ends the command with exit status 2 and one line on stderr, never a traceback.
+Inputs and output paths are checked before any work (``plan_export.preflight``, ``outputs``); a
+run's folder is written transactionally (:mod:`wbc_dcm.outputs`): a run stopped by a signal exits
+128 + the signal number, its partial results in ``NAME.incomplete/``.
 """
 
 from __future__ import annotations
