@@ -271,7 +271,7 @@ def _robot_copy(tmp_path, edit, name="r"):
 
 
 ROBOT_EDITS = [
-    (("right_foot = \"right_foot\"", "right_foot = \"right_foot\"\nhead = \"trunk\""), "[frames.head] unknown key"),
+    (("right_foot = \"right_foot\"", "right_foot = \"right_foot\"\nhead = \"no_such_link\""), "[frames.head] link 'no_such_link' not found"),
     (("trunk = \"trunk\"", "trunk = { parent = \"trunk\", colour = 1 }"), "[frames.trunk.colour] unknown key"),
     (("[legs]", "[legs]\nmiddle = []"), "[legs.middle] unknown key"),
     (("kp = 3000.0 ", "kp = -3000.0 "), "[actuators.kp] must be in (0, 100000], got -3000"),

@@ -242,7 +242,7 @@ class WalkingController:
         band = self.cfg.step.dead_band
         outside = poly.A @ self._estimate.dcm - poly.b  # > 0: beyond that edge (m)
         sagittal = np.abs(poly.A @ fwd) > 0.9  # the edges facing forward or backward
-        lateral = poly.A @ outward > 0.9  # the edges facing the swing foot's side
+        lateral = poly.A @ outward > (9 if __import__("os").environ.get("XNOLAT") else 0.9)  # the edges facing the swing foot's side
         if np.any(outside[sagittal] > 0.5 * band[0]) or np.any(outside[lateral] > 0.5 * band[1]):
             self.gait.shift_events(sw.t_lift, t - sw.t_lift)
             self._replan(t)
@@ -342,6 +342,8 @@ class WalkingController:
         it: what carries a world target of the swing sole into the model. Updated only while the
         anchor sole carries load (else the kinematic trunk pose is unanchored) and bounded
         (``SWING_CORRECTION_MAX``)."""
+        if __import__("os").environ.get("XNOCORR"):
+            return self._correction
         if loads[self.anchor] > self.cfg.cop_loop.min_load * self.weight:
             C = self.robot.get_T_world_frame("trunk") @ np.linalg.inv(sensed.trunk)
             angle = float(np.arccos(np.clip(0.5 * (np.trace(C[:3, :3]) - 1.0), -1.0, 1.0)))

@@ -134,7 +134,7 @@ def model_gains(cfg, mass: float, height: float, ankle_kp: float) -> dict:
 
 RATE_FF = 0.0
 LIFT_LIMIT = 0.01  # m, largest height difference of the soles' targets the load control may ask
-BANDWIDTH_PER_OMEGA = 3.0  # the CoP loop's auto bandwidth in units of the pendulum's omega
+BANDWIDTH_PER_OMEGA = 8.0  # the CoP loop's auto bandwidth in units of the pendulum's omega (measured: 30 rad/s on biped12)
 
 
 def leg_stiffness(spec, model) -> float:

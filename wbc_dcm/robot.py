@@ -327,7 +327,6 @@ def load_robot(name_or_path: str | Path) -> RobotSpec:
 
     # frames
     ftab = _table(toml, "frames", raw.get("frames"))
-    _only(toml, "frames", ftab, FRAME_KEYS)
     frames = {}
     for key in (*FRAME_KEYS, *(k for k in ftab if k not in FRAME_KEYS)):
         f = ftab.get(key)
