@@ -1,18 +1,34 @@
-"""Tests of the DCM-MPC (wbc_dcm.mpc): dynamics, eq. 25, constraints, warm start, failures."""
+"""Tests of the DCM-MPC (wbc_dcm.mpc): dynamics, eq. 25, the constrained QP against its KKT
+conditions and against proxsuite, warm start, determinism, failures, and the bound timing state."""
 
 from __future__ import annotations
 
+import copy
+import dataclasses
+import pickle
 import warnings
 
 import numpy as np
 import pytest
+from proxsuite import proxqp
 
+from wbc_dcm import mpc_timing
 from wbc_dcm.errors import SolverError
-from wbc_dcm.mpc import DcmMpc, condensed_matrices, dcm_zoh, unconstrained_gain
+from wbc_dcm.lipm import convex_hull, halfspaces
+from wbc_dcm.mpc import (
+    DcmMpc,
+    MpcSolution,
+    condensed_matrices,
+    dcm_zoh,
+    dual_active_set,
+    pad_polygons,
+    unconstrained_gain,
+)
 
 OMEGA = float(np.sqrt(9.81 / 0.78))
 DT = 0.04
 N = 25
+SOLVERS = ("active_set", "proxsuite")
 
 
 def box(centre, half=(0.11, 0.06)):
@@ -27,9 +43,9 @@ def stage_boxes(centres):
     return np.stack([p[0] for p in pairs]), np.stack([p[1] for p in pairs])
 
 
-def consistent_reference(xi0, cop_ref):
+def consistent_reference(xi0, cop_ref, omega=OMEGA, dt=DT):
     """xi_ref_0..N generated from cop_ref by the exact ZOH dynamics."""
-    f, g = dcm_zoh(OMEGA, DT)
+    f, g = dcm_zoh(omega, dt)
     xi = np.empty((len(cop_ref) + 1, 2))
     xi[0] = xi0
     for k, p in enumerate(cop_ref):
@@ -44,6 +60,127 @@ def walking_cop(n=N, shift=0):
     return np.stack([0.05 * (k // 10), 0.07 * side], axis=1)
 
 
+# ----------------------------------------------------------------- an independent QP and its KKT check
+def cost_batch(Z, xi0, xi_ref, cop_ref, q, s, r, omega, dt, cop_prev=None):
+    """J of CoP sequences Z (K, n, 2) by stepping the ZOH dynamics (eq. 18): the cost as written in
+    the module docstring, computed without the condensed matrices."""
+    f, g = dcm_zoh(omega, dt)
+    xi = np.broadcast_to(np.asarray(xi0, dtype=float), Z[:, 0].shape)
+    j = np.zeros(len(Z))
+    for k in range(Z.shape[1]):
+        xi = f * xi + g * Z[:, k]
+        j += q * np.sum((xi - xi_ref[k]) ** 2, axis=1) + s * np.sum((Z[:, k] - cop_ref[k]) ** 2, axis=1)
+        if r > 0 and k > 0:
+            j += r * np.sum((Z[:, k] - Z[:, k - 1]) ** 2, axis=1)
+    if r > 0 and cop_prev is not None:
+        j += r * np.sum((Z[:, 0] - cop_prev) ** 2, axis=1)
+    return j
+
+
+def quadratic_form(cost, n):
+    """H (2n, 2n), g (2n,) and J(0) of a quadratic J(z) from its values (exact for a quadratic: the
+    polarisation identity on unit vectors, step 1)."""
+    d = 2 * n
+    eye = np.eye(d)
+    j0 = cost(np.zeros((1, d)))[0]
+    jp, jm = cost(eye), cost(-eye)
+    g = 0.5 * (jp - jm)
+    diag = jp + jm - 2.0 * j0
+    iu = np.triu_indices(d, 1)
+    pairs = eye[iu[0]] + eye[iu[1]]
+    jpair = cost(pairs)
+    H = np.diag(diag)
+    off = jpair - jp[iu[0]] - jp[iu[1]] + j0
+    H[iu] = off
+    H[(iu[1], iu[0])] = off
+    return H, g, j0
+
+
+def independent_qp(xi0, xi_ref, cop_ref, q, s, r, omega, dt, cop_prev=None):
+    """(H, g, J(0)) of the MPC's QP in z = [p0x, p0y, p1x, ...] from cost_batch."""
+    n = len(cop_ref)
+    xr = xi_ref[1:] if len(xi_ref) == n + 1 else xi_ref
+
+    def cost(zs):
+        return cost_batch(zs.reshape(len(zs), n, 2), xi0, xr, cop_ref, q, s, r, omega, dt, cop_prev)
+
+    return quadratic_form(cost, n)
+
+
+def constraint_matrix(A, b):
+    """Dense C (n m, 2n), u (n m,) of the stage polygons (C block diagonal)."""
+    n, m = A.shape[:2]
+    C = np.zeros((n * m, 2 * n))
+    for k in range(n):
+        C[k * m:(k + 1) * m, 2 * k:2 * k + 2] = A[k]
+    return C, b.ravel()
+
+
+def proxsuite_reference(H, g, C, u):
+    res = proxqp.dense.solve(H, g, None, None, C, np.full(len(u), -1e20), u, eps_abs=1e-11, eps_rel=0.0,
+                             max_iter=100000)
+    assert res.info.status == proxqp.QPSolverOutput.PROXQP_SOLVED
+    return np.asarray(res.x)
+
+
+def assert_kkt(H, g, C, u, z, tol=1e-9, certificate=None):
+    """Primal feasibility, complementarity, multipliers >= 0 and stationarity of z: the active rows
+    (slack within tol) carry the multipliers that best cancel the gradient (least squares), or the
+    multipliers of ``certificate`` (rows, lam) where the active rows are dependent (non-unique)."""
+    slack = C @ z - u
+    assert slack.max() <= tol, f"primal violation {slack.max():.2e}"
+    act = slack > -tol
+    grad = H @ z + g
+    scale = 1.0 + np.abs(g).max()
+    if certificate is not None:
+        rows, lam = certificate
+        assert act[rows].all()  # complementarity: multipliers only on rows at their bound
+        act = np.zeros(len(u), dtype=bool)
+        act[rows] = True
+    if act.any():
+        lam = np.linalg.lstsq(C[act].T, -grad, rcond=None)[0] if certificate is None else lam
+        assert lam.min() >= -1e-7 * scale, f"negative multiplier {lam.min():.2e}"
+        resid = grad + C[act].T @ lam
+    else:
+        resid = grad
+    assert np.abs(resid).max() <= 1e-7 * scale, f"stationarity residual {np.abs(resid).max():.2e}"
+    return int(act.sum())
+
+
+def mpc_stage_slack(A, b, cop):
+    return np.einsum("kmi,ki->km", A, cop) - b
+
+
+def random_polygons(rng, centres, max_rows=8):
+    """Random convex polygons (3-8 edges, 5-20 cm across) around each centre, padded with 0 p <= 1."""
+    A = np.zeros((len(centres), max_rows, 2))
+    b = np.ones((len(centres), max_rows))
+    for k, c in enumerate(centres):
+        while True:
+            ang = np.sort(rng.uniform(0, 2 * np.pi, rng.integers(3, max_rows + 1)))
+            rad = rng.uniform(0.05, 0.10, len(ang))
+            hull = convex_hull(c + np.stack([rad * np.cos(ang), rad * np.sin(ang)], axis=1))
+            if 3 <= len(hull) <= max_rows:
+                break
+        a, bb = halfspaces(hull)
+        A[k, : len(bb)], b[k, : len(bb)] = a, bb
+    return A, b
+
+
+def check_against_reference(mpc, args, cop_prev=None, tol=1e-9):
+    """Solve with mpc and check the result on the independent QP: KKT, proxsuite's optimum, J."""
+    xi0, xi_ref, cop_ref, A, b = args
+    sol = mpc.solve(xi0, xi_ref, cop_ref, A, b, cop_prev=cop_prev)
+    H, g, j0 = independent_qp(xi0, xi_ref, cop_ref, mpc.q, mpc.s, mpc.r_rate, mpc.omega, mpc.dt, cop_prev)
+    C, u = constraint_matrix(A, b)
+    z = sol.cop.ravel()
+    n_act = assert_kkt(H, g, C, u, z, tol)
+    np.testing.assert_allclose(z, proxsuite_reference(H, g, C, u), atol=2e-7)
+    assert sol.cost == pytest.approx(0.5 * z @ H @ z + g @ z + j0, rel=1e-9, abs=1e-12)
+    return sol, n_act
+
+
+# ----------------------------------------------------------------- dynamics and the unconstrained law
 def test_zoh_matches_exact_integration():
     rng = np.random.default_rng(1)
     xi0 = rng.normal(0.0, 0.05, 2)
@@ -78,49 +215,35 @@ def test_unconstrained_equals_eq25(q, s):
     xi_ref = consistent_reference(np.array([0.0, -0.05]), cop_ref)
     mpc = DcmMpc(OMEGA, DT, N, q=q, s=s)
     k = unconstrained_gain(OMEGA, DT, N, q, s)
+    far = stage_boxes(np.zeros((N, 2)))
+    A, b = far[0], far[1] + 10.0
     for _ in range(5):
         xi0 = xi_ref[0] + rng.normal(0.0, 0.03, 2)
         expected = cop_ref + k[:, None] * (xi0 - xi_ref[0])[None, :]
         np.testing.assert_allclose(mpc.unconstrained(xi0, xi_ref, cop_ref), expected, atol=1e-10)
-        # the QP (proxsuite, polygons far away) gives the same
-        far = stage_boxes(np.zeros((N, 2)))
-        A, b = far[0], far[1] + 10.0
-        mpc_qp = DcmMpc(OMEGA, DT, N, q=q, s=s, skip_qp_when_inactive=False)
-        sol = mpc_qp.solve(xi0, xi_ref, cop_ref, A, b)
-        assert sol.status == "PROXQP_SOLVED"
-        np.testing.assert_allclose(sol.cop, expected, atol=1e-5)
+        sol = mpc.solve(xi0, xi_ref, cop_ref, A, b)
+        assert (sol.status, sol.iterations, sol.n_active) == ("UNCONSTRAINED_OPTIMAL", 0, 0)
+        np.testing.assert_allclose(sol.cop, expected, atol=1e-10)
+        # both QP solvers, without the shortcut, find the same point
+        for solver in SOLVERS:
+            qp = DcmMpc(OMEGA, DT, N, q=q, s=s, skip_qp_when_inactive=False, solver=solver)
+            s2 = qp.solve(xi0, xi_ref, cop_ref, A, b)
+            assert s2.n_active == 0
+            np.testing.assert_allclose(s2.cop, expected, atol=1e-5 if solver == "proxsuite" else 1e-10)
 
 
-@pytest.mark.parametrize("skip", [True, False])
-def test_consistent_reference_returns_cop_ref(skip):
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_consistent_reference_returns_cop_ref(solver):
     cop_ref = walking_cop()
     xi_ref = consistent_reference(np.array([0.01, -0.04]), cop_ref)
     A, b = stage_boxes(cop_ref)
-    mpc = DcmMpc(OMEGA, DT, N, skip_qp_when_inactive=skip)
+    mpc = DcmMpc(OMEGA, DT, N, skip_qp_when_inactive=False, solver=solver)
     sol = mpc.solve(xi_ref[0], xi_ref, cop_ref, A, b)
     np.testing.assert_allclose(sol.cop, cop_ref, atol=1e-5)
     np.testing.assert_allclose(sol.xi_pred, xi_ref, atol=1e-4)
     # (N, 2) reference form (xi_ref_1..N) is accepted and equivalent
-    sol2 = DcmMpc(OMEGA, DT, N, skip_qp_when_inactive=skip).solve(xi_ref[0], xi_ref[1:], cop_ref, A, b)
+    sol2 = DcmMpc(OMEGA, DT, N, skip_qp_when_inactive=False, solver=solver).solve(xi_ref[0], xi_ref[1:], cop_ref, A, b)
     np.testing.assert_allclose(sol2.cop, sol.cop, atol=1e-6)
-
-
-@pytest.mark.parametrize("skip", [True, False])
-def test_constraints_respected_when_reference_violates(skip):
-    # Reference CoP 5 cm outside the sole laterally, and a DCM offset that asks for even more.
-    foot = np.array([0.0, -0.07])
-    cop_ref = np.tile(foot + [0.0, -0.11], (N, 1))
-    xi_ref = consistent_reference(cop_ref[0], cop_ref)
-    A, b = stage_boxes(np.tile(foot, (N, 1)))
-    mpc = DcmMpc(OMEGA, DT, N, skip_qp_when_inactive=skip)
-    sol = mpc.solve(xi_ref[0] + [0.0, -0.05], xi_ref, cop_ref, A, b)
-    assert sol.status == "PROXQP_SOLVED"
-    viol = np.einsum("kmi,ki->km", A, sol.cop) - b
-    assert viol.max() <= 1e-5
-    # the binding edge is the outer (right) edge of the sole, y = -0.13
-    assert sol.cop[0, 1] == pytest.approx(-0.13, abs=1e-4)
-    # and it differs from the unconstrained law, which leaves the sole
-    assert mpc.unconstrained(xi_ref[0] + [0.0, -0.05], xi_ref, cop_ref)[0, 1] < -0.2
 
 
 def test_dcm_offset_pushes_dcm_back():
@@ -139,69 +262,272 @@ def test_dcm_offset_pushes_dcm_back():
         assert np.linalg.norm(sol.xi_pred[-1]) < 0.2 * np.linalg.norm(e)
 
 
-def test_warm_start_equals_cold_start_in_closed_loop():
+# ----------------------------------------------------------------- the constrained QP
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_constraints_respected_when_reference_violates(solver):
+    # Reference CoP 5 cm outside the sole laterally, and a DCM offset that asks for even more.
+    foot = np.array([0.0, -0.07])
+    cop_ref = np.tile(foot + [0.0, -0.11], (N, 1))
+    xi_ref = consistent_reference(cop_ref[0], cop_ref)
+    A, b = stage_boxes(np.tile(foot, (N, 1)))
+    mpc = DcmMpc(OMEGA, DT, N, solver=solver)
+    xi0 = xi_ref[0] + [0.0, -0.05]
+    sol, n_act = check_against_reference(mpc, (xi0, xi_ref, cop_ref, A, b), tol=1e-9 if solver == "active_set" else 1e-5)
+    assert sol.status == ("ACTIVE_SET_SOLVED" if solver == "active_set" else "PROXQP_SOLVED")
+    # the binding edge is the outer (right) edge of the sole, y = -0.13, at every stage
+    np.testing.assert_allclose(sol.cop[:, 1], -0.13, atol=1e-6)
+    assert sol.n_active == n_act == N
+    # and it differs from the unconstrained law, which leaves the sole
+    assert mpc.unconstrained(xi0, xi_ref, cop_ref)[0, 1] < -0.2
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_random_feasible_problems_satisfy_kkt_and_match_proxsuite(seed):
+    """Random polygons (3-8 edges), references, DCM errors up to 15 cm, weights and horizons, with
+    and without the rate term: the active-set optimum satisfies the KKT conditions of the QP built
+    independently from J, and equals proxsuite's."""
+    rng = np.random.default_rng(100 + seed)
+    n = int(rng.choice([5, 17, 30]))
+    dt = float(rng.choice([0.02, 0.04]))
+    q, s = rng.uniform(0.5, 5.0), rng.uniform(0.1, 5.0)
+    r = float(rng.choice([0.0, rng.uniform(0.5, 5.0)]))
+    centres = np.cumsum(rng.normal(0.0, 0.02, (n, 2)), axis=0)
+    A, b = random_polygons(rng, centres)
+    cop_ref = centres + rng.normal(0.0, 0.03, (n, 2))
+    xi_ref = consistent_reference(cop_ref[0], cop_ref, dt=dt) + rng.normal(0.0, 0.01, (n + 1, 2))
+    cop_prev = cop_ref[0] + rng.normal(0.0, 0.02, 2) if r > 0 and seed % 2 else None
+    mpc = DcmMpc(OMEGA, dt, n, q=q, s=s, r_rate=r)
+    bound = 0
+    for trial in range(4):
+        xi0 = xi_ref[0] + rng.normal(0.0, 0.08, 2)
+        sol, n_act = check_against_reference(mpc, (xi0, xi_ref, cop_ref, A, b), cop_prev)
+        assert sol.n_active == n_act
+        bound += n_act > 0
+    assert bound >= 2  # the constraints bind in most of these
+
+
+@pytest.mark.parametrize("t,error", [(0.3, (0.0, -0.06)), (0.1, (0.0, -0.08)), (0.3, (0.07, -0.05)),
+                                     (0.45, (0.0, -0.08)), (0.45, (0.08, 0.08)), (0.55, (0.0, -0.08)),
+                                     (0.62, (0.0, -0.08)), (0.7, (0.08, 0.08)), (0.7, (0.0, 0.07)),
+                                     (0.9, (0.08, 0.08))])
+@pytest.mark.parametrize("horizon", [30, 60])
+def test_walking_cases_satisfy_kkt_and_match_proxsuite(t, error, horizon):
+    """Walking-shaped problems (mpc_timing's walk: 4-row soles, 6-row double-support hulls padded to
+    8 rows) with DCM errors that hold the CoP on edges (and corners) for many stages."""
+    pr = mpc_timing.walking_problem(horizon, t)
+    pr = mpc_timing.walking_problem(horizon, t, pr.xi_ref[0] + np.asarray(error))
+    rows = np.sum(np.any(pr.A != 0.0, axis=2), axis=1)
+    assert set(rows.tolist()) <= {4, 6} and 4 in rows  # soles, and hulls where a DSP is in view
+    mpc = mpc_timing.make_mpc(horizon)
+    sol, n_act = check_against_reference(mpc, (pr.xi0, pr.xi_ref, pr.cop_ref, pr.A, pr.b))
+    assert sol.status == "ACTIVE_SET_SOLVED" and sol.n_active == n_act
+    assert n_act >= 8
+    # warm started from itself: no active-set change, the same bits
+    again = mpc.solve(pr.xi0, pr.xi_ref, pr.cop_ref, pr.A, pr.b)
+    assert again.iterations == 0 and np.array_equal(again.cop, sol.cop)
+
+
+def test_bound_state_of_the_timing_holds_the_cop_on_the_edge():
+    """mpc_timing's state: the CoP on the sole's outer edge over the first 16 stages at 30 stages
+    (the bench's mpc_bound_us claims at least 10), and on an edge at 60 and 120 stages too."""
+    for horizon, stages in ((30, 16), (60, 21), (120, 21)):
+        pr = mpc_timing.walking_problem(horizon)
+        sol = mpc_timing.make_mpc(horizon).solve(pr.xi0, pr.xi_ref, pr.cop_ref, pr.A, pr.b)
+        on_edge = np.any(mpc_timing.stage_slack(pr, sol.cop) > -mpc_timing.ACTIVE_TOL, axis=1)
+        assert on_edge[:10].all() and on_edge.sum() == stages
+        np.testing.assert_allclose(sol.cop[:10, 1], -0.07 - 0.06, atol=1e-9)  # the outer edge
+    prox = mpc_timing.make_mpc(30, solver="proxsuite", eps_abs=1e-9)
+    pr = mpc_timing.walking_problem(30)
+    np.testing.assert_allclose(prox.solve(pr.xi0, pr.xi_ref, pr.cop_ref, pr.A, pr.b).cop,
+                               mpc_timing.make_mpc(30).solve(pr.xi0, pr.xi_ref, pr.cop_ref, pr.A, pr.b).cop, atol=1e-7)
+
+
+def test_time_bound_solve_reports_the_bound_state():
+    r = mpc_timing.time_bound_solve(30, repeat=3)
+    for key in ("mpc_bound_us", "mpc_unconstrained_us", "mpc_bound_moving_us", "mpc_bound_cold_us",
+                "proxsuite_bound_us", "proxsuite_bound_moving_us"):
+        assert np.isfinite(r[key]) and r[key] > 0
+    assert r["mpc_bound_active"] == 16 and r["mpc_bound_stages"] == 16
+    assert r["mpc_bound_iterations"] == 0  # the fixed state, warm started from its own optimum
+    assert r["mpc_bound_cold_iterations"] >= r["mpc_bound_active"]
+    assert 10 <= r["mpc_bound_moving_active"] <= 16
+
+
+@pytest.mark.parametrize("cut,error", [(0.0, (0.08, -0.08)), (0.01, (0.05, -0.10))])
+def test_degenerate_corners_and_duplicate_rows(cut, error):
+    """A DCM error into a sole corner with a third row there: through the vertex (cut 0: three rows
+    meet, linearly dependent, plus a duplicated edge) or cutting the corner by 1 cm (the row is
+    violated at the box corner while both edges are active: a pure dual step drops one). The
+    optimum is still exact (certified by the solver's multipliers on the independent QP) and equal
+    to proxsuite's."""
+    foot = np.array([0.0, -0.07])
+    a, bb = box(foot)
+    diag = np.array([1.0, -1.0]) / np.sqrt(2.0)
+    A1 = np.vstack([a, diag, a[0]])
+    b1 = np.concatenate([bb, [diag @ (foot + [0.11 - cut, -0.06])], [bb[0]]])
+    A = np.tile(A1, (N, 1, 1))
+    b = np.tile(b1, (N, 1))
+    cop_ref = np.tile(foot, (N, 1))
+    xi_ref = consistent_reference(foot, cop_ref)
+    mpc = DcmMpc(OMEGA, DT, N)
+    xi0 = xi_ref[0] + np.asarray(error)
+    sol = mpc.solve(xi0, xi_ref, cop_ref, A, b)
+    res = dual_active_set(mpc._Hs_free_inv, mpc.unconstrained(xi0, xi_ref, cop_ref), A, b)
+    np.testing.assert_array_equal(res.cop, sol.cop)
+    assert res.iterations > len(res.active)  # rows were dropped on the way
+    H, g, _ = independent_qp(xi0, xi_ref, cop_ref, mpc.q, mpc.s, 0.0, OMEGA, DT)
+    C, u = constraint_matrix(A, b)
+    assert_kkt(H, g, C, u, sol.cop.ravel(), certificate=(res.active, res.multipliers))
+    np.testing.assert_allclose(sol.cop.ravel(), proxsuite_reference(H, g, C, u), atol=2e-7)
+    on_edge = np.sum(mpc_stage_slack(A, b, sol.cop)[0] > -1e-9)
+    if cut == 0.0:  # the first stage at the corner: four rows meet there, two in the active set
+        np.testing.assert_allclose(sol.cop[0], foot + [0.11, -0.06], atol=1e-9)
+        assert on_edge == 4 and np.sum(res.active < A.shape[1]) == 2
+    else:  # on the cut edge's lower end
+        np.testing.assert_allclose(sol.cop[0], foot + [0.11 - cut, -0.06], atol=1e-9)
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_warm_start_equals_cold_start_in_closed_loop(solver):
+    """At the stage rate (warm_start_shift = 1) and every tick (shift 0), through a push: the warm
+    start finds the cold start's optimum, in fewer iterations; the active-set solver's warm and cold
+    optima are bit-identical when they reach the same active set."""
     cop_nom = walking_cop(N + 40)
-    xi = np.array([0.0, -0.02])
-    warm = DcmMpc(OMEGA, DT, N, skip_qp_when_inactive=False)
-    cold = DcmMpc(OMEGA, DT, N, skip_qp_when_inactive=False)
-    exact = DcmMpc(OMEGA, DT, N, skip_qp_when_inactive=False, eps_abs=1e-11)
-    f, _ = dcm_zoh(OMEGA, DT)
-    iters_warm, iters_cold = [], []
-    n_active = 0
-    xi_nom = np.array([0.0, -0.02])
-    for k in range(30):
-        cop_ref = cop_nom[k : k + N]
-        xi_ref = consistent_reference(xi_nom, cop_ref)
-        xi_nom = xi_ref[1]
-        A, b = stage_boxes(cop_ref)
-        if k == 8:
-            xi = xi + [0.0, 0.06]  # push: makes constraints bind for a while
-        sw = warm.solve(xi, xi_ref, cop_ref, A, b)
-        cold.reset()
-        sc = cold.solve(xi, xi_ref, cop_ref, A, b)
-        exact.reset()
-        se = exact.solve(xi, xi_ref, cop_ref, A, b)
-        # same optimum; the cold start stops farther from it at the same eps_abs (measured 0.75 mm)
-        np.testing.assert_allclose(sw.cop, se.cop, atol=2e-5)
-        np.testing.assert_allclose(sc.cop, se.cop, atol=2e-3)
-        n_active += bool(np.any(np.einsum("kmi,ki->km", A, se.cop) > b - 1e-6))
-        iters_warm.append(sw.iterations)
-        iters_cold.append(sc.iterations)
-        p = sw.cop[0]
-        xi = p + f * (xi - p)
-    assert n_active >= 5
-    assert sum(iters_warm) < sum(iters_cold)
+    for shift, sub in ((1, 1), (0, 4)):
+        dt_tick = DT / sub
+        warm = DcmMpc(OMEGA, DT, N, warm_start_shift=shift, solver=solver)
+        cold = DcmMpc(OMEGA, DT, N, solver=solver)
+        exact = DcmMpc(OMEGA, DT, N, solver="proxsuite", eps_abs=1e-11)
+        f = float(np.exp(OMEGA * dt_tick))
+        xi = np.array([0.0, -0.02])
+        xi_nom = np.array([0.0, -0.02])
+        iters_warm, iters_cold, bound = [], [], 0
+        for tick in range(30 * sub):
+            k = tick // sub
+            cop_ref = cop_nom[k:k + N]
+            if tick % sub == 0:
+                xi_ref = consistent_reference(xi_nom, cop_ref)
+                xi_nom = xi_ref[1]
+            A, b = stage_boxes(cop_ref)
+            if tick == 8 * sub:
+                xi = xi + [0.0, 0.06]  # push: makes constraints bind for a while
+            sw = warm.solve(xi, xi_ref, cop_ref, A, b)
+            cold.reset()
+            sc = cold.solve(xi, xi_ref, cop_ref, A, b)
+            exact.reset()
+            se = exact.solve(xi, xi_ref, cop_ref, A, b)
+            np.testing.assert_allclose(sw.cop, se.cop, atol=2e-5)
+            bound += se.n_active > 0
+            if sc.status != "UNCONSTRAINED_OPTIMAL":
+                iters_warm.append(sw.iterations)
+                iters_cold.append(sc.iterations)
+            if solver == "active_set":
+                np.testing.assert_allclose(sc.cop, se.cop, atol=1e-7)
+                if sw.n_active == sc.n_active:
+                    assert np.array_equal(sw.cop, sc.cop)
+            p = sw.cop[0]
+            xi = p + f * (xi - p)
+        assert bound >= 5 * sub
+        assert sum(iters_warm) < sum(iters_cold)
 
 
-def test_shortcut_matches_proxsuite():
-    rng = np.random.default_rng(4)
-    cop_ref = walking_cop()
-    xi_ref = consistent_reference(np.array([0.0, -0.05]), cop_ref)
+def test_iteration_budget_raises():
+    pr = mpc_timing.walking_problem(30)
+    args = (pr.xi0, pr.xi_ref, pr.cop_ref, pr.A, pr.b)
+    mpc = mpc_timing.make_mpc(30, max_iter=5)
+    with pytest.raises(SolverError, match=r"^mpc: .*max_iter=5") as e:
+        mpc.solve(*args)
+    assert "\n" not in str(e.value)
+    assert mpc_timing.make_mpc(30, max_iter=16).solve(*args).iterations == 16  # 16 rows added, none dropped
+
+
+@pytest.mark.parametrize("solver", SOLVERS)
+def test_infeasible_polygon_raises(solver):
+    cop_ref = np.zeros((N, 2))
+    xi_ref = np.zeros((N + 1, 2))
+    A, b = stage_boxes(np.zeros((N, 2)))
+    b = b.copy()
+    b[5, 0] = -0.2  # p_x <= -0.2 and p_x >= -0.11: empty
+    for skip in (True, False):
+        with pytest.raises(SolverError, match="^mpc: .*infeasible"):
+            DcmMpc(OMEGA, DT, N, skip_qp_when_inactive=skip, solver=solver).solve(np.zeros(2), xi_ref, cop_ref, A, b)
+    # a padding row with a negative bound (0 p <= -1) is infeasible as well
+    A2, b2 = stage_boxes(np.zeros((N, 2)))
+    A2 = np.concatenate([A2, np.zeros((N, 1, 2))], axis=1)
+    b2 = np.concatenate([b2, np.ones((N, 1))], axis=1)
+    b2[3, 4] = -1.0
+    with pytest.raises(SolverError, match="infeasible"):
+        DcmMpc(OMEGA, DT, N, solver=solver).solve(np.zeros(2), xi_ref, cop_ref, A2, b2)
+
+
+def test_deterministic():
+    """Same inputs, bit-identical outputs: fresh instances, and one instance after reset()."""
+    pr = mpc_timing.walking_problem(30, 0.62)
+    pr = mpc_timing.walking_problem(30, 0.62, pr.xi_ref[0] + [0.05, 0.04])
+    args = (pr.xi0, pr.xi_ref, pr.cop_ref, pr.A, pr.b)
+    sols = [mpc_timing.make_mpc(30).solve(*args) for _ in range(2)]
+    m = mpc_timing.make_mpc(30)
+    m.solve(*args)
+    m.reset()
+    sols.append(m.solve(*args))
+    for s in sols[1:]:
+        assert pickle.dumps(s) == pickle.dumps(sols[0])
+
+
+# ----------------------------------------------------------------- the solution, weights, inputs
+def test_solution_is_a_plain_frozen_dataclass():
+    pr = mpc_timing.walking_problem(30)
+    mpc = mpc_timing.make_mpc(30)
+    sol = mpc.solve(pr.xi0, pr.xi_ref, pr.cop_ref, pr.A, pr.b)
+    assert [f.name for f in dataclasses.fields(MpcSolution)] == ["cop", "xi_pred", "iterations", "status",
+                                                                  "cost", "n_active"]
+    assert set(vars(sol)) == {f.name for f in dataclasses.fields(MpcSolution)}
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        sol.cop = None
+    np.testing.assert_array_equal(sol.xi_pred, mpc.predict(pr.xi0, sol.cop))
+    assert sol.cost == mpc.cost(pr.xi0, pr.xi_ref, pr.cop_ref, sol.cop)
+    for c in (copy.deepcopy(sol), pickle.loads(pickle.dumps(sol))):
+        np.testing.assert_array_equal(c.cop, sol.cop)
+        assert (c.cost, c.n_active, c.status) == (sol.cost, sol.n_active, sol.status)
+
+
+@pytest.mark.parametrize("r_rate,with_prev", [(0.0, False), (0.0, True), (3.0, False), (3.0, True)])
+def test_shortcut_prediction_and_cost(r_rate, with_prev):
+    """The shortcut returns unconstrained(), its predict() and J of the independent cost."""
+    rng = np.random.default_rng(6)
+    cop_ref = walking_cop() + [0.3, 0.0]
+    xi_ref = consistent_reference(np.array([0.3, -0.05]), cop_ref)
     A, b = stage_boxes(cop_ref)
-    fast = DcmMpc(OMEGA, DT, N, skip_qp_when_inactive=True)
-    slow = DcmMpc(OMEGA, DT, N, skip_qp_when_inactive=False)
-    statuses = set()
-    for _ in range(20):
+    b = b + 1.0  # nothing binds
+    mpc = DcmMpc(OMEGA, DT, N, q=1.0, s=2.0, r_rate=r_rate)
+    for _ in range(5):
         xi0 = xi_ref[0] + rng.normal(0.0, 0.02, 2)
-        a, c = fast.solve(xi0, xi_ref, cop_ref, A, b), slow.solve(xi0, xi_ref, cop_ref, A, b)
-        statuses.add(a.status)
-        np.testing.assert_allclose(a.cop, c.cop, atol=2e-5)
-    assert statuses == {"UNCONSTRAINED_OPTIMAL", "PROXQP_SOLVED"}
+        cp = cop_ref[0] + rng.normal(0.0, 0.01, 2) if with_prev else None
+        sol = mpc.solve(xi0, xi_ref, cop_ref, A, b, cop_prev=cp)
+        assert sol.status == "UNCONSTRAINED_OPTIMAL" and sol.iterations == 0 and sol.n_active == 0
+        cop = mpc.unconstrained(xi0, xi_ref, cop_ref, cop_prev=cp)
+        np.testing.assert_array_equal(sol.cop, cop)
+        np.testing.assert_allclose(sol.xi_pred, mpc.predict(xi0, cop), rtol=0, atol=1e-15)
+        j = cost_batch(cop[None], xi0, xi_ref[1:], cop_ref, 1.0, 2.0, r_rate, OMEGA, DT, cp)[0]
+        assert sol.cost == pytest.approx(j, rel=1e-10)
+        assert sol.xi_pred[0].tolist() == xi0.tolist()
+    # after a weight or omega change the Hessian is rebuilt
+    mpc.set_weights(q=2.0, s=0.5)
+    mpc.set_omega(OMEGA * 1.01)
+    sol = mpc.solve(xi0, xi_ref, cop_ref, A, b, cop_prev=cp)
+    H, g, _ = independent_qp(xi0, xi_ref, cop_ref, 2.0, 0.5, r_rate, OMEGA * 1.01, DT, cp)
+    np.testing.assert_allclose(sol.cop.ravel(), -np.linalg.solve(H, g), atol=1e-10)
 
 
-def test_padding_and_weight_change():
-    cop_ref = walking_cop()
-    xi_ref = consistent_reference(np.array([0.0, -0.05]), cop_ref)
-    A, b = stage_boxes(cop_ref)  # 4 rows, padded to 8 internally
-    mpc = DcmMpc(OMEGA, DT, N, n_poly_rows=8, skip_qp_when_inactive=False)
-    xi0 = xi_ref[0] + [0.0, 0.01]
-    s1 = mpc.solve(xi0, xi_ref, cop_ref, A, b)
-    np.testing.assert_allclose(s1.cop, mpc.unconstrained(xi0, xi_ref, cop_ref), atol=1e-5)
-    mpc.set_weights(q=1.0, s=10.0)
-    s2 = mpc.solve(xi0, xi_ref, cop_ref, A, b)
-    np.testing.assert_allclose(s2.cop, mpc.unconstrained(xi0, xi_ref, cop_ref), atol=1e-5)
-    # a heavier CoP weight reacts less to the same DCM error
-    assert abs(s2.cop[0, 1] - cop_ref[0, 1]) < abs(s1.cop[0, 1] - cop_ref[0, 1])
+def test_weight_change_keeps_the_constrained_optimum_exact():
+    pr = mpc_timing.walking_problem(30)
+    mpc = mpc_timing.make_mpc(30)
+    args = (pr.xi0, pr.xi_ref, pr.cop_ref, pr.A, pr.b)
+    s1 = mpc.solve(*args)
+    mpc.set_weights(q=1.0, s=10.0)  # warm started from the previous weights' active set
+    s2, _ = check_against_reference(mpc, args)
+    # a heavier CoP weight asks less of the CoP: fewer stages on the edge
+    assert 0 < s2.n_active < s1.n_active
 
 
 def test_rate_term_smooths():
@@ -214,15 +540,33 @@ def test_rate_term_smooths():
     assert abs(smooth.cop[0, 1] - cop_ref[0, 1]) < abs(plain.cop[0, 1] - cop_ref[0, 1])
 
 
-def test_infeasible_polygon_raises():
-    cop_ref = np.zeros((N, 2))
-    xi_ref = np.zeros((N + 1, 2))
-    A, b = stage_boxes(np.zeros((N, 2)))
-    b = b.copy()
-    b[5, 0] = -0.2  # p_x <= -0.2 and p_x >= -0.11: empty
-    for skip in (True, False):
-        with pytest.raises(SolverError, match="mpc"):
-            DcmMpc(OMEGA, DT, N, skip_qp_when_inactive=skip).solve(np.zeros(2), xi_ref, cop_ref, A, b)
+def test_dual_active_set_ignores_a_dependent_guess():
+    """A guess with three rows at one stage (dependent) is dropped; the optimum is the same."""
+    pr = mpc_timing.walking_problem(30)
+    mpc = mpc_timing.make_mpc(30)
+    sol = mpc.solve(pr.xi0, pr.xi_ref, pr.cop_ref, pr.A, pr.b)
+    cop0 = mpc.unconstrained(pr.xi0, pr.xi_ref, pr.cop_ref)
+    res = dual_active_set(mpc._Hs_free_inv, cop0, pr.A, pr.b, guess=np.array([0, 1, 2]))
+    np.testing.assert_array_equal(res.cop, sol.cop)
+    assert len(res.active) == sol.n_active and (res.multipliers > 0).all()
+
+
+def test_pad_polygons():
+    """Zero rows become loosened copies of the stage's first real row (for proxsuite; ZmpMpc)."""
+    A, b = stage_boxes(np.zeros((3, 2)))
+    Ap, bp = pad_polygons(A, b, 6)
+    assert Ap.shape == (3, 6, 2) and bp.shape == (3, 6)
+    np.testing.assert_array_equal(Ap[:, 4:], np.repeat(A[:, :1], 2, axis=1))
+    np.testing.assert_array_equal(bp[:, 4:], np.repeat(b[:, :1] + 1.0, 2, axis=1))
+    A2 = A.copy()
+    A2[1, 0] = 0.0  # a zero row first: the first real row is copied
+    Ap, bp = pad_polygons(A2, b, 4)
+    np.testing.assert_array_equal(Ap[1, 0], A[1, 1])
+    assert bp[1, 0] == b[1, 1] + 1.0
+    with pytest.raises(SolverError, match="negative bound"):
+        pad_polygons(np.zeros((1, 3, 2)), -np.ones((1, 3)), 3)
+    with pytest.raises(SolverError, match="no support-polygon rows"):
+        pad_polygons(np.zeros((1, 3, 2)), np.ones((1, 3)), 3)
 
 
 def test_bad_inputs_raise():
@@ -232,38 +576,11 @@ def test_bad_inputs_raise():
         mpc.solve(np.array([np.nan, 0.0]), np.zeros((N + 1, 2)), np.zeros((N, 2)), A, b)
     with pytest.raises(SolverError, match="shape"):
         mpc.solve(np.zeros(2), np.zeros((N - 3, 2)), np.zeros((N, 2)), A, b)
+    with pytest.raises(SolverError, match="exceed n_poly_rows"):
+        mpc.solve(np.zeros(2), np.zeros((N + 1, 2)), np.zeros((N, 2)), np.zeros((N, 9, 2)), np.ones((N, 9)))
 
 
-@pytest.mark.parametrize("r_rate,with_prev", [(0.0, False), (0.0, True), (3.0, False), (3.0, True)])
-def test_shortcut_equals_closed_form_prediction_and_cost(r_rate, with_prev):
-    """The shortcut's single linear map gives unconstrained(), predict() and the cost J (with the
-    controller's weight ratio; at q/s = 10 both sides carry ~1e-12 rounding error at the horizon
-    end, measured against an extended-precision solution)."""
-    rng = np.random.default_rng(6)
-    cop_ref = walking_cop()
-    xi_ref = consistent_reference(np.array([0.3, -0.05]), cop_ref + [0.3, 0.0])
-    A, b = stage_boxes(cop_ref + [0.3, 0.0])
-    b = b + 1.0  # nothing binds
-    mpc = DcmMpc(OMEGA, DT, N, q=1.0, s=2.0, r_rate=r_rate)
-    for _ in range(5):
-        xi0 = xi_ref[0] + rng.normal(0.0, 0.02, 2)
-        cp = cop_ref[0] + [0.3, 0.0] + rng.normal(0.0, 0.01, 2) if with_prev else None
-        sol = mpc.solve(xi0, xi_ref, cop_ref + [0.3, 0.0], A, b, cop_prev=cp)
-        assert sol.status == "UNCONSTRAINED_OPTIMAL" and sol.iterations == 0
-        cop = mpc.unconstrained(xi0, xi_ref, cop_ref + [0.3, 0.0], cop_prev=cp)
-        np.testing.assert_allclose(sol.cop, cop, rtol=0, atol=1e-12)
-        np.testing.assert_allclose(sol.xi_pred, mpc.predict(xi0, cop), rtol=0, atol=1e-12)
-        j = mpc._cost(xi0, xi_ref[1:], cop_ref + [0.3, 0.0], cop, cp)
-        assert sol.cost == pytest.approx(j, rel=1e-10, abs=1e-14)
-        assert sol.xi_pred[0].tolist() == xi0.tolist()
-    # after a weight or omega change the map is rebuilt
-    mpc.set_weights(q=2.0, s=0.5)
-    mpc.set_omega(OMEGA * 1.01)
-    sol = mpc.solve(xi0, xi_ref, cop_ref + [0.3, 0.0], A, b, cop_prev=cp)
-    np.testing.assert_allclose(sol.cop, mpc.unconstrained(xi0, xi_ref, cop_ref + [0.3, 0.0], cop_prev=cp), atol=1e-12)
-
-
-def test_non_finite_inputs_raise_with_the_shortcut():
+def test_non_finite_inputs_raise():
     cop_ref = walking_cop()
     xi_ref = consistent_reference(np.array([0.0, -0.05]), cop_ref)
     A, b = stage_boxes(cop_ref)
@@ -283,14 +600,12 @@ def test_non_finite_inputs_raise_with_the_shortcut():
             mpc.solve(np.array([0.0, -np.inf]), xi_ref, cop_ref, A, b)
         with pytest.raises(SolverError, match="non-finite cop_prev"):
             mpc.solve(xi_ref[0], xi_ref, cop_ref, A, b, cop_prev=np.array([np.nan, 0.0]))
-        with pytest.raises(SolverError, match="non-finite cop_prev"):
-            mpc.solve(xi_ref[0], xi_ref, cop_ref, A, b, cop_prev=np.array([np.inf, 0.0]))
-    for arr in ("A", "b"):
-        for val in (np.inf, -np.inf, np.nan):
-            A2, b2 = A.copy(), b.copy()
-            (A2 if arr == "A" else b2)[4, 1, ...] = val
-            with pytest.raises(SolverError, match="non-finite support polygon"):
-                mpc.solve(xi_ref[0], xi_ref, cop_ref, A2, b2)
+        for arr in ("A", "b"):
+            for val in (np.inf, -np.inf, np.nan):
+                A2, b2 = A.copy(), b.copy()
+                (A2 if arr == "A" else b2)[4, 1, ...] = val
+                with pytest.raises(SolverError, match="non-finite support polygon"):
+                    mpc.solve(xi_ref[0], xi_ref, cop_ref, A2, b2)
     # a bad first reference DCM is ignored with the (N+1, 2) form, as xi0 stands for it
     first_bad = xi_ref.copy()
     first_bad[0] = np.nan

@@ -19,34 +19,56 @@ Cost (eqs. 23, 31 with Q = q I, R = s I), plus an optional CoP-rate term r:
 
 with p_{-1} the CoP applied at the previous tick (``cop_prev``; the rate term's first row is
 dropped when it is not given). Constraints (eqs. 20-22): A_k p_k <= b_k, the support polygon of
-stage k as half-spaces, passed padded to a fixed number of rows m (a padding row is ``0 p <= 1``).
+stage k as half-spaces (m rows at most; an all-zero row ``0 p <= 1`` is padding).
 
-Decision vector: z = [p_0x, p_0y, p_1x, p_1y, ...] (2N), so the stage constraints are block
-diagonal. The Hessian depends only on (omega, T, N, q, s, r): it is built once and rebuilt only
-when the weights or omega change. The proxsuite dense QP is constructed once with fixed sizes
-(n = 2N, n_eq = 0, n_in = N m); every tick only g, C and u are updated and the solve is warm
-started from the previous solution shifted by one stage.
+QP. With the CoP sequence P (N, 2) (row k = p_k; as one vector z = [p_0x, p_0y, p_1x, ...]) the cost
+is J = 1/2 z^T H z + g^T z + const with H = kron(Hs, I_2): both axes share the per-axis Hessian
 
-Unconstrained law (eq. 25), in deviations from a dynamically consistent reference
-(xi~ = xi - xi_ref, p~ = p - p_ref):
+    Hs = 2 (q Hx^T Hx + s I + r D^T D)      (D the first difference; its first row dropped without cop_prev)
+
+which depends only on (omega, T, N, q, s, r): it and its inverse are built once and rebuilt only when
+the weights or omega change. Per axis g = 2 [q Hx^T (Px xi_0 - xi_ref) - s p_ref - r D^T (cop_prev, 0..)].
+
+Unconstrained law (eq. 25): the minimiser P0 = -Hs^{-1} g; in deviations from a dynamically
+consistent reference (xi~ = xi - xi_ref, p~ = p - p_ref) with r = 0,
 
     p~ = -(Hx^T Q Hx + R)^{-1} Hx^T Q Px xi~_0                                      (eq. 25)
+
+Solve. If P0 satisfies every A_k p_k <= b_k it is the QP optimum (the KKT conditions hold with zero
+multipliers) and is returned as is (``"UNCONSTRAINED_OPTIMAL"``). Otherwise the constrained QP is
+solved by :func:`dual_active_set` (Goldfarb-Idnani), which starts from P0 and works on the
+constraint rows directly, using the structure: the row of stage k touches only p_k, so with H^-1 =
+kron(Hs^-1, I_2) the Schur complement of two rows i, j is Hs^-1[k_i, k_j] (a_i . a_j). It is warm
+started from the previous solve's active set. ``solver="proxsuite"`` solves the same QP with
+proxsuite's dense solver instead (fixed sizes n = 2N, n_in = N m; warm started from the previous
+solution), the independent reference of the tests.
 
 Frames and units: world frame, x forward, y left; metres, seconds; omega in 1/s.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from proxsuite import proxqp
 
 from .errors import ConfigError, SolverError
-from .lipm import _F64, _einsum
 
 _INF = 1e20  # proxsuite treats |bound| >= 1e20 as unbounded
+
+# Primal feasibility tolerance of the active-set solver and of the eq. 25 shortcut (m): a CoP may
+# cross a polygon edge by this much. The optimum is exact to rounding (1e-16 m at 30 stages, 1e-10 m
+# at 120 where Hs has condition number 3e6); 1 nm is far below anything physical.
+FEASIBILITY_TOL = 1e-9
+# A multiplier above -this counts as >= 0 in the final optimality check (units of J per metre; the
+# multipliers of a bound walking state are 0.05-1 at the default weights).
+MULTIPLIER_TOL = 1e-9
+# A candidate row whose Schur complement s = a^T H^-1 a - (what the active rows explain) is at most
+# this fraction of a^T H^-1 a is linearly dependent on the active rows (a pure dual step follows):
+# the squared sine of the angle between the row and the active rows' span in the H^-1 metric.
+DEPENDENT_TOL = 1e-10
+SOLVERS = ("active_set", "proxsuite")
 
 
 @dataclass(frozen=True)
@@ -54,16 +76,14 @@ class MpcSolution:
     """Result of one MPC solve.
 
     cop: (N, 2) optimal CoP sequence p_0..p_{N-1} [m]; ``cop[0]`` is the command for this tick.
-    xi_pred: (N+1, 2) predicted DCM xi_0..xi_N under ``cop`` [m].
-    iterations: proxsuite iterations.
-    status: ``"PROXQP_SOLVED"``, or ``"UNCONSTRAINED_OPTIMAL"`` when no constraint binds and the
-        closed form was returned without calling proxsuite (see ``skip_qp_when_inactive``).
-    cost: value of J at the solution (constant terms included).
-
-    :meth:`DcmMpc.solve` runs every control tick, and the controller reads only ``cop``: it creates
-    its solutions without the dataclass ``__init__`` (frozen: ~3 us) and with ``xi_pred`` and
-    ``cost`` pending, computed on first access from a snapshot of what they depend on (the same
-    values as computed eagerly). Copies and pickles carry the computed values.
+    xi_pred: (N+1, 2) predicted DCM xi_0..xi_N under ``cop`` [m] (eq. 19).
+    iterations: active-set changes (rows added or dropped) of :func:`dual_active_set`, or
+        proxsuite's iterations; 0 for the shortcut.
+    status: ``"UNCONSTRAINED_OPTIMAL"`` (the eq. 25 minimiser satisfies every constraint),
+        ``"ACTIVE_SET_SOLVED"`` or ``"PROXQP_SOLVED"``.
+    cost: J at the solution (constant terms included).
+    n_active: constraint rows active at the solution (0 for the shortcut): rows of the final active
+        set, or rows with a positive proxsuite multiplier.
     """
 
     cop: np.ndarray
@@ -71,63 +91,17 @@ class MpcSolution:
     iterations: int
     status: str
     cost: float
-
-    @classmethod
-    def _with_pending(cls, cop: np.ndarray, iterations: int, status: str, pending: tuple) -> "MpcSolution":
-        """A solution with xi_pred, cost = pending[0](*pending[1:]) computed on first access."""
-        sol = object.__new__(cls)
-        d = sol.__dict__
-        d["cop"] = cop
-        d["iterations"] = iterations
-        d["status"] = status
-        d["_pending"] = pending
-        return sol
-
-    def __getattr__(self, name: str):
-        # Only called for attributes the instance lacks: xi_pred and cost of a solution from
-        # DcmMpc.solve before their first read.
-        if name == "xi_pred" or name == "cost":
-            d = self.__dict__
-            pending = d.pop("_pending", None)
-            if pending is not None:
-                d["xi_pred"], d["cost"] = pending[0](*pending[1:])
-                return d[name]
-        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
-
-    def __reduce__(self):
-        return (type(self), (self.cop, self.xi_pred, self.iterations, self.status, self.cost))
+    n_active: int
 
 
-def _cost_value(q, s, r, xi, xi_ref, cop, cop_ref, cop_prev) -> float:
-    """J (constant terms included) of a CoP sequence cop (N, 2) with prediction xi_1..N (N, 2)."""
-    j = q * np.sum((xi - xi_ref) ** 2) + s * np.sum((cop - cop_ref) ** 2)
-    if r > 0:
-        d = np.diff(cop, axis=0)
-        j += r * np.sum(d**2)
-        if cop_prev is not None:
-            j += r * np.sum((cop[0] - cop_prev) ** 2)
-    return float(j)
+@dataclass(frozen=True)
+class ActiveSetResult:
+    """Result of :func:`dual_active_set`: the optimum, its active rows and their multipliers."""
 
-
-def _qp_prediction_and_cost(Px, Hx, q, s, r, xi0, xi_ref, cop_ref, cop, cop_prev) -> tuple[np.ndarray, float]:
-    """xi_pred and J of a proxsuite solution (DcmMpc.predict and DcmMpc._cost, from copies)."""
-    xi_pred = np.empty((len(cop) + 1, 2))
-    xi_pred[0] = xi0
-    xi_pred[1:] = Px[:, None] * xi0[None, :] + Hx @ cop
-    return xi_pred, _cost_value(q, s, r, xi_pred[1:], xi_ref, cop, cop_ref, cop_prev)
-
-
-def _shortcut_prediction_and_cost(gain, n_, q, s, r, zz, cop_prev) -> tuple[np.ndarray, float]:
-    """xi_pred and J of a shortcut solution: the full linear map of ``DcmMpc._build_gains`` applied
-    to the stacked inputs zz = [xi0, xi_ref_1..N, cop_ref_0..N-1(, cop_prev)] (the solve's copy)."""
-    sol = gain.dot(zz)
-    cop, xi_pred = sol[:n_], sol[n_:]
-    xi_ref, cop_ref = zz[1 : n_ + 1], zz[n_ + 1 : 2 * n_ + 1]
-    if r > 0:
-        return xi_pred, _cost_value(q, s, r, xi_pred[1:], xi_ref, cop, cop_ref, cop_prev)
-    e = (xi_pred[1:] - xi_ref).ravel()
-    f = (cop - cop_ref).ravel()
-    return xi_pred, float(q * e.dot(e) + s * f.dot(f))
+    cop: np.ndarray  # (N, 2)
+    active: np.ndarray  # (n_active,) active rows, indices into A.reshape(-1, 2): stage i // m, row i % m
+    multipliers: np.ndarray  # (n_active,) >= 0
+    iterations: int  # active-set changes (adds and drops)
 
 
 def dcm_zoh(omega: float, dt: float) -> tuple[float, float]:
@@ -169,13 +143,10 @@ def pad_polygons(A: np.ndarray, b: np.ndarray, m: int) -> tuple[np.ndarray, np.n
         pad = m - A.shape[1]
         A = np.concatenate([A, np.zeros((n_, pad, 2))], axis=1)
         b = np.concatenate([b, np.ones((n_, pad))], axis=1)
-    zero = A[:, :, 0] == 0.0
-    zero &= A[:, :, 1] == 0.0
+    zero = (A[:, :, 0] == 0.0) & (A[:, :, 1] == 0.0)
     if zero.any():
         if (b[zero] < 0.0).any():
             raise SolverError("polygon: a zero row with a negative bound (0 <= b < 0) makes the QP infeasible")
-        if not zero[:, 0].any():  # (the usual layout: real rows first; fewer numpy calls)
-            return np.where(zero[:, :, None], A[:, :1], A), np.where(zero, b[:, :1] + 1.0, b)
         real = ~zero
         if not real.any(axis=1).all():
             raise SolverError("polygon: a stage has no support-polygon rows")
@@ -184,6 +155,128 @@ def pad_polygons(A: np.ndarray, b: np.ndarray, m: int) -> tuple[np.ndarray, np.n
         A = np.where(zero[:, :, None], A[idx, first][:, None, :], A)
         b = np.where(zero, (b[idx, first] + 1.0)[:, None], b)
     return A, b
+
+
+def stage_slack(A: np.ndarray, b: np.ndarray, cop: np.ndarray) -> np.ndarray:
+    """A_k p_k - b_k (N, m) of a CoP sequence cop (N, 2): <= 0 inside every stage polygon."""
+    return (A @ cop[:, :, None])[:, :, 0] - b
+
+
+def dual_active_set(
+    hs_inv: np.ndarray,
+    cop0: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    guess: np.ndarray | None = None,
+    max_iter: int = 1000,
+) -> ActiveSetResult:
+    """Minimise 1/2 (z - z0)^T H (z - z0) subject to A_k p_k <= b_k, H = kron(Hs, I_2).
+
+    Goldfarb and Idnani's dual active-set method (Math. Programming 27, 1983), on the stage rows:
+    cop0 (N, 2) is the unconstrained minimiser z0, hs_inv = Hs^-1 (N, N), A (N, m, 2), b (N, m);
+    row i is A.reshape(-1, 2)[i], of stage k_i = i // m. With active rows W (normals a_i,
+    multipliers lam_i >= 0) the primal point and the rows' Schur complement C_W H^-1 C_W^T are
+
+        P = P0 - sum_i lam_i Hs^-1[:, k_i] a_i^T,        M_ij = Hs^-1[k_i, k_j] (a_i . a_j),
+
+    and keeping W's rows on their edges fixes lam = M^-1 (A_W P0 - b_W). Each iteration takes the most
+    violated row p and raises its multiplier, moving P along the direction that keeps W's rows on
+    their edges, until p's edge is reached (p joins W) or a multiplier of W reaches 0 first (that row
+    leaves W); the dual objective rises at every step, so the method ends, at the optimum or with a
+    proof of infeasibility (a violated row that no multiplier can lift: raises SolverError).
+
+    guess: row indices of a warm start, e.g. the previous tick's active set. It is made a valid start
+    (the optimum with those rows as equalities, all multipliers >= 0) by dropping the rows whose
+    multipliers are negative; a linearly dependent guess is ignored. When the method changed the
+    set, the result is recomputed from the final active set alone (one linear solve, rows sorted),
+    so it does not depend on the path.
+
+    max_iter: budget of active-set changes; exceeding it raises SolverError (deterministic: a count,
+    not a time).
+    """
+    n, m = A.shape[:2]
+    normals = A.reshape(n * m, 2)
+    stage = np.arange(n * m) // m
+    v0 = stage_slack(A, b, cop0).ravel()  # slack of every row at P0
+
+    def schur(w: np.ndarray) -> np.ndarray:
+        k, a = stage[w], normals[w]
+        return hs_inv[k[:, None], k] * (a @ a.T)
+
+    def primal(w: np.ndarray, lam: np.ndarray) -> np.ndarray:
+        return cop0 - hs_inv[:, stage[w]] @ (lam[:, None] * normals[w])
+
+    start, lam, iterations = _valid_start(schur(guess) if guess is not None and len(guess) else None, guess, v0)
+    w = start
+    cop = primal(w, lam)
+    while True:
+        v = stage_slack(A, b, cop).ravel()
+        v[w] = -np.inf  # (the active rows are on their edges, up to rounding)
+        p = int(np.argmax(v))
+        if v[p] <= FEASIBILITY_TOL:
+            break
+        v_p, lam_p = v[p], 0.0
+        a_p, k_p = normals[p], stage[p]
+        m_pp = hs_inv[k_p, k_p] * (a_p @ a_p)
+        while True:  # raise lam_p until p's edge is reached, dropping rows whose multiplier hits 0
+            iterations += 1
+            if iterations > max_iter:
+                raise SolverError(f"mpc: the active-set QP did not converge within max_iter={max_iter} active-set changes")
+            m_wp = hs_inv[stage[w], k_p] * (normals[w] @ a_p)
+            r = np.linalg.solve(schur(w), m_wp) if len(w) else m_wp  # d lam_W / d lam_p = -r
+            s = m_pp - m_wp @ r  # d v_p / d lam_p = -s
+            t_full = v_p / s if s > DEPENDENT_TOL * m_pp else np.inf
+            shrink = r > 0.0
+            ratios = np.where(shrink, lam, np.inf) / np.where(shrink, r, 1.0)
+            drop = int(np.argmin(ratios)) if len(w) else -1
+            t_drop = ratios[drop] if len(w) else np.inf
+            if t_full == np.inf and t_drop == np.inf:
+                raise SolverError(
+                    f"mpc: infeasible QP: the support polygon of stage {k_p} cannot be met with the "
+                    f"others (its row {p % m} stays violated by {v_p:.3g} m)"
+                )
+            t = min(t_full, t_drop)
+            if t_full < np.inf:  # a primal step (none for a row dependent on W)
+                cop = cop + t * (hs_inv[:, stage[w]] @ (r[:, None] * normals[w]) - np.outer(hs_inv[:, k_p], a_p))
+            lam = lam - t * r
+            lam_p += t
+            v_p -= t * s
+            if t_full <= t_drop:
+                w, lam = np.append(w, p), np.append(lam, lam_p)
+                break
+            w, lam = np.delete(w, drop), np.delete(lam, drop)
+    if w is not start:  # the optimum from its active set alone (sorted: the same set, the same bits)
+        w = np.sort(w)
+        lam = np.linalg.solve(schur(w), v0[w]) if len(w) else np.empty(0)
+        cop = primal(w, lam)
+        v = stage_slack(A, b, cop).ravel()
+    viol = float(v.max())
+    if viol > FEASIBILITY_TOL or (len(w) and lam.min() < -MULTIPLIER_TOL):
+        raise SolverError(
+            f"mpc: the active-set QP failed its optimality check (violation {viol:.2e} m, "
+            f"least multiplier {lam.min() if len(w) else 0.0:.2e}); ill-conditioned horizon or polygons"
+        )
+    return ActiveSetResult(cop, w, lam, iterations)
+
+
+def _valid_start(schur_guess: np.ndarray | None, guess, v0: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
+    """Active rows, multipliers and the number of rows dropped of a valid dual start (see
+    :func:`dual_active_set`) from guessed rows (sorted, unique) and their Schur complement."""
+    empty = np.empty(0, dtype=int), np.empty(0), 0
+    if schur_guess is None:
+        return empty
+    try:
+        np.linalg.cholesky(schur_guess)  # independent rows (and every subset of them)
+    except np.linalg.LinAlgError:
+        return empty
+    w, M = guess, schur_guess
+    while len(w):
+        lam = np.linalg.solve(M, v0[w])
+        keep = lam >= 0.0
+        if keep.all():
+            return w, lam, len(guess) - len(w)
+        w, M = w[keep], M[keep][:, keep]
+    return empty[0], empty[1], len(guess)
 
 
 class DcmMpc:
@@ -196,16 +289,19 @@ class DcmMpc:
         q: DCM tracking weight (Q = q I) [1/m^2].
         s: CoP-to-reference weight (R = s I) [1/m^2].
         r_rate: optional CoP-rate weight [1/m^2]; 0 disables it.
-        n_poly_rows: fixed number m of half-space rows per stage; shorter A, b are padded.
-        eps_abs: proxsuite absolute tolerance.
-        max_iter: proxsuite iteration limit.
-        constraint_tol: a returned CoP violating A p <= b by more than this [m] raises SolverError.
+        n_poly_rows: most half-space rows m per stage; shorter A, b are accepted (and padded for
+            proxsuite's fixed-size problem).
+        eps_abs: proxsuite absolute tolerance (``solver="proxsuite"``).
+        max_iter: iteration budget: active-set changes of :func:`dual_active_set`, or proxsuite's
+            iterations; exceeding it raises SolverError.
+        constraint_tol: a proxsuite CoP violating A p <= b by more than this [m] raises SolverError.
         skip_qp_when_inactive: if the unconstrained minimiser (eq. 25 generalised) already satisfies
             all polygon constraints it is returned as is (it is then the exact QP optimum, status
-            ``"UNCONSTRAINED_OPTIMAL"``, 0 iterations) and proxsuite is not called. proxsuite costs
-            300-3000 us per solve here even at one iteration, the shortcut about 20 us.
+            ``"UNCONSTRAINED_OPTIMAL"``, 0 iterations) and no QP is solved.
         warm_start_shift: stages the previous solution is shifted by for the warm start: 1 when
             solve() is called once per MPC period dt, 0 when it is called faster than that.
+        solver: ``"active_set"`` (:func:`dual_active_set`, warm started from the previous active
+            set) or ``"proxsuite"`` (proxsuite's dense QP, the reference).
     """
 
     def __init__(
@@ -222,6 +318,7 @@ class DcmMpc:
         constraint_tol: float = 1e-4,
         skip_qp_when_inactive: bool = True,
         warm_start_shift: int = 1,
+        solver: str = "active_set",
     ) -> None:
         if not (np.isfinite(omega) and omega > 0):
             raise ConfigError(f"mpc: omega must be finite and > 0, got {omega}")
@@ -231,44 +328,28 @@ class DcmMpc:
             raise ConfigError(f"mpc: horizon must be a positive integer, got {horizon}")
         if int(n_poly_rows) != n_poly_rows or n_poly_rows < 3:
             raise ConfigError(f"mpc: n_poly_rows must be an integer >= 3, got {n_poly_rows}")
+        if int(warm_start_shift) != warm_start_shift or not 0 <= warm_start_shift <= horizon:
+            raise ConfigError(f"mpc: warm_start_shift must be an integer in [0, horizon], got {warm_start_shift}")
+        if int(max_iter) != max_iter or max_iter < 1:
+            raise ConfigError(f"mpc: max_iter must be a positive integer, got {max_iter}")
+        if solver not in SOLVERS:
+            raise ConfigError(f"mpc: solver must be one of {SOLVERS}, got {solver!r}")
         self.dt = float(dt)
         self.horizon = int(horizon)
         self.n_poly_rows = int(n_poly_rows)
+        self.eps_abs = float(eps_abs)
+        self.max_iter = int(max_iter)
         self.constraint_tol = float(constraint_tol)
         self.skip_qp_when_inactive = bool(skip_qp_when_inactive)
-        if int(warm_start_shift) != warm_start_shift or not 0 <= warm_start_shift <= horizon:
-            raise ConfigError(f"mpc: warm_start_shift must be an integer in [0, horizon], got {warm_start_shift}")
         self.warm_start_shift = int(warm_start_shift)
-        n = 2 * self.horizon
-        self._n = n
-        self._n_in = self.horizon * self.n_poly_rows
-        # Block-diagonal index pattern of C: stage k rows [k m, (k+1) m), columns [2k, 2k+2).
-        m = self.n_poly_rows
-        stage = np.repeat(np.arange(self.horizon), m)
-        rows = np.arange(self._n_in)
-        self._c_rows = np.repeat(rows, 2)
-        self._c_cols = (2 * stage[:, None] + np.arange(2)[None, :]).ravel()
-        self._C = np.zeros((self._n_in, n))
-        self._l = np.full(self._n_in, -_INF)
-        self._qp = proxqp.dense.QP(n, 0, self._n_in)
-        self._qp.settings.eps_abs = float(eps_abs)
-        self._qp.settings.eps_rel = 0.0
-        self._qp.settings.max_iter = int(max_iter)
-        self._qp.settings.initial_guess = proxqp.InitialGuess.WARM_START
-        self._initialised = False
-        self._hessian_dirty = True
-        self._x_prev: np.ndarray | None = None
-        self._z_prev: np.ndarray | None = None
-        self._z_zero = np.zeros(self._n_in)  # the shortcut's dual warm start (shared, read-only)
-        self._z_zero.flags.writeable = False
-        # solve()'s hot path: the shapes and polygon dtypes of the controller's call
-        N = self.horizon
-        self._hot = ((2,), (N + 1, 2), (N, 2), (N, m, 2), (N, m), _F64, _F64)
+        self.solver = solver
         self.omega = float(omega)
         self.q = float(q)
         self.s = float(s)
         self.r_rate = float(r_rate)
         self._check_weights()
+        self._qp: proxqp.dense.QP | None = None  # built on the first proxsuite solve
+        self.reset()
         self._build_dynamics()
 
     # ------------------------------------------------------------------ structure
@@ -288,57 +369,16 @@ class DcmMpc:
         self._build_hessian()
 
     def _build_hessian(self) -> None:
-        n_ = self.horizon
-        hs = 2.0 * (
-            self.q * self.Hx.T @ self.Hx + self.s * np.eye(n_) + self.r_rate * self._D.T @ self._D
-        )
-        # Without cop_prev the rate term's first row is dropped (no pull of p_0 toward 0).
-        d0 = self._D[1:]
-        hs_free = 2.0 * (self.q * self.Hx.T @ self.Hx + self.s * np.eye(n_) + self.r_rate * d0.T @ d0)
-        self._Hs = hs  # per-axis Hessian with cop_prev
-        self._Hs_free = hs_free
-        self._Hs_inv = np.linalg.inv(hs)
-        self._Hs_free_inv = np.linalg.inv(hs_free)
-        self._H = np.kron(hs, np.eye(2))
-        self._H_free = np.kron(hs_free, np.eye(2))
-        if np.linalg.eigvalsh(hs_free).min() <= 1e-12:
+        """Per-axis Hessians with and without cop_prev (the rate term's first row) and their inverses."""
+        base = self.q * self.Hx.T @ self.Hx + self.s * np.eye(self.horizon)
+        d0 = self._D[1:]  # without cop_prev the rate term's first row is dropped (no pull of p_0 to 0)
+        self._Hs = 2.0 * (base + self.r_rate * self._D.T @ self._D)
+        self._Hs_free = 2.0 * (base + self.r_rate * d0.T @ d0)
+        if np.linalg.eigvalsh(self._Hs_free).min() <= 1e-12:
             raise ConfigError("mpc: Hessian is not positive definite; raise s or q")
-        self._hessian_dirty = True
-        self._build_gains()
-
-    def _build_gains(self) -> None:
-        """Unconstrained solution and its prediction as one linear map (the shortcut of solve()).
-
-        Per axis, with z = [xi0, xi_ref_1..N, cop_ref_0..N-1, cop_prev] (2N+2,), the minimiser
-        -Hs^{-1} g (see _gradient) is cop = G z and the prediction (eq. 19) xi_0..N = [e_0; Px e_0^T
-        + Hx G] z. ``_gain_free``/``_gain_prev`` (2N+1+N+1, 2N+2) stack both, without and with the
-        rate term's pull to cop_prev (``_gain_free`` without the last column).
-        """
-        n_ = self.horizon
-        q, s, r = self.q, self.s, self.r_rate
-        HtPx = self.Hx.T @ self.Px
-        out = []
-        for hs_inv, with_prev in ((self._Hs_free_inv, False), (self._Hs_inv, True)):
-            G = np.zeros((n_, 2 * n_ + 2))
-            G[:, 0] = -2.0 * q * (hs_inv @ HtPx)
-            G[:, 1 : n_ + 1] = 2.0 * q * (hs_inv @ self.Hx.T)
-            G[:, n_ + 1 : 2 * n_ + 1] = 2.0 * s * hs_inv
-            if with_prev:
-                G[:, 2 * n_ + 1] = 2.0 * r * hs_inv[:, 0]
-            X = self.Hx @ G
-            X[:, 0] += self.Px
-            x0 = np.zeros((1, 2 * n_ + 2))
-            x0[0, 0] = 1.0
-            out.append(np.vstack([G, x0, X]))
-        self._gain_free = np.ascontiguousarray(out[0][:, : 2 * n_ + 1])
-        self._gain_prev = np.ascontiguousarray(out[1])
-        # The shortcut itself needs only the CoP rows (a third of the flops; the prediction is
-        # computed on demand, see MpcSolution).
-        self._cop_gain_free = self._gain_free[:n_].copy()
-        self._cop_gain_prev = self._gain_prev[:n_].copy()
-        # what a shortcut solution computes xi_pred and cost from, besides its inputs
-        self._pending_free = (self._gain_free, n_, q, s, r)
-        self._pending_prev = (self._gain_prev, n_, q, s, r)
+        self._Hs_inv = np.linalg.inv(self._Hs)
+        self._Hs_free_inv = np.linalg.inv(self._Hs_free)
+        self._qp_hessian = None  # proxsuite's H is set again on its next solve
 
     def set_weights(self, q: float | None = None, s: float | None = None, r_rate: float | None = None) -> None:
         """Change the cost weights (e.g. from :class:`wbc_dcm.ekf.WeightTuner`); rebuilds H."""
@@ -361,54 +401,60 @@ class DcmMpc:
 
     def reset(self) -> None:
         """Forget the warm start (next solve is cold)."""
-        self._x_prev = None
-        self._z_prev = None
+        self._active: tuple[np.ndarray, np.ndarray] | None = None  # (stages, rows) of the last optimum
+        self._x_prev: np.ndarray | None = None  # proxsuite's last primal (2N,) and dual (N m,)
+        self._z_prev: np.ndarray | None = None
 
     # ------------------------------------------------------------------ helpers
     def predict(self, xi0: np.ndarray, cop: np.ndarray) -> np.ndarray:
         """DCM xi_0..xi_N (N+1, 2) under a CoP sequence cop (N, 2) (eq. 19)."""
         xi0 = np.asarray(xi0, dtype=float).reshape(2)
         cop = np.asarray(cop, dtype=float).reshape(self.horizon, 2)
-        out = np.empty((self.horizon + 1, 2))
-        out[0] = xi0
-        out[1:] = self.Px[:, None] * xi0[None, :] + self.Hx @ cop
-        return out
+        return self._predict(xi0, cop)
 
-    def _refs(self, xi_ref: np.ndarray, cop_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _predict(self, xi0: np.ndarray, cop: np.ndarray) -> np.ndarray:
+        xi = np.empty((self.horizon + 1, 2))
+        xi[0] = xi0
+        xi[1:] = self.Px[:, None] * xi0 + self.Hx @ cop
+        return xi
+
+    def cost(self, xi0, xi_ref, cop_ref, cop, cop_prev=None) -> float:
+        """J (constant terms included) of a CoP sequence cop (N, 2)."""
+        xi0, xi_ref, cop_ref, cop_prev = self._check_state(xi0, xi_ref, cop_ref, cop_prev)
+        cop = np.asarray(cop, dtype=float).reshape(self.horizon, 2)
+        return self._cost(self._predict(xi0, cop)[1:], xi_ref, cop_ref, cop, cop_prev)
+
+    def _cost(self, xi, xi_ref, cop_ref, cop, cop_prev) -> float:
+        e_xi, e_cop = xi - xi_ref, cop - cop_ref
+        j = self.q * np.vdot(e_xi, e_xi) + self.s * np.vdot(e_cop, e_cop)
+        if self.r_rate > 0:
+            rate = np.diff(cop, axis=0)
+            j += self.r_rate * np.vdot(rate, rate)
+            if cop_prev is not None:
+                j += self.r_rate * np.vdot(cop[0] - cop_prev, cop[0] - cop_prev)
+        return float(j)
+
+    def _check_state(self, xi0, xi_ref, cop_ref, cop_prev):
+        """xi0 (2,), xi_ref_1..N (N, 2), cop_ref (N, 2), cop_prev (2,) or None as float arrays."""
         n_ = self.horizon
-        if type(xi_ref) is not np.ndarray or xi_ref.dtype != _F64:
-            xi_ref = np.asarray(xi_ref, dtype=float)
-        shape = xi_ref.shape
-        if shape == (n_ + 1, 2):
+        xi0 = np.asarray(xi0, dtype=float)
+        xi_ref = np.asarray(xi_ref, dtype=float)
+        cop_ref = np.asarray(cop_ref, dtype=float)
+        if xi0.shape != (2,):
+            raise SolverError(f"mpc: xi0 must have shape (2,), got {xi0.shape}")
+        if xi_ref.shape == (n_ + 1, 2):
             xi_ref = xi_ref[1:]
-        elif shape != (n_, 2):
-            raise SolverError(f"mpc: xi_ref must have shape ({n_ + 1}, 2) or ({n_}, 2), got {shape}")
-        if type(cop_ref) is not np.ndarray or cop_ref.dtype != _F64:
-            cop_ref = np.asarray(cop_ref, dtype=float)
+        elif xi_ref.shape != (n_, 2):
+            raise SolverError(f"mpc: xi_ref must have shape ({n_ + 1}, 2) or ({n_}, 2), got {xi_ref.shape}")
         if cop_ref.shape != (n_, 2):
             raise SolverError(f"mpc: cop_ref must have shape ({n_}, 2), got {cop_ref.shape}")
-        return xi_ref, cop_ref
-
-    def _gradient(self, xi0, xi_ref, cop_ref, cop_prev) -> np.ndarray:
-        # Per axis: g = 2 [q Hx^T (Px xi0 - xi_ref) - s p_ref - r D^T d], d = (cop_prev, 0, ..., 0).
-        free = self.Px[:, None] * xi0[None, :] - xi_ref
-        g = 2.0 * (self.q * self.Hx.T @ free - self.s * cop_ref)
-        if cop_prev is not None and self.r_rate > 0:
-            g[0] -= 2.0 * self.r_rate * cop_prev
-        return g.ravel()
-
-    def unconstrained(self, xi0, xi_ref, cop_ref, cop_prev=None) -> np.ndarray:
-        """Minimiser of J without constraints (N, 2): the closed form behind eq. 25.
-
-        With xi_ref consistent with cop_ref and r_rate = 0 this equals
-        ``cop_ref + unconstrained_gain(...)[:, None] * (xi0 - xi_ref_0)`` (eq. 25).
-        """
-        xi0 = np.asarray(xi0, dtype=float).reshape(2)
-        xi_ref, cop_ref = self._refs(xi_ref, cop_ref)
-        cp = None if cop_prev is None else np.asarray(cop_prev, dtype=float).reshape(2)
-        g = self._gradient(xi0, xi_ref, cop_ref, cp).reshape(self.horizon, 2)
-        hs_inv = self._Hs_inv if (cp is not None and self.r_rate > 0) else self._Hs_free_inv
-        return -hs_inv @ g
+        if not (np.isfinite(xi0).all() and np.isfinite(xi_ref).all() and np.isfinite(cop_ref).all()):
+            raise SolverError("mpc: non-finite DCM state or reference")
+        if cop_prev is not None:
+            cop_prev = np.asarray(cop_prev, dtype=float).reshape(2)
+            if not np.isfinite(cop_prev).all():
+                raise SolverError("mpc: non-finite cop_prev")
+        return xi0, xi_ref, cop_ref, cop_prev
 
     def _check_polygons(self, A, b) -> tuple[np.ndarray, np.ndarray]:
         n_, m = self.horizon, self.n_poly_rows
@@ -424,52 +470,27 @@ class DcmMpc:
             raise SolverError("mpc: non-finite support polygon (A, b)")
         return A, b
 
-    def _pad(self, A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return pad_polygons(A, b, self.n_poly_rows)
+    def _uses_prev(self, cop_prev) -> bool:
+        return cop_prev is not None and self.r_rate > 0
 
-    def _shortcut(self, xi0, xi_ref, cop_ref, A, b, cp) -> MpcSolution | None:
-        """The unconstrained minimiser if it satisfies every A_k p_k <= b_k, else None.
+    def _gradient(self, xi0, xi_ref, cop_ref, cop_prev) -> np.ndarray:
+        """Per-axis gradient g (N, 2) of J at P = 0 (module docstring)."""
+        g = (2.0 * self.q) * (self.Hx.T @ (self.Px[:, None] * xi0 - xi_ref)) - (2.0 * self.s) * cop_ref
+        if self._uses_prev(cop_prev):
+            g[0] -= 2.0 * self.r_rate * cop_prev
+        return g
 
-        Exact: it is then the QP optimum (KKT holds with zero multipliers). cop = G z (one matmul),
-        z = [xi0, xi_ref_1..N, cop_ref_0..N-1(, cop_prev)] (see _build_gains); z is a fresh array,
-        the snapshot the solution's pending xi_pred and cost are computed from. xi_ref is
-        (N+1, 2) or (N, 2); cp is given only if the rate term uses it. Every numpy call costs
-        ~1 us here, the dozen below are the whole cost of a tick's solve.
+    def _hs_inv(self, cop_prev) -> np.ndarray:
+        return self._Hs_inv if self._uses_prev(cop_prev) else self._Hs_free_inv
 
-        None also when an input is non-finite: the checks of solve() then raise. The inputs' sum of
-        squares is tested first (finite iff they are; unlike a plain sum no floating-point warning
-        for +inf and -inf), so the products below raise no warnings; then the slack v = A p - b is
-        all finite and <= 0 iff its largest entry is <= 0 and its smallest > -inf (argmax/argmin
-        return the first NaN; einsum raises no warnings either; ndarray.max costs 2 us here).
+    def unconstrained(self, xi0, xi_ref, cop_ref, cop_prev=None) -> np.ndarray:
+        """Minimiser of J without constraints (N, 2): the closed form behind eq. 25.
+
+        With xi_ref consistent with cop_ref and r_rate = 0 this equals
+        ``cop_ref + unconstrained_gain(...)[:, None] * (xi0 - xi_ref_0)`` (eq. 25).
         """
-        n_ = self.horizon
-        if cp is None:
-            z = np.empty((2 * n_ + 1, 2))
-            cop_gain, pending = self._cop_gain_free, self._pending_free
-        else:
-            z = np.empty((2 * n_ + 2, 2))
-            z[2 * n_ + 1] = cp
-            cop_gain, pending = self._cop_gain_prev, self._pending_prev
-        if xi_ref.shape[0] == n_:
-            z[1 : n_ + 1] = xi_ref
-        else:
-            z[: n_ + 1] = xi_ref  # (xi_ref_0 is overwritten by xi0)
-        z[0] = xi0
-        z[n_ + 1 : 2 * n_ + 1] = cop_ref
-        zf = z.ravel()
-        if not math.isfinite(zf.dot(zf)):
-            return None
-        cop = cop_gain.dot(z)
-        v = _einsum("kmi,ki->km", A, cop)
-        v -= b
-        if not (v.item(v.argmax()) <= 0.0 and v.item(v.argmin()) > -math.inf):
-            return None
-        # warm start for a later proxsuite solve: cop itself (shared with the solution, as x is on
-        # the proxsuite path) and zero multipliers
-        self._x_prev = cop
-        self._z_prev = self._z_zero
-        pending = (_shortcut_prediction_and_cost, *pending, z, cp)
-        return MpcSolution._with_pending(cop, 0, "UNCONSTRAINED_OPTIMAL", pending)
+        xi0, xi_ref, cop_ref, cop_prev = self._check_state(xi0, xi_ref, cop_ref, cop_prev)
+        return -self._hs_inv(cop_prev) @ self._gradient(xi0, xi_ref, cop_ref, cop_prev)
 
     # ------------------------------------------------------------------ solve
     def solve(self, xi0, xi_ref, cop_ref, A, b, cop_prev=None) -> MpcSolution:
@@ -483,100 +504,92 @@ class DcmMpc:
             b: (N, m') offsets: A[k] @ p_k <= b[k].
             cop_prev: optional (2,) CoP commanded at the previous tick (for the rate term).
 
-        Raises SolverError if the inputs are non-finite, the QP is infeasible or unsolved, or the
-        result is non-finite or violates the constraints.
+        Raises SolverError if the inputs are non-finite or misshapen, the QP is infeasible, or the
+        solver fails (iteration budget, failed optimality check).
         """
-        skip = self.skip_qp_when_inactive
-        hot = (skip and cop_prev is None
-               and type(xi0) is type(xi_ref) is type(cop_ref) is type(A) is type(b) is np.ndarray
-               and (xi0.shape, xi_ref.shape, cop_ref.shape, A.shape, b.shape, A.dtype, b.dtype) == self._hot)
-        if hot:
-            # the controller's call, every tick: straight to the shortcut (the assignments into z
-            # convert xi0 and the references as np.asarray(dtype=float) would)
-            sol = self._shortcut(xi0, xi_ref, cop_ref, A, b, None)
-            if sol is not None:
-                return sol
-        xi0 = np.asarray(xi0, dtype=float).reshape(2)
-        xi_ref, cop_ref = self._refs(xi_ref, cop_ref)
-        cp = None if cop_prev is None else np.asarray(cop_prev, dtype=float).reshape(2)
-        use_prev_h = cp is not None and self.r_rate > 0
-        n_ = self.horizon
-        A = np.asarray(A, dtype=float)
-        b = np.asarray(b, dtype=float)
-        sa = A.shape
-        if (skip and not hot and len(sa) == 3 and sa[0] == n_ and sa[2] == 2
-                and sa[1] <= self.n_poly_rows and b.shape == sa[:2]):
-            sol = self._shortcut(xi0, xi_ref, cop_ref, A, b, cp if use_prev_h else None)
-            if sol is not None:
-                return sol
-        if not (np.isfinite(xi0).all() and np.isfinite(xi_ref).all() and np.isfinite(cop_ref).all()):
-            raise SolverError("mpc: non-finite DCM state or reference")
-        if cp is not None and not np.isfinite(cp).all():
-            raise SolverError("mpc: non-finite cop_prev")
+        xi0, xi_ref, cop_ref, cop_prev = self._check_state(xi0, xi_ref, cop_ref, cop_prev)
         A, b = self._check_polygons(A, b)
-        g = self._gradient(xi0, xi_ref, cop_ref, cp)
-        A, b = self._pad(A, b)
-        self._C[self._c_rows, self._c_cols] = A.ravel()
-        u = b.ravel()
-        H = self._H if use_prev_h else self._H_free
-        if self._initialised and getattr(self, "_H_used", None) is not H:
-            self._hessian_dirty = True
-        qp = self._qp
-        if not self._initialised:
-            qp.init(H, g, None, None, self._C, self._l, u)
-            self._initialised = True
-        elif self._hessian_dirty:
-            qp.update(H=H, g=g, C=self._C, u=u, update_preconditioner=True)
+        cop0 = -self._hs_inv(cop_prev) @ self._gradient(xi0, xi_ref, cop_ref, cop_prev)
+        if self.skip_qp_when_inactive and stage_slack(A, b, cop0).max() <= FEASIBILITY_TOL:
+            self.reset()
+            self._x_prev = cop0.ravel()  # proxsuite's warm start: this point, zero multipliers
+            cop, iterations, status, n_active = cop0, 0, "UNCONSTRAINED_OPTIMAL", 0
+        elif self.solver == "active_set":
+            m = A.shape[1]
+            res = dual_active_set(self._hs_inv(cop_prev), cop0, A, b, self._warm_rows(m), self.max_iter)
+            self._active = (res.active // m, res.active % m)
+            cop, iterations, status, n_active = res.cop, res.iterations, "ACTIVE_SET_SOLVED", len(res.active)
         else:
-            qp.update(g=g, C=self._C, u=u)
-        self._H_used = H
-        self._hessian_dirty = False
-        x_ws, z_ws = self._warm_start()
-        if x_ws is None:
-            qp.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
-            qp.solve()
+            cop, iterations, n_active = self._solve_proxsuite(xi0, xi_ref, cop_ref, A, b, cop_prev)
+            status = "PROXQP_SOLVED"
+        xi_pred = self._predict(xi0, cop)
+        cost = self._cost(xi_pred[1:], xi_ref, cop_ref, cop, cop_prev)
+        return MpcSolution(cop, xi_pred, iterations, status, cost, n_active)
+
+    def _warm_rows(self, m: int) -> np.ndarray | None:
+        """The previous active rows moved ``warm_start_shift`` stages earlier (stage 0's dropped), as
+        row indices of polygons with m rows a stage (sorted)."""
+        if self._active is None:
+            return None
+        stages, rows = self._active
+        stages = stages - self.warm_start_shift
+        keep = (stages >= 0) & (rows < m)
+        return stages[keep] * m + rows[keep]
+
+    def _solve_proxsuite(self, xi0, xi_ref, cop_ref, A, b, cop_prev) -> tuple[np.ndarray, int, int]:
+        """The QP with proxsuite's dense solver: (cop, iterations, rows with a positive multiplier)."""
+        n_, m = self.horizon, self.n_poly_rows
+        A, b = pad_polygons(A, b, m)
+        C = np.zeros((n_ * m, 2 * n_))  # block diagonal: stage k's rows act on columns 2k, 2k+1
+        for i in range(2):
+            C[np.arange(n_ * m), 2 * np.repeat(np.arange(n_), m) + i] = A[:, :, i].ravel()
+        H = np.kron(self._Hs if self._uses_prev(cop_prev) else self._Hs_free, np.eye(2))
+        g = self._gradient(xi0, xi_ref, cop_ref, cop_prev).ravel()
+        u, low = b.ravel(), np.full(n_ * m, -_INF)
+        if self._qp is None:
+            self._qp = proxqp.dense.QP(2 * n_, 0, n_ * m)
+            self._qp.settings.eps_abs = self.eps_abs
+            self._qp.settings.eps_rel = 0.0
+            self._qp.settings.max_iter = self.max_iter
+            self._qp.init(H, g, None, None, C, low, u)
+        elif self._qp_hessian is None or not np.array_equal(self._qp_hessian, H):
+            self._qp.update(H=H, g=g, C=C, u=u, update_preconditioner=True)
         else:
-            qp.settings.initial_guess = proxqp.InitialGuess.WARM_START
-            qp.solve(x_ws, None, z_ws)
-        info = qp.results.info
-        status = info.status
-        x = np.asarray(qp.results.x, dtype=float).copy()
-        if status != proxqp.QPSolverOutput.PROXQP_SOLVED:
+            self._qp.update(g=g, C=C, u=u)
+        self._qp_hessian = H
+        if self._x_prev is None:
+            self._qp.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
+            self._qp.solve()
+        else:
+            x_ws, z_ws = self._proxsuite_warm_start()
+            self._qp.settings.initial_guess = proxqp.InitialGuess.WARM_START
+            self._qp.solve(x_ws, None, z_ws)
+        info = self._qp.results.info
+        x = np.array(self._qp.results.x, dtype=float)
+        if info.status != proxqp.QPSolverOutput.PROXQP_SOLVED:
             self.reset()
             raise SolverError(
-                f"mpc: proxsuite returned {status.name} after {info.iter} iterations "
+                f"mpc: proxsuite returned {info.status.name} after {info.iter} iterations "
                 f"(primal residual {info.pri_res:.2e}); support polygons infeasible or problem ill-posed"
             )
         if not np.isfinite(x).all():
             self.reset()
             raise SolverError("mpc: proxsuite returned a non-finite CoP")
         cop = x.reshape(n_, 2)
-        v = _einsum("kmi,ki->km", A, cop)  # (= C x, without the zeros of the block-diagonal C)
-        v -= b
-        viol = v.item(v.argmax())
+        viol = float(stage_slack(A, b, cop).max())
         if viol > self.constraint_tol:
             self.reset()
             raise SolverError(f"mpc: solution violates the support polygon by {viol:.2e} m")
-        self._x_prev = x
-        self._z_prev = np.asarray(qp.results.z, dtype=float).copy()
-        # xi_pred and cost on first access (~40 us), from copies of what they depend on
-        pending = (_qp_prediction_and_cost, self.Px, self.Hx, self.q, self.s, self.r_rate, xi0.copy(),
-                   xi_ref.copy(), cop_ref.copy(), cop.copy(), None if cp is None else cp.copy())
-        return MpcSolution._with_pending(cop, int(info.iter), status.name, pending)
+        z = np.array(self._qp.results.z, dtype=float)
+        self._x_prev, self._z_prev = x, z
+        return cop, int(info.iter), int(np.sum(z > self.eps_abs))
 
-    def _cost(self, xi0, xi_ref, cop_ref, cop, cop_prev) -> float:
-        xi = self.Px[:, None] * xi0[None, :] + self.Hx @ cop
-        return _cost_value(self.q, self.s, self.r_rate, xi, xi_ref, cop, cop_ref, cop_prev)
-
-    def _warm_start(self) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Previous solution shifted by ``warm_start_shift`` stages (last stage repeated)."""
-        if self._x_prev is None:
-            return None, None
-        k = self.warm_start_shift
-        x_prev = self._x_prev.reshape(-1)  # (the shortcut stores its (N, 2) CoP)
+    def _proxsuite_warm_start(self) -> tuple[np.ndarray, np.ndarray]:
+        """Previous primal and dual shifted by ``warm_start_shift`` stages (last stage repeated)."""
+        k, m = self.warm_start_shift, self.n_poly_rows
+        x = self._x_prev
+        z = np.zeros(self.horizon * m) if self._z_prev is None else self._z_prev
         if k == 0:
-            return x_prev, self._z_prev
-        m = self.n_poly_rows
-        x = np.concatenate([x_prev[2 * k:], np.tile(x_prev[-2:], k)])
-        z = np.concatenate([self._z_prev[m * k:], np.tile(self._z_prev[-m:], k)])
-        return x, z
+            return x, z
+        return (np.concatenate([x[2 * k:], np.tile(x[-2:], k)]),
+                np.concatenate([z[m * k:], np.tile(z[-m:], k)]))
