@@ -176,6 +176,10 @@ def check_against_reference(mpc, args, cop_prev=None, tol=1e-9):
     z = sol.cop.ravel()
     n_act = assert_kkt(H, g, C, u, z, tol)
     np.testing.assert_allclose(z, proxsuite_reference(H, g, C, u), atol=2e-7)
+    if mpc.solver == "active_set" and n_act:  # Goldfarb-Idnani's steps alone, from P0, agree
+        law = mpc._law(cop_prev)
+        gi = dual_active_set(law.hs_inv, mpc.unconstrained(xi0, xi_ref, cop_ref, cop_prev), A, b, block_rounds=0)
+        np.testing.assert_allclose(gi.cop, sol.cop, atol=1e-12)
     assert sol.cost == pytest.approx(0.5 * z @ H @ z + g @ z + j0, rel=1e-9, abs=1e-12)
     return sol, n_act
 
@@ -349,7 +353,7 @@ def test_time_bound_solve_reports_the_bound_state():
         assert np.isfinite(r[key]) and r[key] > 0
     assert r["mpc_bound_active"] == 16 and r["mpc_bound_stages"] == 16
     assert r["mpc_bound_iterations"] == 0  # the fixed state, warm started from its own optimum
-    assert r["mpc_bound_cold_iterations"] >= r["mpc_bound_active"]
+    assert 1 <= r["mpc_bound_cold_iterations"] <= 4  # block rounds (the active set grows stage by stage)
     assert 10 <= r["mpc_bound_moving_active"] <= 16
 
 
@@ -374,7 +378,10 @@ def test_degenerate_corners_and_duplicate_rows(cut, error):
     sol = mpc.solve(xi0, xi_ref, cop_ref, A, b)
     res = dual_active_set(mpc._Hs_free_inv, mpc.unconstrained(xi0, xi_ref, cop_ref), A, b)
     np.testing.assert_array_equal(res.cop, sol.cop)
-    assert res.iterations > len(res.active)  # rows were dropped on the way
+    # Goldfarb-Idnani's single-row steps alone (no block rounds) drop rows on the way, to the same point
+    gi = dual_active_set(mpc._Hs_free_inv, mpc.unconstrained(xi0, xi_ref, cop_ref), A, b, block_rounds=0)
+    assert gi.iterations > len(gi.active)
+    np.testing.assert_allclose(gi.cop, sol.cop, atol=1e-12)
     H, g, _ = independent_qp(xi0, xi_ref, cop_ref, mpc.q, mpc.s, 0.0, OMEGA, DT)
     C, u = constraint_matrix(A, b)
     assert_kkt(H, g, C, u, sol.cop.ravel(), certificate=(res.active, res.multipliers))
@@ -434,11 +441,17 @@ def test_warm_start_equals_cold_start_in_closed_loop(solver):
 def test_iteration_budget_raises():
     pr = mpc_timing.walking_problem(30)
     args = (pr.xi0, pr.xi_ref, pr.cop_ref, pr.A, pr.b)
-    mpc = mpc_timing.make_mpc(30, max_iter=5)
-    with pytest.raises(SolverError, match=r"^mpc: .*max_iter=5") as e:
+    mpc = mpc_timing.make_mpc(30, max_iter=2)
+    with pytest.raises(SolverError, match=r"^mpc: .*max_iter=2") as e:
         mpc.solve(*args)
     assert "\n" not in str(e.value)
-    assert mpc_timing.make_mpc(30, max_iter=16).solve(*args).iterations == 16  # 16 rows added, none dropped
+    assert mpc_timing.make_mpc(30, max_iter=3).solve(*args).iterations == 3  # three block rounds
+    # the single-row steps count too: a state that needs more of them than the budget allows
+    pr = mpc_timing.walking_problem(30, 0.1)
+    args = (pr.xi_ref[0] + [0.08, 0.08], pr.xi_ref, pr.cop_ref, pr.A, pr.b)
+    its = mpc_timing.make_mpc(30).solve(*args).iterations
+    with pytest.raises(SolverError, match="max_iter"):
+        mpc_timing.make_mpc(30, max_iter=its - 1).solve(*args)
 
 
 @pytest.mark.parametrize("solver", SOLVERS)

@@ -68,6 +68,9 @@ MULTIPLIER_TOL = 1e-9
 # this fraction of a^T H^-1 a is linearly dependent on the active rows (a pure dual step follows):
 # the squared sine of the angle between the row and the active rows' span in the H^-1 metric.
 DEPENDENT_TOL = 1e-10
+# Block rounds of dual_active_set before its single-row steps: the bound walking states of the
+# tests reach their optimum in 3-9 rounds at 30-120 stages (mpc_timing's walk).
+MAX_BLOCK_ROUNDS = 12
 SOLVERS = ("active_set", "proxsuite")
 
 
@@ -77,7 +80,8 @@ class MpcSolution:
 
     cop: (N, 2) optimal CoP sequence p_0..p_{N-1} [m]; ``cop[0]`` is the command for this tick.
     xi_pred: (N+1, 2) predicted DCM xi_0..xi_N under ``cop`` [m] (eq. 19).
-    iterations: active-set changes (rows added or dropped) of :func:`dual_active_set`, or
+    iterations: block rounds and Goldfarb-Idnani steps of :func:`dual_active_set` (0: the warm
+        start's active set, less rows whose multipliers turned negative, was optimal), or
         proxsuite's iterations; 0 for the shortcut.
     status: ``"UNCONSTRAINED_OPTIMAL"`` (the eq. 25 minimiser satisfies every constraint),
         ``"ACTIVE_SET_SOLVED"`` or ``"PROXQP_SOLVED"``.
@@ -95,13 +99,23 @@ class MpcSolution:
 
 
 @dataclass(frozen=True)
+class _UnconstrainedLaw:
+    """Hs^-1 and the gains of the unconstrained minimiser (DcmMpc._build_hessian), per axis."""
+
+    hs_inv: np.ndarray  # (N, N)
+    k_xi: np.ndarray  # (N, N) on xi_ref - Px xi_0
+    k_cop: np.ndarray  # (N, N) on cop_ref
+    k_prev: np.ndarray  # (N,) on cop_prev
+
+
+@dataclass(frozen=True)
 class ActiveSetResult:
     """Result of :func:`dual_active_set`: the optimum, its active rows and their multipliers."""
 
     cop: np.ndarray  # (N, 2)
     active: np.ndarray  # (n_active,) active rows, indices into A.reshape(-1, 2): stage i // m, row i % m
     multipliers: np.ndarray  # (n_active,) >= 0
-    iterations: int  # active-set changes (adds and drops)
+    iterations: int  # block rounds and Goldfarb-Idnani steps
 
 
 def dcm_zoh(omega: float, dt: float) -> tuple[float, float]:
@@ -162,6 +176,68 @@ def stage_slack(A: np.ndarray, b: np.ndarray, cop: np.ndarray) -> np.ndarray:
     return (A @ cop[:, :, None])[:, :, 0] - b
 
 
+class _StageRows:
+    """The constraint rows of a stage-wise QP (see :func:`dual_active_set`) and the maps of an
+    active set: row i is ``A.reshape(-1, 2)[i]`` of stage i // m."""
+
+    def __init__(self, hs_inv: np.ndarray, cop0: np.ndarray, A: np.ndarray, b: np.ndarray) -> None:
+        self.n, self.m = A.shape[:2]
+        self.A, self.b = A, b
+        self.hs_inv, self.cop0 = hs_inv, cop0
+        self.normals = A.reshape(-1, 2)
+        self.stage = np.arange(self.n * self.m) // self.m
+        self.v0 = self.slack(cop0)  # every row's slack at P0
+
+    def slack(self, cop: np.ndarray) -> np.ndarray:
+        """A_i p_{k_i} - b_i of every row (n m,)."""
+        return stage_slack(self.A, self.b, cop).ravel()
+
+    def schur(self, w: np.ndarray) -> np.ndarray:
+        """C_W H^-1 C_W^T of rows w: M_ij = Hs^-1[k_i, k_j] (a_i . a_j)."""
+        k, a = self.stage[w], self.normals[w]
+        return self.hs_inv[k[:, None], k] * (a @ a.T)
+
+    def primal(self, w: np.ndarray, lam: np.ndarray) -> np.ndarray:
+        """P = P0 - H^-1 C_W^T lam, per axis (N, 2)."""
+        return self.cop0 - self.hs_inv[:, self.stage[w]] @ (lam[:, None] * self.normals[w])
+
+    def equality_start(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """A valid dual start from rows w (sorted, unique): the optimum with w's rows as equalities,
+        lam = M^-1 (A_W P0 - b_W), after dropping the rows whose multipliers are negative (and
+        solving again) until none is; None if w's rows are linearly dependent."""
+        M = self.schur(w)
+        if not _independent(M):
+            return None
+        while len(w):
+            lam = np.linalg.solve(M, self.v0[w])
+            keep = lam >= 0.0
+            if keep.all():
+                return w, lam
+            w, M = w[keep], M[keep][:, keep]
+        return w, np.empty(0)
+
+    def most_violated_per_stage(self, v: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """The most violated row (slack v, with v = -inf on w) of each stage that has a violated row
+        and fewer than two rows in w (a third row of a stage would depend on two: the CoP is 2-D),
+        as sorted row indices."""
+        v = v.reshape(self.n, self.m)
+        row = np.argmax(v, axis=1)
+        stages = np.arange(self.n)
+        pick = (v[stages, row] > FEASIBILITY_TOL) & (np.bincount(self.stage[w], minlength=self.n) < 2)
+        return stages[pick] * self.m + row[pick]
+
+
+def _independent(M: np.ndarray) -> bool:
+    """Whether the rows of a Schur complement M (SPD iff they are independent) are independent to
+    DEPENDENT_TOL: each Cholesky pivot L_ii^2 (row i's complement given the rows before it) is at
+    least DEPENDENT_TOL M_ii. A subset of independent rows is independent."""
+    try:
+        L = np.linalg.cholesky(M)
+    except np.linalg.LinAlgError:
+        return False
+    return bool(np.all(np.diag(L) ** 2 >= DEPENDENT_TOL * np.diag(M)))
+
+
 def dual_active_set(
     hs_inv: np.ndarray,
     cop0: np.ndarray,
@@ -169,87 +245,74 @@ def dual_active_set(
     b: np.ndarray,
     guess: np.ndarray | None = None,
     max_iter: int = 1000,
+    block_rounds: int | None = None,
 ) -> ActiveSetResult:
     """Minimise 1/2 (z - z0)^T H (z - z0) subject to A_k p_k <= b_k, H = kron(Hs, I_2).
 
-    Goldfarb and Idnani's dual active-set method (Math. Programming 27, 1983), on the stage rows:
     cop0 (N, 2) is the unconstrained minimiser z0, hs_inv = Hs^-1 (N, N), A (N, m, 2), b (N, m);
     row i is A.reshape(-1, 2)[i], of stage k_i = i // m. With active rows W (normals a_i,
     multipliers lam_i >= 0) the primal point and the rows' Schur complement C_W H^-1 C_W^T are
 
         P = P0 - sum_i lam_i Hs^-1[:, k_i] a_i^T,        M_ij = Hs^-1[k_i, k_j] (a_i . a_j),
 
-    and keeping W's rows on their edges fixes lam = M^-1 (A_W P0 - b_W). Each iteration takes the most
-    violated row p and raises its multiplier, moving P along the direction that keeps W's rows on
-    their edges, until p's edge is reached (p joins W) or a multiplier of W reaches 0 first (that row
-    leaves W); the dual objective rises at every step, so the method ends, at the optimum or with a
-    proof of infeasibility (a violated row that no multiplier can lift: raises SolverError).
+    and keeping W's rows on their edges fixes lam = M^-1 (A_W P0 - b_W). A dual method: every
+    iterate is such an optimum with lam >= 0 (a "valid start"), the primal constraints are met last.
 
-    guess: row indices of a warm start, e.g. the previous tick's active set. It is made a valid start
-    (the optimum with those rows as equalities, all multipliers >= 0) by dropping the rows whose
-    multipliers are negative; a linearly dependent guess is ignored. When the method changed the
-    set, the result is recomputed from the final active set alone (one linear solve, rows sorted),
-    so it does not depend on the path.
+    1. Start from the guess (e.g. the previous tick's active set; none: W empty, P = P0), made valid
+       by dropping the rows with negative multipliers; a linearly dependent guess is ignored.
+    2. Block rounds (at most ``block_rounds``, default MAX_BLOCK_ROUNDS): add the most violated row of every violated stage
+       at once, make the set valid again as in 1. The active set of a walking MPC grows stage by
+       stage along the horizon; rounds reach it in 3-9 solves where single-row steps take one per
+       row (12-130 measured). They stop when nothing is violated, or a round does not change W.
+    3. Goldfarb and Idnani's method (Math. Programming 27, 1983) from there: take the most violated
+       row p and raise its multiplier, moving P so that W's rows stay on their edges, until p's
+       edge is reached (p joins W) or a multiplier of W reaches 0 first (that row leaves W); the
+       dual objective rises at every step, so this ends, at the optimum or with a proof of
+       infeasibility (a violated row that no multiplier can lift: raises SolverError).
+    4. If W changed, the result is recomputed from W alone (one linear solve, rows sorted), so it
+       does not depend on the path, and checked (primal feasibility, lam >= 0).
 
-    max_iter: budget of active-set changes; exceeding it raises SolverError (deterministic: a count,
-    not a time).
+    max_iter: budget of iterations (block rounds and Goldfarb-Idnani steps); exceeding it raises
+    SolverError (deterministic: a count, not a time).
     """
-    n, m = A.shape[:2]
-    normals = A.reshape(n * m, 2)
-    stage = np.arange(n * m) // m
-    v0 = stage_slack(A, b, cop0).ravel()  # slack of every row at P0
+    rows = _StageRows(hs_inv, cop0, A, b)
+    start = None if guess is None or len(guess) == 0 else rows.equality_start(guess)
+    w, lam = start if start is not None else (np.empty(0, dtype=int), np.empty(0))
+    start = w
+    cop = rows.primal(w, lam)
+    v = rows.slack(cop)
+    iterations = 0
 
-    def schur(w: np.ndarray) -> np.ndarray:
-        k, a = stage[w], normals[w]
-        return hs_inv[k[:, None], k] * (a @ a.T)
+    def count() -> None:
+        nonlocal iterations
+        iterations += 1
+        if iterations > max_iter:
+            raise SolverError(f"mpc: the active-set QP did not converge within max_iter={max_iter} iterations")
 
-    def primal(w: np.ndarray, lam: np.ndarray) -> np.ndarray:
-        return cop0 - hs_inv[:, stage[w]] @ (lam[:, None] * normals[w])
-
-    start, lam, iterations = _valid_start(schur(guess) if guess is not None and len(guess) else None, guess, v0)
-    w = start
-    cop = primal(w, lam)
-    while True:
-        v = stage_slack(A, b, cop).ravel()
+    for _ in range(MAX_BLOCK_ROUNDS if block_rounds is None else block_rounds):  # 2. block rounds
+        v[w] = -np.inf  # (the active rows are on their edges, up to rounding)
+        if v.max() <= FEASIBILITY_TOL:
+            break
+        new = rows.most_violated_per_stage(v, w)
+        count()
+        grown = rows.equality_start(np.union1d(w, new))
+        if grown is None or np.array_equal(grown[0], w):
+            break
+        w, lam = grown
+        cop = rows.primal(w, lam)
+        v = rows.slack(cop)
+    while True:  # 3. Goldfarb-Idnani steps
         v[w] = -np.inf  # (the active rows are on their edges, up to rounding)
         p = int(np.argmax(v))
         if v[p] <= FEASIBILITY_TOL:
             break
-        v_p, lam_p = v[p], 0.0
-        a_p, k_p = normals[p], stage[p]
-        m_pp = hs_inv[k_p, k_p] * (a_p @ a_p)
-        while True:  # raise lam_p until p's edge is reached, dropping rows whose multiplier hits 0
-            iterations += 1
-            if iterations > max_iter:
-                raise SolverError(f"mpc: the active-set QP did not converge within max_iter={max_iter} active-set changes")
-            m_wp = hs_inv[stage[w], k_p] * (normals[w] @ a_p)
-            r = np.linalg.solve(schur(w), m_wp) if len(w) else m_wp  # d lam_W / d lam_p = -r
-            s = m_pp - m_wp @ r  # d v_p / d lam_p = -s
-            t_full = v_p / s if s > DEPENDENT_TOL * m_pp else np.inf
-            shrink = r > 0.0
-            ratios = np.where(shrink, lam, np.inf) / np.where(shrink, r, 1.0)
-            drop = int(np.argmin(ratios)) if len(w) else -1
-            t_drop = ratios[drop] if len(w) else np.inf
-            if t_full == np.inf and t_drop == np.inf:
-                raise SolverError(
-                    f"mpc: infeasible QP: the support polygon of stage {k_p} cannot be met with the "
-                    f"others (its row {p % m} stays violated by {v_p:.3g} m)"
-                )
-            t = min(t_full, t_drop)
-            if t_full < np.inf:  # a primal step (none for a row dependent on W)
-                cop = cop + t * (hs_inv[:, stage[w]] @ (r[:, None] * normals[w]) - np.outer(hs_inv[:, k_p], a_p))
-            lam = lam - t * r
-            lam_p += t
-            v_p -= t * s
-            if t_full <= t_drop:
-                w, lam = np.append(w, p), np.append(lam, lam_p)
-                break
-            w, lam = np.delete(w, drop), np.delete(lam, drop)
-    if w is not start:  # the optimum from its active set alone (sorted: the same set, the same bits)
+        cop, w, lam = _add_row(rows, p, v[p], cop, w, lam, count)
+        v = rows.slack(cop)
+    if w is not start:  # 4. the optimum from its active set alone (sorted: the same set, the same bits)
         w = np.sort(w)
-        lam = np.linalg.solve(schur(w), v0[w]) if len(w) else np.empty(0)
-        cop = primal(w, lam)
-        v = stage_slack(A, b, cop).ravel()
+        lam = np.linalg.solve(rows.schur(w), rows.v0[w]) if len(w) else np.empty(0)
+        cop = rows.primal(w, lam)
+        v = rows.slack(cop)
     viol = float(v.max())
     if viol > FEASIBILITY_TOL or (len(w) and lam.min() < -MULTIPLIER_TOL):
         raise SolverError(
@@ -259,24 +322,41 @@ def dual_active_set(
     return ActiveSetResult(cop, w, lam, iterations)
 
 
-def _valid_start(schur_guess: np.ndarray | None, guess, v0: np.ndarray) -> tuple[np.ndarray, np.ndarray, int]:
-    """Active rows, multipliers and the number of rows dropped of a valid dual start (see
-    :func:`dual_active_set`) from guessed rows (sorted, unique) and their Schur complement."""
-    empty = np.empty(0, dtype=int), np.empty(0), 0
-    if schur_guess is None:
-        return empty
-    try:
-        np.linalg.cholesky(schur_guess)  # independent rows (and every subset of them)
-    except np.linalg.LinAlgError:
-        return empty
-    w, M = guess, schur_guess
-    while len(w):
-        lam = np.linalg.solve(M, v0[w])
-        keep = lam >= 0.0
-        if keep.all():
-            return w, lam, len(guess) - len(w)
-        w, M = w[keep], M[keep][:, keep]
-    return empty[0], empty[1], len(guess)
+def _add_row(rows: _StageRows, p: int, v_p: float, cop, w, lam, count):
+    """One Goldfarb-Idnani addition of the violated row p (slack v_p > 0): (cop, w, lam) after it.
+
+    Raising p's multiplier t moves lam_W by -r t, r = M_WW^-1 M_Wp, and p's slack by -s t with
+    s = M_pp - M_pW r (s = 0: p depends on W's rows, a pure dual step). The step is the shorter of
+    the full step v_p / s and the first multiplier of W reaching 0 (that row is dropped and the
+    step repeated)."""
+    a_p, k_p = rows.normals[p], rows.stage[p]
+    hs_inv = rows.hs_inv
+    m_pp = hs_inv[k_p, k_p] * (a_p @ a_p)
+    lam_p = 0.0
+    while True:
+        count()
+        m_wp = hs_inv[rows.stage[w], k_p] * (rows.normals[w] @ a_p)
+        r = np.linalg.solve(rows.schur(w), m_wp) if len(w) else m_wp
+        s = m_pp - m_wp @ r
+        t_full = v_p / s if s > DEPENDENT_TOL * m_pp else np.inf
+        shrink = r > 0.0
+        ratios = np.where(shrink, lam, np.inf) / np.where(shrink, r, 1.0)
+        drop = int(np.argmin(ratios)) if len(w) else -1
+        t_drop = ratios[drop] if len(w) else np.inf
+        if t_full == np.inf and t_drop == np.inf:
+            raise SolverError(
+                f"mpc: infeasible QP: the support polygon of stage {k_p} cannot be met with the "
+                f"others (its row {p % rows.m} stays violated by {v_p:.3g} m)"
+            )
+        t = min(t_full, t_drop)
+        if t_full < np.inf:  # a primal step (none for a row dependent on W)
+            cop = cop + t * (hs_inv[:, rows.stage[w]] @ (r[:, None] * rows.normals[w]) - np.outer(hs_inv[:, k_p], a_p))
+        lam = lam - t * r
+        lam_p += t
+        v_p -= t * s
+        if t_full <= t_drop:
+            return cop, np.append(w, p), np.append(lam, lam_p)
+        w, lam = np.delete(w, drop), np.delete(lam, drop)
 
 
 class DcmMpc:
@@ -292,8 +372,8 @@ class DcmMpc:
         n_poly_rows: most half-space rows m per stage; shorter A, b are accepted (and padded for
             proxsuite's fixed-size problem).
         eps_abs: proxsuite absolute tolerance (``solver="proxsuite"``).
-        max_iter: iteration budget: active-set changes of :func:`dual_active_set`, or proxsuite's
-            iterations; exceeding it raises SolverError.
+        max_iter: iteration budget: block rounds and steps of :func:`dual_active_set`, or
+            proxsuite's iterations; exceeding it raises SolverError.
         constraint_tol: a proxsuite CoP violating A p <= b by more than this [m] raises SolverError.
         skip_qp_when_inactive: if the unconstrained minimiser (eq. 25 generalised) already satisfies
             all polygon constraints it is returned as is (it is then the exact QP optimum, status
@@ -369,7 +449,12 @@ class DcmMpc:
         self._build_hessian()
 
     def _build_hessian(self) -> None:
-        """Per-axis Hessians with and without cop_prev (the rate term's first row) and their inverses."""
+        """Per-axis Hessians with and without cop_prev (the rate term's first row), their inverses,
+        and the unconstrained minimiser -Hs^-1 g as gains on the inputs (eq. 25 generalised):
+
+            P0 = K_xi (xi_ref - Px xi_0) + K_cop cop_ref + k_prev cop_prev^T,
+            K_xi = 2 q Hs^-1 Hx^T,  K_cop = 2 s Hs^-1,  k_prev = 2 r Hs^-1[:, 0].
+        """
         base = self.q * self.Hx.T @ self.Hx + self.s * np.eye(self.horizon)
         d0 = self._D[1:]  # without cop_prev the rate term's first row is dropped (no pull of p_0 to 0)
         self._Hs = 2.0 * (base + self.r_rate * self._D.T @ self._D)
@@ -378,6 +463,11 @@ class DcmMpc:
             raise ConfigError("mpc: Hessian is not positive definite; raise s or q")
         self._Hs_inv = np.linalg.inv(self._Hs)
         self._Hs_free_inv = np.linalg.inv(self._Hs_free)
+        self._laws = {
+            with_prev: _UnconstrainedLaw(hs_inv, 2.0 * self.q * hs_inv @ self.Hx.T, 2.0 * self.s * hs_inv,
+                                         2.0 * self.r_rate * hs_inv[:, 0])
+            for with_prev, hs_inv in ((False, self._Hs_free_inv), (True, self._Hs_inv))
+        }
         self._qp_hessian = None  # proxsuite's H is set again on its next solve
 
     def set_weights(self, q: float | None = None, s: float | None = None, r_rate: float | None = None) -> None:
@@ -401,7 +491,7 @@ class DcmMpc:
 
     def reset(self) -> None:
         """Forget the warm start (next solve is cold)."""
-        self._active: tuple[np.ndarray, np.ndarray] | None = None  # (stages, rows) of the last optimum
+        self._active: np.ndarray | None = None  # (N, m) bool: the rows active at the last optimum
         self._x_prev: np.ndarray | None = None  # proxsuite's last primal (2N,) and dual (N m,)
         self._z_prev: np.ndarray | None = None
 
@@ -413,10 +503,7 @@ class DcmMpc:
         return self._predict(xi0, cop)
 
     def _predict(self, xi0: np.ndarray, cop: np.ndarray) -> np.ndarray:
-        xi = np.empty((self.horizon + 1, 2))
-        xi[0] = xi0
-        xi[1:] = self.Px[:, None] * xi0 + self.Hx @ cop
-        return xi
+        return np.concatenate([xi0[None], self.Px[:, None] * xi0 + self.Hx @ cop])
 
     def cost(self, xi0, xi_ref, cop_ref, cop, cop_prev=None) -> float:
         """J (constant terms included) of a CoP sequence cop (N, 2)."""
@@ -480,8 +567,16 @@ class DcmMpc:
             g[0] -= 2.0 * self.r_rate * cop_prev
         return g
 
-    def _hs_inv(self, cop_prev) -> np.ndarray:
-        return self._Hs_inv if self._uses_prev(cop_prev) else self._Hs_free_inv
+    def _law(self, cop_prev) -> "_UnconstrainedLaw":
+        return self._laws[self._uses_prev(cop_prev)]
+
+    def _unconstrained(self, free, xi_ref, cop_ref, cop_prev) -> np.ndarray:
+        """P0 (N, 2) from the free response Px xi_0 (N, 2) (see _build_hessian)."""
+        law = self._law(cop_prev)
+        cop0 = law.k_xi @ (xi_ref - free) + law.k_cop @ cop_ref
+        if self._uses_prev(cop_prev):
+            cop0 += np.outer(law.k_prev, cop_prev)
+        return cop0
 
     def unconstrained(self, xi0, xi_ref, cop_ref, cop_prev=None) -> np.ndarray:
         """Minimiser of J without constraints (N, 2): the closed form behind eq. 25.
@@ -490,7 +585,7 @@ class DcmMpc:
         ``cop_ref + unconstrained_gain(...)[:, None] * (xi0 - xi_ref_0)`` (eq. 25).
         """
         xi0, xi_ref, cop_ref, cop_prev = self._check_state(xi0, xi_ref, cop_ref, cop_prev)
-        return -self._hs_inv(cop_prev) @ self._gradient(xi0, xi_ref, cop_ref, cop_prev)
+        return self._unconstrained(self.Px[:, None] * xi0, xi_ref, cop_ref, cop_prev)
 
     # ------------------------------------------------------------------ solve
     def solve(self, xi0, xi_ref, cop_ref, A, b, cop_prev=None) -> MpcSolution:
@@ -509,32 +604,30 @@ class DcmMpc:
         """
         xi0, xi_ref, cop_ref, cop_prev = self._check_state(xi0, xi_ref, cop_ref, cop_prev)
         A, b = self._check_polygons(A, b)
-        cop0 = -self._hs_inv(cop_prev) @ self._gradient(xi0, xi_ref, cop_ref, cop_prev)
+        free = self.Px[:, None] * xi0  # the DCM's response to xi0 alone (eq. 19 with P = 0)
+        cop0 = self._unconstrained(free, xi_ref, cop_ref, cop_prev)
         if self.skip_qp_when_inactive and stage_slack(A, b, cop0).max() <= FEASIBILITY_TOL:
             self.reset()
             self._x_prev = cop0.ravel()  # proxsuite's warm start: this point, zero multipliers
             cop, iterations, status, n_active = cop0, 0, "UNCONSTRAINED_OPTIMAL", 0
         elif self.solver == "active_set":
-            m = A.shape[1]
-            res = dual_active_set(self._hs_inv(cop_prev), cop0, A, b, self._warm_rows(m), self.max_iter)
-            self._active = (res.active // m, res.active % m)
+            res = dual_active_set(self._law(cop_prev).hs_inv, cop0, A, b, self._warm_rows(A.shape[1]), self.max_iter)
+            self._active = np.zeros(A.shape[:2], dtype=bool)
+            self._active.flat[res.active] = True
             cop, iterations, status, n_active = res.cop, res.iterations, "ACTIVE_SET_SOLVED", len(res.active)
         else:
             cop, iterations, n_active = self._solve_proxsuite(xi0, xi_ref, cop_ref, A, b, cop_prev)
             status = "PROXQP_SOLVED"
-        xi_pred = self._predict(xi0, cop)
+        xi_pred = np.concatenate([xi0[None], free + self.Hx @ cop])
         cost = self._cost(xi_pred[1:], xi_ref, cop_ref, cop, cop_prev)
         return MpcSolution(cop, xi_pred, iterations, status, cost, n_active)
 
     def _warm_rows(self, m: int) -> np.ndarray | None:
         """The previous active rows moved ``warm_start_shift`` stages earlier (stage 0's dropped), as
-        row indices of polygons with m rows a stage (sorted)."""
-        if self._active is None:
+        sorted row indices of polygons with m rows a stage (none if m changed)."""
+        if self._active is None or self._active.shape[1] != m:
             return None
-        stages, rows = self._active
-        stages = stages - self.warm_start_shift
-        keep = (stages >= 0) & (rows < m)
-        return stages[keep] * m + rows[keep]
+        return np.flatnonzero(self._active[self.warm_start_shift:])
 
     def _solve_proxsuite(self, xi0, xi_ref, cop_ref, A, b, cop_prev) -> tuple[np.ndarray, int, int]:
         """The QP with proxsuite's dense solver: (cop, iterations, rows with a positive multiplier)."""
