@@ -1,10 +1,12 @@
 """Micro-benchmarks of the controller-side QPs: prints microseconds per solve.
 
-Run: ``python benchmarks/bench_mpc.py``. Scenario: a self-contained straight walk (0.8 s steps,
-0.10 m length, 0.14 m width, 0.22 x 0.12 m soles) with the DCM reference from the backward
-recursion (paper eqs. 8-10, SSP only) and a lateral push, closed-loop on the exact LIPM so the
-CoP constraints become active. Numbers are wall-clock on this machine, one core; tests never
-assert on them.
+Run: ``python benchmarks/bench_mpc.py``. First the DCM-MPC on the bound walking state of
+:mod:`wbc_dcm.mpc_timing` (what ``wbc-dcm bench --json`` reports as ``mpc_bound_us``) at 30, 60
+and 120 stages, with the active-set solver and with proxsuite. Then a self-contained straight walk
+(0.8 s steps, 0.10 m length, 0.14 m width, 0.22 x 0.12 m soles) with the DCM reference from the
+backward recursion (paper eqs. 8-10, SSP only) and a lateral push, closed-loop on the exact LIPM so
+the CoP constraints become active. Numbers are wall-clock on this machine; tests never assert on
+them.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import numpy as np
 
 from wbc_dcm.ekf import DcmEkf
 from wbc_dcm.mpc import DcmMpc
+from wbc_dcm.mpc_timing import time_bound_solve
 from wbc_dcm.step_adaptation import StepAdapter
 from wbc_dcm.zmp_mpc import ZmpMpc
 
@@ -52,9 +55,10 @@ def box_polygon(centres: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return A, b
 
 
-def bench_mpc(horizon: int, dt: float, ticks: int = 180, push_dv: float = 0.1, skip: bool = True) -> dict:
+def bench_mpc(horizon: int, dt: float, ticks: int = 180, push_dv: float = 0.1, skip: bool = True,
+              solver: str = "active_set") -> dict:
     ref, t_end = walking_reference()
-    mpc = DcmMpc(OMEGA, dt, horizon, q=1.0, s=0.1, skip_qp_when_inactive=skip)
+    mpc = DcmMpc(OMEGA, dt, horizon, q=1.0, s=0.1, skip_qp_when_inactive=skip, solver=solver)
     xi = ref(np.array([0.0]))[0][0].copy()
     times, iters, active, qp_times = [], [], 0, []
     for k in range(ticks):
@@ -65,7 +69,7 @@ def bench_mpc(horizon: int, dt: float, ticks: int = 180, push_dv: float = 0.1, s
         t0 = time.perf_counter()
         sol = mpc.solve(xi, xi_ref, cop_ref[:horizon], A, b)
         times.append(time.perf_counter() - t0)
-        if sol.status == "PROXQP_SOLVED":
+        if sol.status != "UNCONSTRAINED_OPTIMAL":
             qp_times.append(times[-1])
         iters.append(sol.iterations)
         p = sol.cop[0]
@@ -128,13 +132,21 @@ def bench_zmp_mpc(horizon: int = 32, dt: float = 0.05, ticks: int = 140) -> dict
 
 
 def main() -> None:
+    print("DcmMpc on the bound walking state (mpc_timing; medians, us; 'moving': 20 closed-loop ticks):")
+    for horizon in (30, 60, 120):
+        r = time_bound_solve(horizon, repeat=200)
+        print(f"  N={horizon:3d}: unconstrained {r['mpc_unconstrained_us']:6.1f}; bound {r['mpc_bound_us']:6.1f} "
+              f"({r['mpc_bound_active']} rows active, {r['mpc_bound_iterations']} iterations), "
+              f"moving {r['mpc_bound_moving_us']:6.1f} ({r['mpc_bound_moving_iterations']:.1f} iterations), "
+              f"cold {r['mpc_bound_cold_us']:6.1f} ({r['mpc_bound_cold_iterations']} iterations); "
+              f"proxsuite bound {r['proxsuite_bound_us']:8.1f}, moving {r['proxsuite_bound_moving_us']:8.1f}")
     print("DcmMpc, closed-loop walk with a lateral push (one solve per MPC period over 7 s):")
     for horizon, dt in ((20, 0.05), (25, 0.04), (30, 0.03), (40, 0.02)):
         ticks = int(7.0 / dt)
         r = bench_mpc(horizon, dt, ticks=ticks)
-        a = bench_mpc(horizon, dt, ticks=ticks, skip=False)
+        a = bench_mpc(horizon, dt, ticks=ticks, skip=False, solver="proxsuite")
         print(f"  N={horizon:2d} T={dt:.2f}s: median {r['median']:5.0f} us, p90 {r['p90']:5.0f} us, "
-              f"max {r['max']:5.0f} us; proxsuite called on {100 * r['qp_frac']:.0f}% of ticks "
+              f"max {r['max']:5.0f} us; QP solved on {100 * r['qp_frac']:.0f}% of ticks "
               f"(median {r['qp_median']:5.0f} us there); first-stage CoP on a bound {100 * r['active']:.0f}%; "
               f"proxsuite every tick: median {a['median']:5.0f} us, {a['iters']:.1f} iterations")
     r = bench_zmp_mpc()

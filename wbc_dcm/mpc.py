@@ -180,17 +180,25 @@ class _StageRows:
     """The constraint rows of a stage-wise QP (see :func:`dual_active_set`) and the maps of an
     active set: row i is ``A.reshape(-1, 2)[i]`` of stage i // m."""
 
-    def __init__(self, hs_inv: np.ndarray, cop0: np.ndarray, A: np.ndarray, b: np.ndarray) -> None:
+    def __init__(self, hs_inv: np.ndarray, cop0: np.ndarray, A: np.ndarray, b: np.ndarray,
+                 slack0: np.ndarray | None = None) -> None:
         self.n, self.m = A.shape[:2]
         self.A, self.b = A, b
         self.hs_inv, self.cop0 = hs_inv, cop0
         self.normals = A.reshape(-1, 2)
         self.stage = np.arange(self.n * self.m) // self.m
-        self.v0 = self.slack(cop0)  # every row's slack at P0
+        self.v0 = self.slack(cop0) if slack0 is None else slack0.ravel()  # every row's slack at P0
 
     def slack(self, cop: np.ndarray) -> np.ndarray:
         """A_i p_{k_i} - b_i of every row (n m,)."""
         return stage_slack(self.A, self.b, cop).ravel()
+
+    def violation(self, cop: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, int]:
+        """Every row's slack at cop, -inf on the active rows w (on their edges up to rounding), and
+        the most violated row."""
+        v = self.slack(cop)
+        v[w] = -np.inf
+        return v, int(np.argmax(v))
 
     def schur(self, w: np.ndarray) -> np.ndarray:
         """C_W H^-1 C_W^T of rows w: M_ij = Hs^-1[k_i, k_j] (a_i . a_j)."""
@@ -201,13 +209,28 @@ class _StageRows:
         """P = P0 - H^-1 C_W^T lam, per axis (N, 2)."""
         return self.cop0 - self.hs_inv[:, self.stage[w]] @ (lam[:, None] * self.normals[w])
 
+    def independent(self, w: np.ndarray) -> bool:
+        """Whether rows w (sorted, nonzero normals) are linearly independent: C is block diagonal, so
+        iff no stage has three of them and a stage's two are not parallel, |a_1 x a_2|^2 >=
+        DEPENDENT_TOL |a_1|^2 |a_2|^2 (the squared sine of their angle). A subset of independent rows
+        is independent."""
+        k = self.stage[w]
+        pair = k[1:] == k[:-1]
+        if not pair.any():
+            return True
+        if (pair[1:] & pair[:-1]).any():
+            return False
+        a1, a2 = self.normals[w[:-1][pair]], self.normals[w[1:][pair]]
+        cross = a1[:, 0] * a2[:, 1] - a1[:, 1] * a2[:, 0]
+        return bool((cross * cross >= DEPENDENT_TOL * np.sum(a1 * a1, axis=1) * np.sum(a2 * a2, axis=1)).all())
+
     def equality_start(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """A valid dual start from rows w (sorted, unique): the optimum with w's rows as equalities,
         lam = M^-1 (A_W P0 - b_W), after dropping the rows whose multipliers are negative (and
         solving again) until none is; None if w's rows are linearly dependent."""
-        M = self.schur(w)
-        if not _independent(M):
+        if not self.independent(w):
             return None
+        M = self.schur(w)
         while len(w):
             lam = np.linalg.solve(M, self.v0[w])
             keep = lam >= 0.0
@@ -219,23 +242,14 @@ class _StageRows:
     def most_violated_per_stage(self, v: np.ndarray, w: np.ndarray) -> np.ndarray:
         """The most violated row (slack v, with v = -inf on w) of each stage that has a violated row
         and fewer than two rows in w (a third row of a stage would depend on two: the CoP is 2-D),
-        as sorted row indices."""
+        as sorted row indices; zero-normal rows (violated: an infeasible 0 p <= b < 0) are left to
+        the single-row steps, which report them."""
         v = v.reshape(self.n, self.m)
         row = np.argmax(v, axis=1)
         stages = np.arange(self.n)
         pick = (v[stages, row] > FEASIBILITY_TOL) & (np.bincount(self.stage[w], minlength=self.n) < 2)
-        return stages[pick] * self.m + row[pick]
-
-
-def _independent(M: np.ndarray) -> bool:
-    """Whether the rows of a Schur complement M (SPD iff they are independent) are independent to
-    DEPENDENT_TOL: each Cholesky pivot L_ii^2 (row i's complement given the rows before it) is at
-    least DEPENDENT_TOL M_ii. A subset of independent rows is independent."""
-    try:
-        L = np.linalg.cholesky(M)
-    except np.linalg.LinAlgError:
-        return False
-    return bool(np.all(np.diag(L) ** 2 >= DEPENDENT_TOL * np.diag(M)))
+        new = stages[pick] * self.m + row[pick]
+        return new[np.any(self.normals[new] != 0.0, axis=1)]
 
 
 def dual_active_set(
@@ -246,6 +260,7 @@ def dual_active_set(
     guess: np.ndarray | None = None,
     max_iter: int = 1000,
     block_rounds: int | None = None,
+    slack0: np.ndarray | None = None,
 ) -> ActiveSetResult:
     """Minimise 1/2 (z - z0)^T H (z - z0) subject to A_k p_k <= b_k, H = kron(Hs, I_2).
 
@@ -260,6 +275,7 @@ def dual_active_set(
 
     1. Start from the guess (e.g. the previous tick's active set; none: W empty, P = P0), made valid
        by dropping the rows with negative multipliers; a linearly dependent guess is ignored.
+       (Zero-normal rows never bind: no valid step adds them; the guess's are left out.)
     2. Block rounds (at most ``block_rounds``, default MAX_BLOCK_ROUNDS): add the most violated row of every violated stage
        at once, make the set valid again as in 1. The active set of a walking MPC grows stage by
        stage along the horizon; rounds reach it in 3-9 solves where single-row steps take one per
@@ -269,18 +285,21 @@ def dual_active_set(
        edge is reached (p joins W) or a multiplier of W reaches 0 first (that row leaves W); the
        dual objective rises at every step, so this ends, at the optimum or with a proof of
        infeasibility (a violated row that no multiplier can lift: raises SolverError).
-    4. If W changed, the result is recomputed from W alone (one linear solve, rows sorted), so it
-       does not depend on the path, and checked (primal feasibility, lam >= 0).
+    Every iterate of 1 and 2 is computed from its (sorted) rows alone, lam = M^-1 (A_W P0 - b_W):
+    the same set gives the same bits, whatever the path.
+    4. After steps of 3 (which update P and lam incrementally) the result is recomputed so from W
+       and checked (primal feasibility, lam >= 0).
 
     max_iter: budget of iterations (block rounds and Goldfarb-Idnani steps); exceeding it raises
-    SolverError (deterministic: a count, not a time).
+    SolverError (deterministic: a count, not a time). slack0: ``stage_slack(A, b, cop0)`` if the
+    caller has it.
     """
-    rows = _StageRows(hs_inv, cop0, A, b)
+    rows = _StageRows(hs_inv, cop0, A, b, slack0)
+    if guess is not None:  # 1. (padding rows of the guess, 0 p <= 1, are left out)
+        guess = guess[np.any(rows.normals[guess] != 0.0, axis=1)]
     start = None if guess is None or len(guess) == 0 else rows.equality_start(guess)
     w, lam = start if start is not None else (np.empty(0, dtype=int), np.empty(0))
-    start = w
-    cop = rows.primal(w, lam)
-    v = rows.slack(cop)
+    v, p = rows.violation(rows.primal(w, lam), w)
     iterations = 0
 
     def count() -> None:
@@ -290,35 +309,31 @@ def dual_active_set(
             raise SolverError(f"mpc: the active-set QP did not converge within max_iter={max_iter} iterations")
 
     for _ in range(MAX_BLOCK_ROUNDS if block_rounds is None else block_rounds):  # 2. block rounds
-        v[w] = -np.inf  # (the active rows are on their edges, up to rounding)
-        if v.max() <= FEASIBILITY_TOL:
+        if v[p] <= FEASIBILITY_TOL:
             break
-        new = rows.most_violated_per_stage(v, w)
         count()
-        grown = rows.equality_start(np.union1d(w, new))
+        new = rows.most_violated_per_stage(v, w)
+        grown = rows.equality_start(np.sort(np.concatenate([w, new])))  # (disjoint: v[w] = -inf)
         if grown is None or np.array_equal(grown[0], w):
             break
         w, lam = grown
-        cop = rows.primal(w, lam)
-        v = rows.slack(cop)
-    while True:  # 3. Goldfarb-Idnani steps
-        v[w] = -np.inf  # (the active rows are on their edges, up to rounding)
-        p = int(np.argmax(v))
-        if v[p] <= FEASIBILITY_TOL:
-            break
+        v, p = rows.violation(rows.primal(w, lam), w)
+    steps = 0
+    cop = rows.primal(w, lam)
+    while v[p] > FEASIBILITY_TOL:  # 3. Goldfarb-Idnani steps
         cop, w, lam = _add_row(rows, p, v[p], cop, w, lam, count)
-        v = rows.slack(cop)
-    if w is not start:  # 4. the optimum from its active set alone (sorted: the same set, the same bits)
+        v, p = rows.violation(cop, w)
+        steps += 1
+    if steps:  # 4. the optimum from its active set alone (sorted: the same set, the same bits)
         w = np.sort(w)
-        lam = np.linalg.solve(rows.schur(w), rows.v0[w]) if len(w) else np.empty(0)
+        lam = np.linalg.solve(rows.schur(w), rows.v0[w])
         cop = rows.primal(w, lam)
-        v = rows.slack(cop)
-    viol = float(v.max())
-    if viol > FEASIBILITY_TOL or (len(w) and lam.min() < -MULTIPLIER_TOL):
-        raise SolverError(
-            f"mpc: the active-set QP failed its optimality check (violation {viol:.2e} m, "
-            f"least multiplier {lam.min() if len(w) else 0.0:.2e}); ill-conditioned horizon or polygons"
-        )
+        viol = float(rows.slack(cop).max())
+        if viol > FEASIBILITY_TOL or lam.min() < -MULTIPLIER_TOL:
+            raise SolverError(
+                f"mpc: the active-set QP failed its optimality check (violation {viol:.2e} m, least "
+                f"multiplier {lam.min():.2e}); ill-conditioned horizon or polygons"
+            )
     return ActiveSetResult(cop, w, lam, iterations)
 
 
@@ -606,12 +621,14 @@ class DcmMpc:
         A, b = self._check_polygons(A, b)
         free = self.Px[:, None] * xi0  # the DCM's response to xi0 alone (eq. 19 with P = 0)
         cop0 = self._unconstrained(free, xi_ref, cop_ref, cop_prev)
-        if self.skip_qp_when_inactive and stage_slack(A, b, cop0).max() <= FEASIBILITY_TOL:
+        slack0 = stage_slack(A, b, cop0)
+        if self.skip_qp_when_inactive and slack0.max() <= FEASIBILITY_TOL:  # eq. 25 is the optimum
             self.reset()
             self._x_prev = cop0.ravel()  # proxsuite's warm start: this point, zero multipliers
             cop, iterations, status, n_active = cop0, 0, "UNCONSTRAINED_OPTIMAL", 0
         elif self.solver == "active_set":
-            res = dual_active_set(self._law(cop_prev).hs_inv, cop0, A, b, self._warm_rows(A.shape[1]), self.max_iter)
+            res = dual_active_set(self._law(cop_prev).hs_inv, cop0, A, b, self._warm_rows(A.shape[1]),
+                                  self.max_iter, slack0=slack0)
             self._active = np.zeros(A.shape[:2], dtype=bool)
             self._active.flat[res.active] = True
             cop, iterations, status, n_active = res.cop, res.iterations, "ACTIVE_SET_SOLVED", len(res.active)
