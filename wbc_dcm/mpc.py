@@ -36,12 +36,16 @@ consistent reference (xi~ = xi - xi_ref, p~ = p - p_ref) with r = 0,
 
 Solve. If P0 satisfies every A_k p_k <= b_k it is the QP optimum (the KKT conditions hold with zero
 multipliers) and is returned as is (``"UNCONSTRAINED_OPTIMAL"``). Otherwise the constrained QP is
-solved by :func:`dual_active_set` (Goldfarb-Idnani), which starts from P0 and works on the
-constraint rows directly, using the structure: the row of stage k touches only p_k, so with H^-1 =
-kron(Hs^-1, I_2) the Schur complement of two rows i, j is Hs^-1[k_i, k_j] (a_i . a_j). It is warm
-started from the previous solve's active set. ``solver="proxsuite"`` solves the same QP with
+solved by :func:`dual_active_set`, a dual active-set method (Goldfarb-Idnani) that starts from P0
+and works on the constraint rows directly, using the structure: the row of stage k touches only
+p_k, so with H^-1 = kron(Hs^-1, I_2) the Schur complement C_W H^-1 C_W^T of two rows i, j is
+Hs^-1[k_i, k_j] (a_i . a_j), read off the precomputed inverse. It is warm started from the previous
+solve's active set (the solve runs every control tick and that set changes little), and grows the
+set a stage block at a time before single-row steps. ``solver="proxsuite"`` solves the same QP with
 proxsuite's dense solver instead (fixed sizes n = 2N, n_in = N m; warm started from the previous
-solution), the independent reference of the tests.
+solution), the independent reference of the tests. Long horizons make Hs ill-conditioned
+(condition number 10 at 30 stages of 0.02 s, 700 at 60, 3e6 at 120, 1e14 at 240): beyond about
+150 stages neither solver is accurate.
 
 Frames and units: world frame, x forward, y left; metres, seconds; omega in 1/s.
 """
@@ -64,9 +68,10 @@ FEASIBILITY_TOL = 1e-9
 # A multiplier above -this counts as >= 0 in the final optimality check (units of J per metre; the
 # multipliers of a bound walking state are 0.05-1 at the default weights).
 MULTIPLIER_TOL = 1e-9
-# A candidate row whose Schur complement s = a^T H^-1 a - (what the active rows explain) is at most
-# this fraction of a^T H^-1 a is linearly dependent on the active rows (a pure dual step follows):
-# the squared sine of the angle between the row and the active rows' span in the H^-1 metric.
+# Linear dependence, as a squared sine: a candidate row whose Schur complement s = a^T H^-1 a - (what
+# the active rows explain) is at most this fraction of a^T H^-1 a depends on the active rows (a pure
+# dual step follows); two rows of a stage whose normals make a smaller squared sine are parallel.
+# Polygon edges meet at 20-90 degrees (squared sines >= 0.1); rounding makes ~1e-16 of exact ones.
 DEPENDENT_TOL = 1e-10
 # Block rounds of dual_active_set before its single-row steps: the bound walking states of the
 # tests reach their optimum in 3-9 rounds at 30-120 stages (mpc_timing's walk).
@@ -276,19 +281,19 @@ def dual_active_set(
     1. Start from the guess (e.g. the previous tick's active set; none: W empty, P = P0), made valid
        by dropping the rows with negative multipliers; a linearly dependent guess is ignored.
        (Zero-normal rows never bind: no valid step adds them; the guess's are left out.)
-    2. Block rounds (at most ``block_rounds``, default MAX_BLOCK_ROUNDS): add the most violated row of every violated stage
-       at once, make the set valid again as in 1. The active set of a walking MPC grows stage by
-       stage along the horizon; rounds reach it in 3-9 solves where single-row steps take one per
-       row (12-130 measured). They stop when nothing is violated, or a round does not change W.
+    2. Block rounds (at most ``block_rounds``, default MAX_BLOCK_ROUNDS): add the most violated row
+       of every violated stage at once, make the set valid again as in 1. The active set of a
+       walking MPC grows stage by stage along the horizon; rounds reach it in 3-9 solves where
+       single-row steps take one per row (12-130 measured). They stop when nothing is violated, or
+       when a round does not change W.
     3. Goldfarb and Idnani's method (Math. Programming 27, 1983) from there: take the most violated
        row p and raise its multiplier, moving P so that W's rows stay on their edges, until p's
        edge is reached (p joins W) or a multiplier of W reaches 0 first (that row leaves W); the
        dual objective rises at every step, so this ends, at the optimum or with a proof of
        infeasibility (a violated row that no multiplier can lift: raises SolverError).
-    Every iterate of 1 and 2 is computed from its (sorted) rows alone, lam = M^-1 (A_W P0 - b_W):
-    the same set gives the same bits, whatever the path.
-    4. After steps of 3 (which update P and lam incrementally) the result is recomputed so from W
-       and checked (primal feasibility, lam >= 0).
+    4. Steps of 3 update P and lam incrementally: after them the result is recomputed from W alone
+       and checked (primal feasibility, lam >= 0). Every iterate of 1 and 2 is so computed from its
+       sorted rows, lam = M^-1 (A_W P0 - b_W): the same set gives the same bits, whatever the path.
 
     max_iter: budget of iterations (block rounds and Goldfarb-Idnani steps); exceeding it raises
     SolverError (deterministic: a count, not a time). slack0: ``stage_slack(A, b, cop0)`` if the
