@@ -22,6 +22,7 @@ from wbc_dcm.mpc import (
     dcm_zoh,
     dual_active_set,
     pad_polygons,
+    stage_slack,
     unconstrained_gain,
 )
 
@@ -145,10 +146,6 @@ def assert_kkt(H, g, C, u, z, tol=1e-9, certificate=None):
         resid = grad
     assert np.abs(resid).max() <= 1e-7 * scale, f"stationarity residual {np.abs(resid).max():.2e}"
     return int(act.sum())
-
-
-def mpc_stage_slack(A, b, cop):
-    return np.einsum("kmi,ki->km", A, cop) - b
 
 
 def random_polygons(rng, centres, max_rows=8):
@@ -337,7 +334,7 @@ def test_bound_state_of_the_timing_holds_the_cop_on_the_edge():
     for horizon, stages in ((30, 16), (60, 21), (120, 21)):
         pr = mpc_timing.walking_problem(horizon)
         sol = mpc_timing.make_mpc(horizon).solve(pr.xi0, pr.xi_ref, pr.cop_ref, pr.A, pr.b)
-        on_edge = np.any(mpc_timing.stage_slack(pr, sol.cop) > -mpc_timing.ACTIVE_TOL, axis=1)
+        on_edge = np.any(stage_slack(pr.A, pr.b, sol.cop) > -mpc_timing.ACTIVE_TOL, axis=1)
         assert on_edge[:10].all() and on_edge.sum() == stages
         np.testing.assert_allclose(sol.cop[:10, 1], -0.07 - 0.06, atol=1e-9)  # the outer edge
     prox = mpc_timing.make_mpc(30, solver="proxsuite", eps_abs=1e-9)
@@ -386,7 +383,7 @@ def test_degenerate_corners_and_duplicate_rows(cut, error):
     C, u = constraint_matrix(A, b)
     assert_kkt(H, g, C, u, sol.cop.ravel(), certificate=(res.active, res.multipliers))
     np.testing.assert_allclose(sol.cop.ravel(), proxsuite_reference(H, g, C, u), atol=2e-7)
-    on_edge = np.sum(mpc_stage_slack(A, b, sol.cop)[0] > -1e-9)
+    on_edge = np.sum(stage_slack(A, b, sol.cop)[0] > -1e-9)
     if cut == 0.0:  # the first stage at the corner: four rows meet there, two in the active set
         np.testing.assert_allclose(sol.cop[0], foot + [0.11, -0.06], atol=1e-9)
         assert on_edge == 4 and np.sum(res.active < A.shape[1]) == 2

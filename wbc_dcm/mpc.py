@@ -208,11 +208,11 @@ class _StageRows:
     def schur(self, w: np.ndarray) -> np.ndarray:
         """C_W H^-1 C_W^T of rows w: M_ij = Hs^-1[k_i, k_j] (a_i . a_j)."""
         k, a = self.stage[w], self.normals[w]
-        return self.hs_inv[k[:, None], k] * (a @ a.T)
+        return self.hs_inv.take(k, axis=0).take(k, axis=1) * (a @ a.T)
 
     def primal(self, w: np.ndarray, lam: np.ndarray) -> np.ndarray:
         """P = P0 - H^-1 C_W^T lam, per axis (N, 2)."""
-        return self.cop0 - self.hs_inv[:, self.stage[w]] @ (lam[:, None] * self.normals[w])
+        return self.cop0 - self.hs_inv.take(self.stage[w], axis=1) @ (lam[:, None] * self.normals[w])
 
     def independent(self, w: np.ndarray) -> bool:
         """Whether rows w (sorted, nonzero normals) are linearly independent: C is block diagonal, so

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from .lipm import GRAVITY, padded_halfspaces, support_polygon
-from .mpc import DcmMpc, dcm_zoh
+from .mpc import DcmMpc, dcm_zoh, stage_slack
 
 COM_HEIGHT = 0.78  # m, biped12's nominal LIPM height
 SOLE = (0.22, 0.12)  # m, sole length x width
@@ -41,6 +41,8 @@ DCM_ERROR = (0.0, -0.06)  # m, estimated minus reference DCM: outward, so the Co
 POLY_ROWS = 8  # rows per stage polygon, as the controller pads them
 MOVING_TICKS = 20  # control ticks of the moving case (0.1 s)
 TAIL_STAGES = 200  # stages beyond the horizon the backward DCM recursion starts from (e^-57)
+ACTIVE_TOL = 1e-7  # m: a row whose slack is within this of 0 counts as on the polygon's edge
+PROXSUITE_MIN_REPEAT = 5  # proxsuite solves timed at least (at 120 stages one takes ~50 ms)
 
 
 @dataclass(frozen=True)
@@ -137,10 +139,11 @@ def time_bound_solve(horizon: int = 30, repeat: int = 200) -> dict:
     ``mpc_bound_moving_us`` (the moving case), ``mpc_bound_cold_us`` (the fixed state, warm start
     forgotten before each solve), ``mpc_unconstrained_us`` (the same tick on the reference DCM: the
     eq. 25 shortcut), ``mpc_bound_active`` (constraint rows active at the fixed state's optimum),
-    ``mpc_bound_stages`` (stages with a row active), ``mpc_bound_iterations`` (active-set changes of
-    a warm solve of the fixed state), ``mpc_bound_cold_iterations``, ``mpc_bound_moving_active`` and
+    ``mpc_bound_stages`` (stages with a row active), ``mpc_bound_iterations`` (iterations of a warm
+    solve of the fixed state: 0, its own active set is optimal), ``mpc_bound_cold_iterations``, ``mpc_bound_moving_active`` and
     ``mpc_bound_moving_iterations`` (means over the moving ticks), ``proxsuite_bound_us`` and
-    ``proxsuite_bound_moving_us`` (the same with ``solver="proxsuite"``), ``proxsuite_bound_iterations``.
+    ``proxsuite_bound_moving_us`` (the same with ``solver="proxsuite"``; fewer repeats at long
+    horizons, where one solve takes milliseconds), ``proxsuite_bound_iterations``.
     """
     fixed = walking_problem(horizon)
     moving = moving_problems(horizon)
@@ -151,7 +154,7 @@ def time_bound_solve(horizon: int = 30, repeat: int = 200) -> dict:
     out["mpc_bound_us"] = _median_us(mpc, [fixed], repeat)
     sol = mpc.solve(*_args(fixed))
     out["mpc_bound_active"] = sol.n_active
-    out["mpc_bound_stages"] = int(np.sum(np.any(stage_slack(fixed, sol.cop) > -ACTIVE_TOL, axis=1)))
+    out["mpc_bound_stages"] = int(np.sum(np.any(stage_slack(fixed.A, fixed.b, sol.cop) > -ACTIVE_TOL, axis=1)))
     out["mpc_bound_iterations"] = sol.iterations
     mpc.reset()
     out["mpc_bound_cold_iterations"] = mpc.solve(*_args(fixed)).iterations
@@ -162,16 +165,9 @@ def time_bound_solve(horizon: int = 30, repeat: int = 200) -> dict:
     out["mpc_bound_moving_active"] = float(np.mean([s.n_active for s in sols]))
     out["mpc_bound_moving_iterations"] = float(np.mean([s.iterations for s in sols[1:]]))
     prox = make_mpc(horizon, solver="proxsuite")
-    n = max(5, repeat // (1 + horizon // 30) ** 2)  # proxsuite is slow at long horizons
+    n = max(PROXSUITE_MIN_REPEAT, repeat // (horizon // 30 + 1) ** 2)  # its time grows ~ N^2
     out["proxsuite_bound_us"] = _median_us(prox, [fixed], n)
     out["proxsuite_bound_iterations"] = prox.solve(*_args(fixed)).iterations
     out["proxsuite_bound_moving_us"] = _median_us(prox, moving, n)
     return out
 
-
-ACTIVE_TOL = 1e-7  # m: a row whose slack is within this of 0 counts as on the polygon's edge
-
-
-def stage_slack(pr: MpcProblem, cop: np.ndarray) -> np.ndarray:
-    """A_k p_k - b_k (N, rows) of a CoP sequence: <= 0 inside each stage polygon."""
-    return (pr.A @ cop[:, :, None])[:, :, 0] - pr.b
