@@ -191,8 +191,11 @@ class _StageRows:
         self.A, self.b = A, b
         self.hs_inv, self.cop0 = hs_inv, cop0
         self.normals = A.reshape(-1, 2)
-        self.stage = np.arange(self.n * self.m) // self.m
         self.v0 = self.slack(cop0) if slack0 is None else slack0.ravel()  # every row's slack at P0
+
+    def stage(self, w):
+        """Stage of rows w."""
+        return w // self.m
 
     def slack(self, cop: np.ndarray) -> np.ndarray:
         """A_i p_{k_i} - b_i of every row (n m,)."""
@@ -203,39 +206,42 @@ class _StageRows:
         the most violated row."""
         v = self.slack(cop)
         v[w] = -np.inf
-        return v, int(np.argmax(v))
+        return v, int(v.argmax())
 
     def schur(self, w: np.ndarray) -> np.ndarray:
         """C_W H^-1 C_W^T of rows w: M_ij = Hs^-1[k_i, k_j] (a_i . a_j)."""
-        k, a = self.stage[w], self.normals[w]
+        k, a = self.stage(w), self.normals[w]
         return self.hs_inv.take(k, axis=0).take(k, axis=1) * (a @ a.T)
 
     def primal(self, w: np.ndarray, lam: np.ndarray) -> np.ndarray:
         """P = P0 - H^-1 C_W^T lam, per axis (N, 2)."""
-        return self.cop0 - self.hs_inv.take(self.stage[w], axis=1) @ (lam[:, None] * self.normals[w])
+        return self.cop0 - self.hs_inv.take(self.stage(w), axis=1) @ (lam[:, None] * self.normals[w])
 
-    def independent(self, w: np.ndarray) -> bool:
-        """Whether rows w (sorted, nonzero normals) are linearly independent: C is block diagonal, so
-        iff no stage has three of them and a stage's two are not parallel, |a_1 x a_2|^2 >=
-        DEPENDENT_TOL |a_1|^2 |a_2|^2 (the squared sine of their angle). A subset of independent rows
-        is independent."""
-        k = self.stage[w]
+    def independent(self, w: np.ndarray, M: np.ndarray) -> bool:
+        """Whether rows w (sorted, nonzero normals) with Schur complement M are linearly independent:
+        C is block diagonal, so iff no stage has three of them and a stage's two are not parallel,
+        their squared sine 1 - M_12^2 / (M_11 M_22) at least DEPENDENT_TOL (M_ij = Hs^-1[k, k]
+        (a_i . a_j) within a stage). A subset of independent rows is independent."""
+        k = self.stage(w)
         pair = k[1:] == k[:-1]
         if not pair.any():
             return True
         if (pair[1:] & pair[:-1]).any():
             return False
-        a1, a2 = self.normals[w[:-1][pair]], self.normals[w[1:][pair]]
-        cross = a1[:, 0] * a2[:, 1] - a1[:, 1] * a2[:, 0]
-        return bool((cross * cross >= DEPENDENT_TOL * np.sum(a1 * a1, axis=1) * np.sum(a2 * a2, axis=1)).all())
+        d, off = M.diagonal(), M.diagonal(1)
+        return bool((off[pair] ** 2 <= (1.0 - DEPENDENT_TOL) * d[:-1][pair] * d[1:][pair]).all())
 
     def equality_start(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
         """A valid dual start from rows w (sorted, unique): the optimum with w's rows as equalities,
         lam = M^-1 (A_W P0 - b_W), after dropping the rows whose multipliers are negative (and
-        solving again) until none is; None if w's rows are linearly dependent."""
-        if not self.independent(w):
-            return None
+        solving again) until none is; None if w's rows are linearly dependent. Zero-normal rows
+        (padding) are left out."""
         M = self.schur(w)
+        real = M.diagonal() > 0.0  # zero-normal (padding) rows never bind: left out
+        if not real.all():
+            w, M = w[real], M[real][:, real]
+        if not self.independent(w, M):
+            return None
         while len(w):
             lam = np.linalg.solve(M, self.v0[w])
             keep = lam >= 0.0
@@ -247,14 +253,13 @@ class _StageRows:
     def most_violated_per_stage(self, v: np.ndarray, w: np.ndarray) -> np.ndarray:
         """The most violated row (slack v, with v = -inf on w) of each stage that has a violated row
         and fewer than two rows in w (a third row of a stage would depend on two: the CoP is 2-D),
-        as sorted row indices; zero-normal rows (violated: an infeasible 0 p <= b < 0) are left to
-        the single-row steps, which report them."""
+        as sorted row indices. (A violated zero-normal row, an infeasible 0 p <= b < 0, is left out
+        by equality_start and reported by the single-row steps.)"""
         v = v.reshape(self.n, self.m)
-        row = np.argmax(v, axis=1)
+        row = v.argmax(axis=1)
         stages = np.arange(self.n)
-        pick = (v[stages, row] > FEASIBILITY_TOL) & (np.bincount(self.stage[w], minlength=self.n) < 2)
-        new = stages[pick] * self.m + row[pick]
-        return new[np.any(self.normals[new] != 0.0, axis=1)]
+        pick = (v[stages, row] > FEASIBILITY_TOL) & (np.bincount(self.stage(w), minlength=self.n) < 2)
+        return stages[pick] * self.m + row[pick]
 
 
 def dual_active_set(
@@ -300,9 +305,7 @@ def dual_active_set(
     caller has it.
     """
     rows = _StageRows(hs_inv, cop0, A, b, slack0)
-    if guess is not None:  # 1. (padding rows of the guess, 0 p <= 1, are left out)
-        guess = guess[np.any(rows.normals[guess] != 0.0, axis=1)]
-    start = None if guess is None or len(guess) == 0 else rows.equality_start(guess)
+    start = None if guess is None or len(guess) == 0 else rows.equality_start(guess)  # 1.
     w, lam = start if start is not None else (np.empty(0, dtype=int), np.empty(0))
     v, p = rows.violation(rows.primal(w, lam), w)
     iterations = 0
@@ -349,19 +352,19 @@ def _add_row(rows: _StageRows, p: int, v_p: float, cop, w, lam, count):
     s = M_pp - M_pW r (s = 0: p depends on W's rows, a pure dual step). The step is the shorter of
     the full step v_p / s and the first multiplier of W reaching 0 (that row is dropped and the
     step repeated)."""
-    a_p, k_p = rows.normals[p], rows.stage[p]
+    a_p, k_p = rows.normals[p], rows.stage(p)
     hs_inv = rows.hs_inv
     m_pp = hs_inv[k_p, k_p] * (a_p @ a_p)
     lam_p = 0.0
     while True:
         count()
-        m_wp = hs_inv[rows.stage[w], k_p] * (rows.normals[w] @ a_p)
+        m_wp = hs_inv[rows.stage(w), k_p] * (rows.normals[w] @ a_p)
         r = np.linalg.solve(rows.schur(w), m_wp) if len(w) else m_wp
         s = m_pp - m_wp @ r
         t_full = v_p / s if s > DEPENDENT_TOL * m_pp else np.inf
         shrink = r > 0.0
         ratios = np.where(shrink, lam, np.inf) / np.where(shrink, r, 1.0)
-        drop = int(np.argmin(ratios)) if len(w) else -1
+        drop = int(ratios.argmin()) if len(w) else -1
         t_drop = ratios[drop] if len(w) else np.inf
         if t_full == np.inf and t_drop == np.inf:
             raise SolverError(
@@ -370,7 +373,7 @@ def _add_row(rows: _StageRows, p: int, v_p: float, cop, w, lam, count):
             )
         t = min(t_full, t_drop)
         if t_full < np.inf:  # a primal step (none for a row dependent on W)
-            cop = cop + t * (hs_inv[:, rows.stage[w]] @ (r[:, None] * rows.normals[w]) - np.outer(hs_inv[:, k_p], a_p))
+            cop = cop + t * (hs_inv[:, rows.stage(w)] @ (r[:, None] * rows.normals[w]) - np.outer(hs_inv[:, k_p], a_p))
         lam = lam - t * r
         lam_p += t
         v_p -= t * s
@@ -511,7 +514,7 @@ class DcmMpc:
 
     def reset(self) -> None:
         """Forget the warm start (next solve is cold)."""
-        self._active: np.ndarray | None = None  # (N, m) bool: the rows active at the last optimum
+        self._active: tuple[np.ndarray, int] | None = None  # the last optimum's active rows and m
         self._x_prev: np.ndarray | None = None  # proxsuite's last primal (2N,) and dual (N m,)
         self._z_prev: np.ndarray | None = None
 
@@ -634,8 +637,7 @@ class DcmMpc:
         elif self.solver == "active_set":
             res = dual_active_set(self._law(cop_prev).hs_inv, cop0, A, b, self._warm_rows(A.shape[1]),
                                   self.max_iter, slack0=slack0)
-            self._active = np.zeros(A.shape[:2], dtype=bool)
-            self._active.flat[res.active] = True
+            self._active = (res.active, A.shape[1])
             cop, iterations, status, n_active = res.cop, res.iterations, "ACTIVE_SET_SOLVED", len(res.active)
         else:
             cop, iterations, n_active = self._solve_proxsuite(xi0, xi_ref, cop_ref, A, b, cop_prev)
@@ -647,9 +649,13 @@ class DcmMpc:
     def _warm_rows(self, m: int) -> np.ndarray | None:
         """The previous active rows moved ``warm_start_shift`` stages earlier (stage 0's dropped), as
         sorted row indices of polygons with m rows a stage (none if m changed)."""
-        if self._active is None or self._active.shape[1] != m:
+        if self._active is None or self._active[1] != m:
             return None
-        return np.flatnonzero(self._active[self.warm_start_shift:])
+        rows = self._active[0]
+        if self.warm_start_shift == 0:
+            return rows
+        rows = rows - self.warm_start_shift * m
+        return rows[rows >= 0]
 
     def _solve_proxsuite(self, xi0, xi_ref, cop_ref, A, b, cop_prev) -> tuple[np.ndarray, int, int]:
         """The QP with proxsuite's dense solver: (cop, iterations, rows with a positive multiplier)."""
