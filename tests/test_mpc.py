@@ -435,6 +435,28 @@ def test_warm_start_equals_cold_start_in_closed_loop(solver):
         assert sum(iters_warm) < sum(iters_cold)
 
 
+def test_warm_started_closed_loop_through_support_changes():
+    """0.6 s of 5 ms ticks of mpc_timing's bound walk from its bound state (the stages move across
+    the sole / double-support hull boundary under the warm start, the hull's edges bind): every
+    warm-started optimum equals proxsuite's, in few iterations."""
+    problems = mpc_timing.moving_problems(30, ticks=120)
+    warm = mpc_timing.make_mpc(30)
+    prox = mpc_timing.make_mpc(30, solver="proxsuite", eps_abs=1e-10)
+    hull_rows_active, iterations = 0, []
+    for pr in problems:
+        args = (pr.xi0, pr.xi_ref, pr.cop_ref, pr.A, pr.b)
+        sw, sp = warm.solve(*args), prox.solve(*args)
+        np.testing.assert_allclose(sw.cop, sp.cop, atol=1e-7)
+        assert sw.n_active == sp.n_active
+        assert stage_slack(pr.A, pr.b, sw.cop).max() <= 1e-9
+        iterations.append(sw.iterations)
+        on = stage_slack(pr.A, pr.b, sw.cop) > -1e-9
+        hull = np.any(pr.A[:, 4:] != 0.0, axis=(1, 2))  # the stages whose polygon is a 6-edge hull
+        hull_rows_active += bool(on[hull].any())
+    assert hull_rows_active >= 50  # (measured 74 of 120 ticks; 0.29 iterations a tick, at most 3)
+    assert np.mean(iterations) <= 1.0 and max(iterations) <= 4
+
+
 def test_iteration_budget_raises():
     pr = mpc_timing.walking_problem(30)
     args = (pr.xi0, pr.xi_ref, pr.cop_ref, pr.A, pr.b)
