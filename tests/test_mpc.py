@@ -583,6 +583,40 @@ def test_dual_active_set_ignores_a_dependent_guess():
     assert len(res.active) == sol.n_active and (res.multipliers > 0).all()
 
 
+def test_hot_start_factor_is_reused_only_where_it_fits():
+    """The previous active set's factor (M^-1) gives the same bits as a cold solve; after a change of
+    an active row's normal or of the weights it is not reused (the result is still exact)."""
+    pr = mpc_timing.walking_problem(30)
+    mpc = mpc_timing.make_mpc(30)
+    hs_inv = mpc._Hs_free_inv
+    cop0 = mpc.unconstrained(pr.xi0, pr.xi_ref, pr.cop_ref)
+    cold = dual_active_set(hs_inv, cop0, pr.A, pr.b)
+    hot = dual_active_set(hs_inv, cop0, pr.A, pr.b, cold.active, factor=cold.factor)
+    assert hot.factor is cold.factor and hot.iterations == 0
+    np.testing.assert_array_equal(hot.cop, cold.cop)
+    # a moved state: the same rows stay active, the factor is reused, and equals a cold solve
+    xi0 = pr.xi0 + [0.0, -0.002]
+    cop1 = mpc.unconstrained(xi0, pr.xi_ref, pr.cop_ref)
+    again, fresh = dual_active_set(hs_inv, cop1, pr.A, pr.b, cold.active, factor=cold.factor), dual_active_set(hs_inv, cop1, pr.A, pr.b)
+    assert np.array_equal(again.active, cold.active) and again.factor is cold.factor
+    np.testing.assert_array_equal(again.cop, fresh.cop)
+    # the active rows' outer edge turned by 0.05 rad about its point at the centre line: not reused
+    A, b = pr.A.copy(), pr.b.copy()
+    k, j = np.divmod(cold.active, A.shape[1])
+    c, s_ = np.cos(0.05), np.sin(0.05)
+    A[k, j] = A[k, j] @ np.array([[c, s_], [-s_, c]])
+    b[k, j] = np.einsum("ij,j->i", A[k, j], [pr.cop_ref[0, 0], -0.13])
+    res = dual_active_set(hs_inv, cop0, A, b, cold.active, factor=cold.factor)
+    assert res.factor is not cold.factor
+    H, g, _ = independent_qp(pr.xi0, pr.xi_ref, pr.cop_ref, mpc.q, mpc.s, 0.0, mpc.omega, mpc.dt)
+    C, u = constraint_matrix(A, b)
+    assert_kkt(H, g, C, u, res.cop.ravel())
+    np.testing.assert_array_equal(res.cop, dual_active_set(hs_inv, cop0, A, b).cop)
+    # new weights: a new Hs^-1, a new factor
+    mpc.set_weights(q=1.5)
+    assert not cold.factor.fits(mpc._Hs_free_inv, pr.A.reshape(-1, 2), cold.active)
+
+
 def test_pad_polygons():
     """Zero rows become loosened copies of the stage's first real row (for proxsuite; ZmpMpc)."""
     A, b = stage_boxes(np.zeros((3, 2)))

@@ -40,8 +40,9 @@ solved by :func:`dual_active_set`, a dual active-set method (Goldfarb-Idnani) th
 and works on the constraint rows directly, using the structure: the row of stage k touches only
 p_k, so with H^-1 = kron(Hs^-1, I_2) the Schur complement C_W H^-1 C_W^T of two rows i, j is
 Hs^-1[k_i, k_j] (a_i . a_j), read off the precomputed inverse. It is warm started from the previous
-solve's active set (the solve runs every control tick and that set changes little), and grows the
-set a stage block at a time before single-row steps. ``solver="proxsuite"`` solves the same QP with
+solve's active set (the solve runs every control tick and that set changes little), reusing that
+set's inverse Schur complement while Hs and those rows are unchanged, and grows the set a stage
+block at a time before single-row steps. ``solver="proxsuite"`` solves the same QP with
 proxsuite's dense solver instead (fixed sizes n = 2N, n_in = N m; warm started from the previous
 solution), the independent reference of the tests. Long horizons make Hs ill-conditioned
 (condition number 10 at 30 stages of 0.02 s, 700 at 60, 3e6 at 120, 1e14 at 240): beyond about
@@ -114,6 +115,24 @@ class _UnconstrainedLaw:
 
 
 @dataclass(frozen=True)
+class ActiveSetFactor:
+    """The inverse Schur complement M^-1 of active rows: it depends on Hs^-1 and the rows' stages and
+    normals only (not on the DCM state or the references), so the next solve reuses it while they
+    are unchanged (a hot start: most ticks, the solve runs every 5 ms and the polygons move every
+    stage period at most)."""
+
+    rows: np.ndarray  # (n,) row indices, sorted
+    normals: np.ndarray  # (n, 2) their normals
+    hs_inv: np.ndarray  # the Hs^-1 it was built with (the same object)
+    m_inv: np.ndarray  # (n, n)
+
+    def fits(self, hs_inv: np.ndarray, normals: np.ndarray, w: np.ndarray) -> bool:
+        """Whether this is the factor of rows w of ``normals`` under ``hs_inv``."""
+        return (hs_inv is self.hs_inv and w.shape == self.rows.shape and bool((w == self.rows).all())
+                and bool((normals[w] == self.normals).all()))
+
+
+@dataclass(frozen=True)
 class ActiveSetResult:
     """Result of :func:`dual_active_set`: the optimum, its active rows and their multipliers."""
 
@@ -121,6 +140,7 @@ class ActiveSetResult:
     active: np.ndarray  # (n_active,) active rows, indices into A.reshape(-1, 2): stage i // m, row i % m
     multipliers: np.ndarray  # (n_active,) >= 0
     iterations: int  # block rounds and Goldfarb-Idnani steps
+    factor: ActiveSetFactor | None  # of the active rows (None if there are none)
 
 
 def dcm_zoh(omega: float, dt: float) -> tuple[float, float]:
@@ -231,11 +251,18 @@ class _StageRows:
         d, off = M.diagonal(), M.diagonal(1)
         return bool((off[pair] ** 2 <= (1.0 - DEPENDENT_TOL) * d[:-1][pair] * d[1:][pair]).all())
 
-    def equality_start(self, w: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    def factor(self, w: np.ndarray, M: np.ndarray) -> ActiveSetFactor:
+        return ActiveSetFactor(w, self.normals[w], self.hs_inv, np.linalg.inv(M))
+
+    def equality_start(self, w: np.ndarray, factor: ActiveSetFactor | None = None):
         """A valid dual start from rows w (sorted, unique): the optimum with w's rows as equalities,
         lam = M^-1 (A_W P0 - b_W), after dropping the rows whose multipliers are negative (and
-        solving again) until none is; None if w's rows are linearly dependent. Zero-normal rows
-        (padding) are left out."""
+        solving again) until none is: (rows, lam, their factor); None if w's rows are linearly
+        dependent. Zero-normal rows (padding) are left out. ``factor``: w's, if known."""
+        if factor is not None and factor.fits(self.hs_inv, self.normals, w):
+            lam = factor.m_inv @ self.v0[w]
+            if (lam >= 0.0).all():
+                return w, lam, factor
         M = self.schur(w)
         real = M.diagonal() > 0.0  # zero-normal (padding) rows never bind: left out
         if not real.all():
@@ -243,12 +270,13 @@ class _StageRows:
         if not self.independent(w, M):
             return None
         while len(w):
-            lam = np.linalg.solve(M, self.v0[w])
+            f = self.factor(w, M)
+            lam = f.m_inv @ self.v0[w]
             keep = lam >= 0.0
             if keep.all():
-                return w, lam
+                return w, lam, f
             w, M = w[keep], M[keep][:, keep]
-        return w, np.empty(0)
+        return w, np.empty(0), None
 
     def most_violated_per_stage(self, v: np.ndarray, w: np.ndarray) -> np.ndarray:
         """The most violated row (slack v, with v = -inf on w) of each stage that has a violated row
@@ -271,6 +299,7 @@ def dual_active_set(
     max_iter: int = 1000,
     block_rounds: int | None = None,
     slack0: np.ndarray | None = None,
+    factor: ActiveSetFactor | None = None,
 ) -> ActiveSetResult:
     """Minimise 1/2 (z - z0)^T H (z - z0) subject to A_k p_k <= b_k, H = kron(Hs, I_2).
 
@@ -302,11 +331,13 @@ def dual_active_set(
 
     max_iter: budget of iterations (block rounds and Goldfarb-Idnani steps); exceeding it raises
     SolverError (deterministic: a count, not a time). slack0: ``stage_slack(A, b, cop0)`` if the
-    caller has it.
+    caller has it. factor: the guess's :class:`ActiveSetFactor` (e.g. the previous result's), used
+    if it still fits; the result carries its own active set's. Multipliers are computed as
+    M^-1 (A_W P0 - b_W) with M^-1 from ``np.linalg.inv``, whether the factor is reused or not.
     """
     rows = _StageRows(hs_inv, cop0, A, b, slack0)
-    start = None if guess is None or len(guess) == 0 else rows.equality_start(guess)  # 1.
-    w, lam = start if start is not None else (np.empty(0, dtype=int), np.empty(0))
+    start = None if guess is None or len(guess) == 0 else rows.equality_start(guess, factor)  # 1.
+    w, lam, factor = start if start is not None else (np.empty(0, dtype=int), np.empty(0), None)
     v, p = rows.violation(rows.primal(w, lam), w)
     iterations = 0
 
@@ -324,7 +355,7 @@ def dual_active_set(
         grown = rows.equality_start(np.sort(np.concatenate([w, new])))  # (disjoint: v[w] = -inf)
         if grown is None or np.array_equal(grown[0], w):
             break
-        w, lam = grown
+        w, lam, factor = grown
         v, p = rows.violation(rows.primal(w, lam), w)
     steps = 0
     cop = rows.primal(w, lam)
@@ -334,7 +365,8 @@ def dual_active_set(
         steps += 1
     if steps:  # 4. the optimum from its active set alone (sorted: the same set, the same bits)
         w = np.sort(w)
-        lam = np.linalg.solve(rows.schur(w), rows.v0[w])
+        factor = rows.factor(w, rows.schur(w))
+        lam = factor.m_inv @ rows.v0[w]
         cop = rows.primal(w, lam)
         viol = float(rows.slack(cop).max())
         if viol > FEASIBILITY_TOL or lam.min() < -MULTIPLIER_TOL:
@@ -342,7 +374,7 @@ def dual_active_set(
                 f"mpc: the active-set QP failed its optimality check (violation {viol:.2e} m, least "
                 f"multiplier {lam.min():.2e}); ill-conditioned horizon or polygons"
             )
-    return ActiveSetResult(cop, w, lam, iterations)
+    return ActiveSetResult(cop, w, lam, iterations, factor)
 
 
 def _add_row(rows: _StageRows, p: int, v_p: float, cop, w, lam, count):
@@ -514,7 +546,7 @@ class DcmMpc:
 
     def reset(self) -> None:
         """Forget the warm start (next solve is cold)."""
-        self._active: tuple[np.ndarray, int] | None = None  # the last optimum's active rows and m
+        self._active: tuple | None = None  # the last optimum's active rows, m and ActiveSetFactor
         self._x_prev: np.ndarray | None = None  # proxsuite's last primal (2N,) and dual (N m,)
         self._z_prev: np.ndarray | None = None
 
@@ -635,9 +667,10 @@ class DcmMpc:
             self._x_prev = cop0.ravel()  # proxsuite's warm start: this point, zero multipliers
             cop, iterations, status, n_active = cop0, 0, "UNCONSTRAINED_OPTIMAL", 0
         elif self.solver == "active_set":
-            res = dual_active_set(self._law(cop_prev).hs_inv, cop0, A, b, self._warm_rows(A.shape[1]),
-                                  self.max_iter, slack0=slack0)
-            self._active = (res.active, A.shape[1])
+            guess, factor = self._warm_start(A.shape[1])
+            res = dual_active_set(self._law(cop_prev).hs_inv, cop0, A, b, guess, self.max_iter, slack0=slack0,
+                                  factor=factor)
+            self._active = (res.active, A.shape[1], res.factor)
             cop, iterations, status, n_active = res.cop, res.iterations, "ACTIVE_SET_SOLVED", len(res.active)
         else:
             cop, iterations, n_active = self._solve_proxsuite(xi0, xi_ref, cop_ref, A, b, cop_prev)
@@ -646,16 +679,17 @@ class DcmMpc:
         cost = self._cost(xi_pred[1:], xi_ref, cop_ref, cop, cop_prev)
         return MpcSolution(cop, xi_pred, iterations, status, cost, n_active)
 
-    def _warm_rows(self, m: int) -> np.ndarray | None:
+    def _warm_start(self, m: int) -> tuple[np.ndarray | None, ActiveSetFactor | None]:
         """The previous active rows moved ``warm_start_shift`` stages earlier (stage 0's dropped), as
-        sorted row indices of polygons with m rows a stage (none if m changed)."""
+        sorted row indices of polygons with m rows a stage (none if m changed), and their factor
+        (unshifted only: Hs^-1 differs between stages)."""
         if self._active is None or self._active[1] != m:
-            return None
-        rows = self._active[0]
+            return None, None
+        rows, _, factor = self._active
         if self.warm_start_shift == 0:
-            return rows
+            return rows, factor
         rows = rows - self.warm_start_shift * m
-        return rows[rows >= 0]
+        return rows[rows >= 0], None
 
     def _solve_proxsuite(self, xi0, xi_ref, cop_ref, A, b, cop_prev) -> tuple[np.ndarray, int, int]:
         """The QP with proxsuite's dense solver: (cop, iterations, rows with a positive multiplier)."""
