@@ -19,34 +19,65 @@ Cost (eqs. 23, 31 with Q = q I, R = s I), plus an optional CoP-rate term r:
 
 with p_{-1} the CoP applied at the previous tick (``cop_prev``; the rate term's first row is
 dropped when it is not given). Constraints (eqs. 20-22): A_k p_k <= b_k, the support polygon of
-stage k as half-spaces, passed padded to a fixed number of rows m (a padding row is ``0 p <= 1``).
+stage k as half-spaces (m rows at most; an all-zero row ``0 p <= 1`` is padding).
 
-Decision vector: z = [p_0x, p_0y, p_1x, p_1y, ...] (2N), so the stage constraints are block
-diagonal. The Hessian depends only on (omega, T, N, q, s, r): it is built once and rebuilt only
-when the weights or omega change. The proxsuite dense QP is constructed once with fixed sizes
-(n = 2N, n_eq = 0, n_in = N m); every tick only g, C and u are updated and the solve is warm
-started from the previous solution shifted by one stage.
+QP. With the CoP sequence P (N, 2) (row k = p_k; as one vector z = [p_0x, p_0y, p_1x, ...]) the cost
+is J = 1/2 z^T H z + g^T z + const with H = kron(Hs, I_2): both axes share the per-axis Hessian
 
-Unconstrained law (eq. 25), in deviations from a dynamically consistent reference
-(xi~ = xi - xi_ref, p~ = p - p_ref):
+    Hs = 2 (q Hx^T Hx + s I + r D^T D)      (D the first difference; its first row dropped without cop_prev)
+
+which depends only on (omega, T, N, q, s, r): it and its inverse are built once and rebuilt only when
+the weights or omega change. Per axis g = 2 [q Hx^T (Px xi_0 - xi_ref) - s p_ref - r D^T (cop_prev, 0..)].
+
+Unconstrained law (eq. 25): the minimiser P0 = -Hs^{-1} g; in deviations from a dynamically
+consistent reference (xi~ = xi - xi_ref, p~ = p - p_ref) with r = 0,
 
     p~ = -(Hx^T Q Hx + R)^{-1} Hx^T Q Px xi~_0                                      (eq. 25)
+
+Solve. If P0 satisfies every A_k p_k <= b_k it is the QP optimum (the KKT conditions hold with zero
+multipliers) and is returned as is (``"UNCONSTRAINED_OPTIMAL"``). Otherwise the constrained QP is
+solved by :func:`dual_active_set`, a dual active-set method (Goldfarb-Idnani) that starts from P0
+and works on the constraint rows directly, using the structure: the row of stage k touches only
+p_k, so with H^-1 = kron(Hs^-1, I_2) the Schur complement C_W H^-1 C_W^T of two rows i, j is
+Hs^-1[k_i, k_j] (a_i . a_j), read off the precomputed inverse. It is warm started from the previous
+solve's active set (the solve runs every control tick and that set changes little), reusing that
+set's inverse Schur complement while Hs and those rows are unchanged, and grows the set a stage
+block at a time before single-row steps. ``solver="proxsuite"`` solves the same QP with
+proxsuite's dense solver instead (fixed sizes n = 2N, n_in = N m; warm started from the previous
+solution), the independent reference of the tests. Long horizons make Hs ill-conditioned
+(condition number 10 at 30 stages of 0.02 s, 700 at 60, 3e6 at 120, 1e14 at 240): beyond about
+150 stages neither solver is accurate.
 
 Frames and units: world frame, x forward, y left; metres, seconds; omega in 1/s.
 """
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
 from proxsuite import proxqp
 
 from .errors import ConfigError, SolverError
-from .lipm import _F64, _einsum
 
 _INF = 1e20  # proxsuite treats |bound| >= 1e20 as unbounded
+
+# Primal feasibility tolerance of the active-set solver and of the eq. 25 shortcut (m): a CoP may
+# cross a polygon edge by this much. The optimum is exact to rounding (1e-16 m at 30 stages, 1e-10 m
+# at 120 where Hs has condition number 3e6); 1 nm is far below anything physical.
+FEASIBILITY_TOL = 1e-9
+# A multiplier above -this counts as >= 0 in the final optimality check (units of J per metre; the
+# multipliers of a bound walking state are 0.05-1 at the default weights).
+MULTIPLIER_TOL = 1e-9
+# Linear dependence, as a squared sine: a candidate row whose Schur complement s = a^T H^-1 a - (what
+# the active rows explain) is at most this fraction of a^T H^-1 a depends on the active rows (a pure
+# dual step follows); two rows of a stage whose normals make a smaller squared sine are parallel.
+# Polygon edges meet at 20-90 degrees (squared sines >= 0.1); rounding makes ~1e-16 of exact ones.
+DEPENDENT_TOL = 1e-10
+# Block rounds of dual_active_set before its single-row steps: the bound walking states of the
+# tests reach their optimum in 3-9 rounds at 30-120 stages (mpc_timing's walk).
+MAX_BLOCK_ROUNDS = 12
+SOLVERS = ("active_set", "proxsuite")
 
 
 @dataclass(frozen=True)
@@ -54,16 +85,15 @@ class MpcSolution:
     """Result of one MPC solve.
 
     cop: (N, 2) optimal CoP sequence p_0..p_{N-1} [m]; ``cop[0]`` is the command for this tick.
-    xi_pred: (N+1, 2) predicted DCM xi_0..xi_N under ``cop`` [m].
-    iterations: proxsuite iterations.
-    status: ``"PROXQP_SOLVED"``, or ``"UNCONSTRAINED_OPTIMAL"`` when no constraint binds and the
-        closed form was returned without calling proxsuite (see ``skip_qp_when_inactive``).
-    cost: value of J at the solution (constant terms included).
-
-    :meth:`DcmMpc.solve` runs every control tick, and the controller reads only ``cop``: it creates
-    its solutions without the dataclass ``__init__`` (frozen: ~3 us) and with ``xi_pred`` and
-    ``cost`` pending, computed on first access from a snapshot of what they depend on (the same
-    values as computed eagerly). Copies and pickles carry the computed values.
+    xi_pred: (N+1, 2) predicted DCM xi_0..xi_N under ``cop`` [m] (eq. 19).
+    iterations: block rounds and Goldfarb-Idnani steps of :func:`dual_active_set` (0: the warm
+        start's active set, less rows whose multipliers turned negative, was optimal), or
+        proxsuite's iterations; 0 for the shortcut.
+    status: ``"UNCONSTRAINED_OPTIMAL"`` (the eq. 25 minimiser satisfies every constraint),
+        ``"ACTIVE_SET_SOLVED"`` or ``"PROXQP_SOLVED"``.
+    cost: J at the solution (constant terms included).
+    n_active: constraint rows active at the solution (0 for the shortcut): rows of the final active
+        set, or rows with a positive proxsuite multiplier.
     """
 
     cop: np.ndarray
@@ -71,63 +101,46 @@ class MpcSolution:
     iterations: int
     status: str
     cost: float
-
-    @classmethod
-    def _with_pending(cls, cop: np.ndarray, iterations: int, status: str, pending: tuple) -> "MpcSolution":
-        """A solution with xi_pred, cost = pending[0](*pending[1:]) computed on first access."""
-        sol = object.__new__(cls)
-        d = sol.__dict__
-        d["cop"] = cop
-        d["iterations"] = iterations
-        d["status"] = status
-        d["_pending"] = pending
-        return sol
-
-    def __getattr__(self, name: str):
-        # Only called for attributes the instance lacks: xi_pred and cost of a solution from
-        # DcmMpc.solve before their first read.
-        if name == "xi_pred" or name == "cost":
-            d = self.__dict__
-            pending = d.pop("_pending", None)
-            if pending is not None:
-                d["xi_pred"], d["cost"] = pending[0](*pending[1:])
-                return d[name]
-        raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
-
-    def __reduce__(self):
-        return (type(self), (self.cop, self.xi_pred, self.iterations, self.status, self.cost))
+    n_active: int
 
 
-def _cost_value(q, s, r, xi, xi_ref, cop, cop_ref, cop_prev) -> float:
-    """J (constant terms included) of a CoP sequence cop (N, 2) with prediction xi_1..N (N, 2)."""
-    j = q * np.sum((xi - xi_ref) ** 2) + s * np.sum((cop - cop_ref) ** 2)
-    if r > 0:
-        d = np.diff(cop, axis=0)
-        j += r * np.sum(d**2)
-        if cop_prev is not None:
-            j += r * np.sum((cop[0] - cop_prev) ** 2)
-    return float(j)
+@dataclass(frozen=True)
+class _UnconstrainedLaw:
+    """Hs^-1 and the gains of the unconstrained minimiser (DcmMpc._build_hessian), per axis."""
+
+    hs_inv: np.ndarray  # (N, N)
+    k_xi: np.ndarray  # (N, N) on xi_ref - Px xi_0
+    k_cop: np.ndarray  # (N, N) on cop_ref
+    k_prev: np.ndarray  # (N,) on cop_prev
 
 
-def _qp_prediction_and_cost(Px, Hx, q, s, r, xi0, xi_ref, cop_ref, cop, cop_prev) -> tuple[np.ndarray, float]:
-    """xi_pred and J of a proxsuite solution (DcmMpc.predict and DcmMpc._cost, from copies)."""
-    xi_pred = np.empty((len(cop) + 1, 2))
-    xi_pred[0] = xi0
-    xi_pred[1:] = Px[:, None] * xi0[None, :] + Hx @ cop
-    return xi_pred, _cost_value(q, s, r, xi_pred[1:], xi_ref, cop, cop_ref, cop_prev)
+@dataclass(frozen=True)
+class ActiveSetFactor:
+    """The inverse Schur complement M^-1 of active rows: it depends on Hs^-1 and the rows' stages and
+    normals only (not on the DCM state or the references), so the next solve reuses it while they
+    are unchanged (a hot start: most ticks, the solve runs every 5 ms and the polygons move every
+    stage period at most)."""
+
+    rows: np.ndarray  # (n,) row indices, sorted
+    normals: np.ndarray  # (n, 2) their normals
+    hs_inv: np.ndarray  # the Hs^-1 it was built with (the same object)
+    m_inv: np.ndarray  # (n, n)
+
+    def fits(self, hs_inv: np.ndarray, normals: np.ndarray, w: np.ndarray) -> bool:
+        """Whether this is the factor of rows w of ``normals`` under ``hs_inv``."""
+        return (hs_inv is self.hs_inv and w.shape == self.rows.shape and bool((w == self.rows).all())
+                and bool((normals[w] == self.normals).all()))
 
 
-def _shortcut_prediction_and_cost(gain, n_, q, s, r, zz, cop_prev) -> tuple[np.ndarray, float]:
-    """xi_pred and J of a shortcut solution: the full linear map of ``DcmMpc._build_gains`` applied
-    to the stacked inputs zz = [xi0, xi_ref_1..N, cop_ref_0..N-1(, cop_prev)] (the solve's copy)."""
-    sol = gain.dot(zz)
-    cop, xi_pred = sol[:n_], sol[n_:]
-    xi_ref, cop_ref = zz[1 : n_ + 1], zz[n_ + 1 : 2 * n_ + 1]
-    if r > 0:
-        return xi_pred, _cost_value(q, s, r, xi_pred[1:], xi_ref, cop, cop_ref, cop_prev)
-    e = (xi_pred[1:] - xi_ref).ravel()
-    f = (cop - cop_ref).ravel()
-    return xi_pred, float(q * e.dot(e) + s * f.dot(f))
+@dataclass(frozen=True)
+class ActiveSetResult:
+    """Result of :func:`dual_active_set`: the optimum, its active rows and their multipliers."""
+
+    cop: np.ndarray  # (N, 2)
+    active: np.ndarray  # (n_active,) active rows, indices into A.reshape(-1, 2): stage i // m, row i % m
+    multipliers: np.ndarray  # (n_active,) >= 0
+    iterations: int  # block rounds and Goldfarb-Idnani steps
+    factor: ActiveSetFactor | None  # of the active rows (None if there are none)
 
 
 def dcm_zoh(omega: float, dt: float) -> tuple[float, float]:
@@ -169,13 +182,10 @@ def pad_polygons(A: np.ndarray, b: np.ndarray, m: int) -> tuple[np.ndarray, np.n
         pad = m - A.shape[1]
         A = np.concatenate([A, np.zeros((n_, pad, 2))], axis=1)
         b = np.concatenate([b, np.ones((n_, pad))], axis=1)
-    zero = A[:, :, 0] == 0.0
-    zero &= A[:, :, 1] == 0.0
+    zero = (A[:, :, 0] == 0.0) & (A[:, :, 1] == 0.0)
     if zero.any():
         if (b[zero] < 0.0).any():
             raise SolverError("polygon: a zero row with a negative bound (0 <= b < 0) makes the QP infeasible")
-        if not zero[:, 0].any():  # (the usual layout: real rows first; fewer numpy calls)
-            return np.where(zero[:, :, None], A[:, :1], A), np.where(zero, b[:, :1] + 1.0, b)
         real = ~zero
         if not real.any(axis=1).all():
             raise SolverError("polygon: a stage has no support-polygon rows")
@@ -184,6 +194,224 @@ def pad_polygons(A: np.ndarray, b: np.ndarray, m: int) -> tuple[np.ndarray, np.n
         A = np.where(zero[:, :, None], A[idx, first][:, None, :], A)
         b = np.where(zero, (b[idx, first] + 1.0)[:, None], b)
     return A, b
+
+
+def stage_slack(A: np.ndarray, b: np.ndarray, cop: np.ndarray) -> np.ndarray:
+    """A_k p_k - b_k (N, m) of a CoP sequence cop (N, 2): <= 0 inside every stage polygon."""
+    return (A @ cop[:, :, None])[:, :, 0] - b
+
+
+class _StageRows:
+    """The constraint rows of a stage-wise QP (see :func:`dual_active_set`) and the maps of an
+    active set: row i is ``A.reshape(-1, 2)[i]`` of stage i // m."""
+
+    def __init__(self, hs_inv: np.ndarray, cop0: np.ndarray, A: np.ndarray, b: np.ndarray,
+                 slack0: np.ndarray | None = None) -> None:
+        self.n, self.m = A.shape[:2]
+        self.A, self.b = A, b
+        self.hs_inv, self.cop0 = hs_inv, cop0
+        self.normals = A.reshape(-1, 2)
+        self.v0 = self.slack(cop0) if slack0 is None else slack0.ravel()  # every row's slack at P0
+
+    def stage(self, w):
+        """Stage of rows w."""
+        return w // self.m
+
+    def slack(self, cop: np.ndarray) -> np.ndarray:
+        """A_i p_{k_i} - b_i of every row (n m,)."""
+        return stage_slack(self.A, self.b, cop).ravel()
+
+    def violation(self, cop: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, int]:
+        """Every row's slack at cop, -inf on the active rows w (on their edges up to rounding), and
+        the most violated row."""
+        v = self.slack(cop)
+        v[w] = -np.inf
+        return v, int(v.argmax())
+
+    def schur(self, w: np.ndarray) -> np.ndarray:
+        """C_W H^-1 C_W^T of rows w: M_ij = Hs^-1[k_i, k_j] (a_i . a_j)."""
+        k, a = self.stage(w), self.normals[w]
+        return self.hs_inv.take(k, axis=0).take(k, axis=1) * (a @ a.T)
+
+    def primal(self, w: np.ndarray, lam: np.ndarray) -> np.ndarray:
+        """P = P0 - H^-1 C_W^T lam, per axis (N, 2)."""
+        return self.cop0 - self.hs_inv.take(self.stage(w), axis=1) @ (lam[:, None] * self.normals[w])
+
+    def independent(self, w: np.ndarray, M: np.ndarray) -> bool:
+        """Whether rows w (sorted, nonzero normals) with Schur complement M are linearly independent:
+        C is block diagonal, so iff no stage has three of them and a stage's two are not parallel,
+        their squared sine 1 - M_12^2 / (M_11 M_22) at least DEPENDENT_TOL (M_ij = Hs^-1[k, k]
+        (a_i . a_j) within a stage). A subset of independent rows is independent."""
+        k = self.stage(w)
+        pair = k[1:] == k[:-1]
+        if not pair.any():
+            return True
+        if (pair[1:] & pair[:-1]).any():
+            return False
+        d, off = M.diagonal(), M.diagonal(1)
+        return bool((off[pair] ** 2 <= (1.0 - DEPENDENT_TOL) * d[:-1][pair] * d[1:][pair]).all())
+
+    def factor(self, w: np.ndarray, M: np.ndarray) -> ActiveSetFactor:
+        return ActiveSetFactor(w, self.normals[w], self.hs_inv, np.linalg.inv(M))
+
+    def equality_start(self, w: np.ndarray, factor: ActiveSetFactor | None = None):
+        """A valid dual start from rows w (sorted, unique): the optimum with w's rows as equalities,
+        lam = M^-1 (A_W P0 - b_W), after dropping the rows whose multipliers are negative (and
+        solving again) until none is: (rows, lam, their factor); None if w's rows are linearly
+        dependent. Zero-normal rows (padding) are left out. ``factor``: w's, if known."""
+        if factor is not None and factor.fits(self.hs_inv, self.normals, w):
+            lam = factor.m_inv @ self.v0[w]
+            if (lam >= 0.0).all():
+                return w, lam, factor
+        M = self.schur(w)
+        real = M.diagonal() > 0.0  # zero-normal (padding) rows never bind: left out
+        if not real.all():
+            w, M = w[real], M[real][:, real]
+        if not self.independent(w, M):
+            return None
+        while len(w):
+            f = self.factor(w, M)
+            lam = f.m_inv @ self.v0[w]
+            keep = lam >= 0.0
+            if keep.all():
+                return w, lam, f
+            w, M = w[keep], M[keep][:, keep]
+        return w, np.empty(0), None
+
+    def most_violated_per_stage(self, v: np.ndarray, w: np.ndarray) -> np.ndarray:
+        """The most violated row (slack v, with v = -inf on w) of each stage that has a violated row
+        and fewer than two rows in w (a third row of a stage would depend on two: the CoP is 2-D),
+        as sorted row indices. (A violated zero-normal row, an infeasible 0 p <= b < 0, is left out
+        by equality_start and reported by the single-row steps.)"""
+        v = v.reshape(self.n, self.m)
+        row = v.argmax(axis=1)
+        stages = np.arange(self.n)
+        pick = (v[stages, row] > FEASIBILITY_TOL) & (np.bincount(self.stage(w), minlength=self.n) < 2)
+        return stages[pick] * self.m + row[pick]
+
+
+def dual_active_set(
+    hs_inv: np.ndarray,
+    cop0: np.ndarray,
+    A: np.ndarray,
+    b: np.ndarray,
+    guess: np.ndarray | None = None,
+    max_iter: int = 1000,
+    block_rounds: int | None = None,
+    slack0: np.ndarray | None = None,
+    factor: ActiveSetFactor | None = None,
+) -> ActiveSetResult:
+    """Minimise 1/2 (z - z0)^T H (z - z0) subject to A_k p_k <= b_k, H = kron(Hs, I_2).
+
+    cop0 (N, 2) is the unconstrained minimiser z0, hs_inv = Hs^-1 (N, N), A (N, m, 2), b (N, m);
+    row i is A.reshape(-1, 2)[i], of stage k_i = i // m. With active rows W (normals a_i,
+    multipliers lam_i >= 0) the primal point and the rows' Schur complement C_W H^-1 C_W^T are
+
+        P = P0 - sum_i lam_i Hs^-1[:, k_i] a_i^T,        M_ij = Hs^-1[k_i, k_j] (a_i . a_j),
+
+    and keeping W's rows on their edges fixes lam = M^-1 (A_W P0 - b_W). A dual method: every
+    iterate is such an optimum with lam >= 0 (a "valid start"), the primal constraints are met last.
+
+    1. Start from the guess (e.g. the previous tick's active set; none: W empty, P = P0), made valid
+       by dropping the rows with negative multipliers; a linearly dependent guess is ignored.
+       (Zero-normal rows never bind: no valid step adds them; the guess's are left out.)
+    2. Block rounds (at most ``block_rounds``, default MAX_BLOCK_ROUNDS): add the most violated row
+       of every violated stage at once, make the set valid again as in 1. The active set of a
+       walking MPC grows stage by stage along the horizon; rounds reach it in 3-9 solves where
+       single-row steps take one per row (12-130 measured). They stop when nothing is violated, or
+       when a round does not change W.
+    3. Goldfarb and Idnani's method (Math. Programming 27, 1983) from there: take the most violated
+       row p and raise its multiplier, moving P so that W's rows stay on their edges, until p's
+       edge is reached (p joins W) or a multiplier of W reaches 0 first (that row leaves W); the
+       dual objective rises at every step, so this ends, at the optimum or with a proof of
+       infeasibility (a violated row that no multiplier can lift: raises SolverError).
+    4. Steps of 3 update P and lam incrementally: after them the result is recomputed from W alone
+       and checked (primal feasibility, lam >= 0). Every iterate of 1 and 2 is so computed from its
+       sorted rows, lam = M^-1 (A_W P0 - b_W): the same set gives the same bits, whatever the path.
+
+    max_iter: budget of iterations (block rounds and Goldfarb-Idnani steps); exceeding it raises
+    SolverError (deterministic: a count, not a time). slack0: ``stage_slack(A, b, cop0)`` if the
+    caller has it. factor: the guess's :class:`ActiveSetFactor` (e.g. the previous result's), used
+    if it still fits; the result carries its own active set's. Multipliers are computed as
+    M^-1 (A_W P0 - b_W) with M^-1 from ``np.linalg.inv``, whether the factor is reused or not.
+    """
+    rows = _StageRows(hs_inv, cop0, A, b, slack0)
+    start = None if guess is None or len(guess) == 0 else rows.equality_start(guess, factor)  # 1.
+    w, lam, factor = start if start is not None else (np.empty(0, dtype=int), np.empty(0), None)
+    v, p = rows.violation(rows.primal(w, lam), w)
+    iterations = 0
+
+    def count() -> None:
+        nonlocal iterations
+        iterations += 1
+        if iterations > max_iter:
+            raise SolverError(f"mpc: the active-set QP did not converge within max_iter={max_iter} iterations")
+
+    for _ in range(MAX_BLOCK_ROUNDS if block_rounds is None else block_rounds):  # 2. block rounds
+        if v[p] <= FEASIBILITY_TOL:
+            break
+        count()
+        new = rows.most_violated_per_stage(v, w)
+        grown = rows.equality_start(np.sort(np.concatenate([w, new])))  # (disjoint: v[w] = -inf)
+        if grown is None or np.array_equal(grown[0], w):
+            break
+        w, lam, factor = grown
+        v, p = rows.violation(rows.primal(w, lam), w)
+    steps = 0
+    cop = rows.primal(w, lam)
+    while v[p] > FEASIBILITY_TOL:  # 3. Goldfarb-Idnani steps
+        cop, w, lam = _add_row(rows, p, v[p], cop, w, lam, count)
+        v, p = rows.violation(cop, w)
+        steps += 1
+    if steps:  # 4. the optimum from its active set alone (sorted: the same set, the same bits)
+        w = np.sort(w)
+        factor = rows.factor(w, rows.schur(w))
+        lam = factor.m_inv @ rows.v0[w]
+        cop = rows.primal(w, lam)
+        viol = float(rows.slack(cop).max())
+        if viol > FEASIBILITY_TOL or lam.min() < -MULTIPLIER_TOL:
+            raise SolverError(
+                f"mpc: the active-set QP failed its optimality check (violation {viol:.2e} m, least "
+                f"multiplier {lam.min():.2e}); ill-conditioned horizon or polygons"
+            )
+    return ActiveSetResult(cop, w, lam, iterations, factor)
+
+
+def _add_row(rows: _StageRows, p: int, v_p: float, cop, w, lam, count):
+    """One Goldfarb-Idnani addition of the violated row p (slack v_p > 0): (cop, w, lam) after it.
+
+    Raising p's multiplier t moves lam_W by -r t, r = M_WW^-1 M_Wp, and p's slack by -s t with
+    s = M_pp - M_pW r (s = 0: p depends on W's rows, a pure dual step). The step is the shorter of
+    the full step v_p / s and the first multiplier of W reaching 0 (that row is dropped and the
+    step repeated)."""
+    a_p, k_p = rows.normals[p], rows.stage(p)
+    hs_inv = rows.hs_inv
+    m_pp = hs_inv[k_p, k_p] * (a_p @ a_p)
+    lam_p = 0.0
+    while True:
+        count()
+        m_wp = hs_inv[rows.stage(w), k_p] * (rows.normals[w] @ a_p)
+        r = np.linalg.solve(rows.schur(w), m_wp) if len(w) else m_wp
+        s = m_pp - m_wp @ r
+        t_full = v_p / s if s > DEPENDENT_TOL * m_pp else np.inf
+        shrink = r > 0.0
+        ratios = np.where(shrink, lam, np.inf) / np.where(shrink, r, 1.0)
+        drop = int(ratios.argmin()) if len(w) else -1
+        t_drop = ratios[drop] if len(w) else np.inf
+        if t_full == np.inf and t_drop == np.inf:
+            raise SolverError(
+                f"mpc: infeasible QP: the support polygon of stage {k_p} cannot be met with the "
+                f"others (its row {p % rows.m} stays violated by {v_p:.3g} m)"
+            )
+        t = min(t_full, t_drop)
+        if t_full < np.inf:  # a primal step (none for a row dependent on W)
+            cop = cop + t * (hs_inv[:, rows.stage(w)] @ (r[:, None] * rows.normals[w]) - np.outer(hs_inv[:, k_p], a_p))
+        lam = lam - t * r
+        lam_p += t
+        v_p -= t * s
+        if t_full <= t_drop:
+            return cop, np.append(w, p), np.append(lam, lam_p)
+        w, lam = np.delete(w, drop), np.delete(lam, drop)
 
 
 class DcmMpc:
@@ -196,16 +424,19 @@ class DcmMpc:
         q: DCM tracking weight (Q = q I) [1/m^2].
         s: CoP-to-reference weight (R = s I) [1/m^2].
         r_rate: optional CoP-rate weight [1/m^2]; 0 disables it.
-        n_poly_rows: fixed number m of half-space rows per stage; shorter A, b are padded.
-        eps_abs: proxsuite absolute tolerance.
-        max_iter: proxsuite iteration limit.
-        constraint_tol: a returned CoP violating A p <= b by more than this [m] raises SolverError.
+        n_poly_rows: most half-space rows m per stage; shorter A, b are accepted (and padded for
+            proxsuite's fixed-size problem).
+        eps_abs: proxsuite absolute tolerance (``solver="proxsuite"``).
+        max_iter: iteration budget: block rounds and steps of :func:`dual_active_set`, or
+            proxsuite's iterations; exceeding it raises SolverError.
+        constraint_tol: a proxsuite CoP violating A p <= b by more than this [m] raises SolverError.
         skip_qp_when_inactive: if the unconstrained minimiser (eq. 25 generalised) already satisfies
             all polygon constraints it is returned as is (it is then the exact QP optimum, status
-            ``"UNCONSTRAINED_OPTIMAL"``, 0 iterations) and proxsuite is not called. proxsuite costs
-            300-3000 us per solve here even at one iteration, the shortcut about 20 us.
+            ``"UNCONSTRAINED_OPTIMAL"``, 0 iterations) and no QP is solved.
         warm_start_shift: stages the previous solution is shifted by for the warm start: 1 when
             solve() is called once per MPC period dt, 0 when it is called faster than that.
+        solver: ``"active_set"`` (:func:`dual_active_set`, warm started from the previous active
+            set) or ``"proxsuite"`` (proxsuite's dense QP, the reference).
     """
 
     def __init__(
@@ -222,6 +453,7 @@ class DcmMpc:
         constraint_tol: float = 1e-4,
         skip_qp_when_inactive: bool = True,
         warm_start_shift: int = 1,
+        solver: str = "active_set",
     ) -> None:
         if not (np.isfinite(omega) and omega > 0):
             raise ConfigError(f"mpc: omega must be finite and > 0, got {omega}")
@@ -231,44 +463,28 @@ class DcmMpc:
             raise ConfigError(f"mpc: horizon must be a positive integer, got {horizon}")
         if int(n_poly_rows) != n_poly_rows or n_poly_rows < 3:
             raise ConfigError(f"mpc: n_poly_rows must be an integer >= 3, got {n_poly_rows}")
+        if int(warm_start_shift) != warm_start_shift or not 0 <= warm_start_shift <= horizon:
+            raise ConfigError(f"mpc: warm_start_shift must be an integer in [0, horizon], got {warm_start_shift}")
+        if int(max_iter) != max_iter or max_iter < 1:
+            raise ConfigError(f"mpc: max_iter must be a positive integer, got {max_iter}")
+        if solver not in SOLVERS:
+            raise ConfigError(f"mpc: solver must be one of {SOLVERS}, got {solver!r}")
         self.dt = float(dt)
         self.horizon = int(horizon)
         self.n_poly_rows = int(n_poly_rows)
+        self.eps_abs = float(eps_abs)
+        self.max_iter = int(max_iter)
         self.constraint_tol = float(constraint_tol)
         self.skip_qp_when_inactive = bool(skip_qp_when_inactive)
-        if int(warm_start_shift) != warm_start_shift or not 0 <= warm_start_shift <= horizon:
-            raise ConfigError(f"mpc: warm_start_shift must be an integer in [0, horizon], got {warm_start_shift}")
         self.warm_start_shift = int(warm_start_shift)
-        n = 2 * self.horizon
-        self._n = n
-        self._n_in = self.horizon * self.n_poly_rows
-        # Block-diagonal index pattern of C: stage k rows [k m, (k+1) m), columns [2k, 2k+2).
-        m = self.n_poly_rows
-        stage = np.repeat(np.arange(self.horizon), m)
-        rows = np.arange(self._n_in)
-        self._c_rows = np.repeat(rows, 2)
-        self._c_cols = (2 * stage[:, None] + np.arange(2)[None, :]).ravel()
-        self._C = np.zeros((self._n_in, n))
-        self._l = np.full(self._n_in, -_INF)
-        self._qp = proxqp.dense.QP(n, 0, self._n_in)
-        self._qp.settings.eps_abs = float(eps_abs)
-        self._qp.settings.eps_rel = 0.0
-        self._qp.settings.max_iter = int(max_iter)
-        self._qp.settings.initial_guess = proxqp.InitialGuess.WARM_START
-        self._initialised = False
-        self._hessian_dirty = True
-        self._x_prev: np.ndarray | None = None
-        self._z_prev: np.ndarray | None = None
-        self._z_zero = np.zeros(self._n_in)  # the shortcut's dual warm start (shared, read-only)
-        self._z_zero.flags.writeable = False
-        # solve()'s hot path: the shapes and polygon dtypes of the controller's call
-        N = self.horizon
-        self._hot = ((2,), (N + 1, 2), (N, 2), (N, m, 2), (N, m), _F64, _F64)
+        self.solver = solver
         self.omega = float(omega)
         self.q = float(q)
         self.s = float(s)
         self.r_rate = float(r_rate)
         self._check_weights()
+        self._qp: proxqp.dense.QP | None = None  # built on the first proxsuite solve
+        self.reset()
         self._build_dynamics()
 
     # ------------------------------------------------------------------ structure
@@ -288,57 +504,26 @@ class DcmMpc:
         self._build_hessian()
 
     def _build_hessian(self) -> None:
-        n_ = self.horizon
-        hs = 2.0 * (
-            self.q * self.Hx.T @ self.Hx + self.s * np.eye(n_) + self.r_rate * self._D.T @ self._D
-        )
-        # Without cop_prev the rate term's first row is dropped (no pull of p_0 toward 0).
-        d0 = self._D[1:]
-        hs_free = 2.0 * (self.q * self.Hx.T @ self.Hx + self.s * np.eye(n_) + self.r_rate * d0.T @ d0)
-        self._Hs = hs  # per-axis Hessian with cop_prev
-        self._Hs_free = hs_free
-        self._Hs_inv = np.linalg.inv(hs)
-        self._Hs_free_inv = np.linalg.inv(hs_free)
-        self._H = np.kron(hs, np.eye(2))
-        self._H_free = np.kron(hs_free, np.eye(2))
-        if np.linalg.eigvalsh(hs_free).min() <= 1e-12:
-            raise ConfigError("mpc: Hessian is not positive definite; raise s or q")
-        self._hessian_dirty = True
-        self._build_gains()
+        """Per-axis Hessians with and without cop_prev (the rate term's first row), their inverses,
+        and the unconstrained minimiser -Hs^-1 g as gains on the inputs (eq. 25 generalised):
 
-    def _build_gains(self) -> None:
-        """Unconstrained solution and its prediction as one linear map (the shortcut of solve()).
-
-        Per axis, with z = [xi0, xi_ref_1..N, cop_ref_0..N-1, cop_prev] (2N+2,), the minimiser
-        -Hs^{-1} g (see _gradient) is cop = G z and the prediction (eq. 19) xi_0..N = [e_0; Px e_0^T
-        + Hx G] z. ``_gain_free``/``_gain_prev`` (2N+1+N+1, 2N+2) stack both, without and with the
-        rate term's pull to cop_prev (``_gain_free`` without the last column).
+            P0 = K_xi (xi_ref - Px xi_0) + K_cop cop_ref + k_prev cop_prev^T,
+            K_xi = 2 q Hs^-1 Hx^T,  K_cop = 2 s Hs^-1,  k_prev = 2 r Hs^-1[:, 0].
         """
-        n_ = self.horizon
-        q, s, r = self.q, self.s, self.r_rate
-        HtPx = self.Hx.T @ self.Px
-        out = []
-        for hs_inv, with_prev in ((self._Hs_free_inv, False), (self._Hs_inv, True)):
-            G = np.zeros((n_, 2 * n_ + 2))
-            G[:, 0] = -2.0 * q * (hs_inv @ HtPx)
-            G[:, 1 : n_ + 1] = 2.0 * q * (hs_inv @ self.Hx.T)
-            G[:, n_ + 1 : 2 * n_ + 1] = 2.0 * s * hs_inv
-            if with_prev:
-                G[:, 2 * n_ + 1] = 2.0 * r * hs_inv[:, 0]
-            X = self.Hx @ G
-            X[:, 0] += self.Px
-            x0 = np.zeros((1, 2 * n_ + 2))
-            x0[0, 0] = 1.0
-            out.append(np.vstack([G, x0, X]))
-        self._gain_free = np.ascontiguousarray(out[0][:, : 2 * n_ + 1])
-        self._gain_prev = np.ascontiguousarray(out[1])
-        # The shortcut itself needs only the CoP rows (a third of the flops; the prediction is
-        # computed on demand, see MpcSolution).
-        self._cop_gain_free = self._gain_free[:n_].copy()
-        self._cop_gain_prev = self._gain_prev[:n_].copy()
-        # what a shortcut solution computes xi_pred and cost from, besides its inputs
-        self._pending_free = (self._gain_free, n_, q, s, r)
-        self._pending_prev = (self._gain_prev, n_, q, s, r)
+        base = self.q * self.Hx.T @ self.Hx + self.s * np.eye(self.horizon)
+        d0 = self._D[1:]  # without cop_prev the rate term's first row is dropped (no pull of p_0 to 0)
+        self._Hs = 2.0 * (base + self.r_rate * self._D.T @ self._D)
+        self._Hs_free = 2.0 * (base + self.r_rate * d0.T @ d0)
+        if np.linalg.eigvalsh(self._Hs_free).min() <= 1e-12:
+            raise ConfigError("mpc: Hessian is not positive definite; raise s or q")
+        self._Hs_inv = np.linalg.inv(self._Hs)
+        self._Hs_free_inv = np.linalg.inv(self._Hs_free)
+        self._laws = {
+            with_prev: _UnconstrainedLaw(hs_inv, 2.0 * self.q * hs_inv @ self.Hx.T, 2.0 * self.s * hs_inv,
+                                         2.0 * self.r_rate * hs_inv[:, 0])
+            for with_prev, hs_inv in ((False, self._Hs_free_inv), (True, self._Hs_inv))
+        }
+        self._qp_hessian = None  # proxsuite's H is set again on its next solve
 
     def set_weights(self, q: float | None = None, s: float | None = None, r_rate: float | None = None) -> None:
         """Change the cost weights (e.g. from :class:`wbc_dcm.ekf.WeightTuner`); rebuilds H."""
@@ -361,54 +546,57 @@ class DcmMpc:
 
     def reset(self) -> None:
         """Forget the warm start (next solve is cold)."""
-        self._x_prev = None
-        self._z_prev = None
+        self._active: tuple | None = None  # the last optimum's active rows, m and ActiveSetFactor
+        self._x_prev: np.ndarray | None = None  # proxsuite's last primal (2N,) and dual (N m,)
+        self._z_prev: np.ndarray | None = None
 
     # ------------------------------------------------------------------ helpers
     def predict(self, xi0: np.ndarray, cop: np.ndarray) -> np.ndarray:
         """DCM xi_0..xi_N (N+1, 2) under a CoP sequence cop (N, 2) (eq. 19)."""
         xi0 = np.asarray(xi0, dtype=float).reshape(2)
         cop = np.asarray(cop, dtype=float).reshape(self.horizon, 2)
-        out = np.empty((self.horizon + 1, 2))
-        out[0] = xi0
-        out[1:] = self.Px[:, None] * xi0[None, :] + self.Hx @ cop
-        return out
+        return self._predict(xi0, cop)
 
-    def _refs(self, xi_ref: np.ndarray, cop_ref: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _predict(self, xi0: np.ndarray, cop: np.ndarray) -> np.ndarray:
+        return np.concatenate([xi0[None], self.Px[:, None] * xi0 + self.Hx @ cop])
+
+    def cost(self, xi0, xi_ref, cop_ref, cop, cop_prev=None) -> float:
+        """J (constant terms included) of a CoP sequence cop (N, 2)."""
+        xi0, xi_ref, cop_ref, cop_prev = self._check_state(xi0, xi_ref, cop_ref, cop_prev)
+        cop = np.asarray(cop, dtype=float).reshape(self.horizon, 2)
+        return self._cost(self._predict(xi0, cop)[1:], xi_ref, cop_ref, cop, cop_prev)
+
+    def _cost(self, xi, xi_ref, cop_ref, cop, cop_prev) -> float:
+        e_xi, e_cop = xi - xi_ref, cop - cop_ref
+        j = self.q * np.vdot(e_xi, e_xi) + self.s * np.vdot(e_cop, e_cop)
+        if self.r_rate > 0:
+            rate = np.diff(cop, axis=0)
+            j += self.r_rate * np.vdot(rate, rate)
+            if cop_prev is not None:
+                j += self.r_rate * np.vdot(cop[0] - cop_prev, cop[0] - cop_prev)
+        return float(j)
+
+    def _check_state(self, xi0, xi_ref, cop_ref, cop_prev):
+        """xi0 (2,), xi_ref_1..N (N, 2), cop_ref (N, 2), cop_prev (2,) or None as float arrays."""
         n_ = self.horizon
-        if type(xi_ref) is not np.ndarray or xi_ref.dtype != _F64:
-            xi_ref = np.asarray(xi_ref, dtype=float)
-        shape = xi_ref.shape
-        if shape == (n_ + 1, 2):
+        xi0 = np.asarray(xi0, dtype=float)
+        xi_ref = np.asarray(xi_ref, dtype=float)
+        cop_ref = np.asarray(cop_ref, dtype=float)
+        if xi0.shape != (2,):
+            raise SolverError(f"mpc: xi0 must have shape (2,), got {xi0.shape}")
+        if xi_ref.shape == (n_ + 1, 2):
             xi_ref = xi_ref[1:]
-        elif shape != (n_, 2):
-            raise SolverError(f"mpc: xi_ref must have shape ({n_ + 1}, 2) or ({n_}, 2), got {shape}")
-        if type(cop_ref) is not np.ndarray or cop_ref.dtype != _F64:
-            cop_ref = np.asarray(cop_ref, dtype=float)
+        elif xi_ref.shape != (n_, 2):
+            raise SolverError(f"mpc: xi_ref must have shape ({n_ + 1}, 2) or ({n_}, 2), got {xi_ref.shape}")
         if cop_ref.shape != (n_, 2):
             raise SolverError(f"mpc: cop_ref must have shape ({n_}, 2), got {cop_ref.shape}")
-        return xi_ref, cop_ref
-
-    def _gradient(self, xi0, xi_ref, cop_ref, cop_prev) -> np.ndarray:
-        # Per axis: g = 2 [q Hx^T (Px xi0 - xi_ref) - s p_ref - r D^T d], d = (cop_prev, 0, ..., 0).
-        free = self.Px[:, None] * xi0[None, :] - xi_ref
-        g = 2.0 * (self.q * self.Hx.T @ free - self.s * cop_ref)
-        if cop_prev is not None and self.r_rate > 0:
-            g[0] -= 2.0 * self.r_rate * cop_prev
-        return g.ravel()
-
-    def unconstrained(self, xi0, xi_ref, cop_ref, cop_prev=None) -> np.ndarray:
-        """Minimiser of J without constraints (N, 2): the closed form behind eq. 25.
-
-        With xi_ref consistent with cop_ref and r_rate = 0 this equals
-        ``cop_ref + unconstrained_gain(...)[:, None] * (xi0 - xi_ref_0)`` (eq. 25).
-        """
-        xi0 = np.asarray(xi0, dtype=float).reshape(2)
-        xi_ref, cop_ref = self._refs(xi_ref, cop_ref)
-        cp = None if cop_prev is None else np.asarray(cop_prev, dtype=float).reshape(2)
-        g = self._gradient(xi0, xi_ref, cop_ref, cp).reshape(self.horizon, 2)
-        hs_inv = self._Hs_inv if (cp is not None and self.r_rate > 0) else self._Hs_free_inv
-        return -hs_inv @ g
+        if not (np.isfinite(xi0).all() and np.isfinite(xi_ref).all() and np.isfinite(cop_ref).all()):
+            raise SolverError("mpc: non-finite DCM state or reference")
+        if cop_prev is not None:
+            cop_prev = np.asarray(cop_prev, dtype=float).reshape(2)
+            if not np.isfinite(cop_prev).all():
+                raise SolverError("mpc: non-finite cop_prev")
+        return xi0, xi_ref, cop_ref, cop_prev
 
     def _check_polygons(self, A, b) -> tuple[np.ndarray, np.ndarray]:
         n_, m = self.horizon, self.n_poly_rows
@@ -424,52 +612,35 @@ class DcmMpc:
             raise SolverError("mpc: non-finite support polygon (A, b)")
         return A, b
 
-    def _pad(self, A: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        return pad_polygons(A, b, self.n_poly_rows)
+    def _uses_prev(self, cop_prev) -> bool:
+        return cop_prev is not None and self.r_rate > 0
 
-    def _shortcut(self, xi0, xi_ref, cop_ref, A, b, cp) -> MpcSolution | None:
-        """The unconstrained minimiser if it satisfies every A_k p_k <= b_k, else None.
+    def _gradient(self, xi0, xi_ref, cop_ref, cop_prev) -> np.ndarray:
+        """Per-axis gradient g (N, 2) of J at P = 0 (module docstring)."""
+        g = (2.0 * self.q) * (self.Hx.T @ (self.Px[:, None] * xi0 - xi_ref)) - (2.0 * self.s) * cop_ref
+        if self._uses_prev(cop_prev):
+            g[0] -= 2.0 * self.r_rate * cop_prev
+        return g
 
-        Exact: it is then the QP optimum (KKT holds with zero multipliers). cop = G z (one matmul),
-        z = [xi0, xi_ref_1..N, cop_ref_0..N-1(, cop_prev)] (see _build_gains); z is a fresh array,
-        the snapshot the solution's pending xi_pred and cost are computed from. xi_ref is
-        (N+1, 2) or (N, 2); cp is given only if the rate term uses it. Every numpy call costs
-        ~1 us here, the dozen below are the whole cost of a tick's solve.
+    def _law(self, cop_prev) -> "_UnconstrainedLaw":
+        return self._laws[self._uses_prev(cop_prev)]
 
-        None also when an input is non-finite: the checks of solve() then raise. The inputs' sum of
-        squares is tested first (finite iff they are; unlike a plain sum no floating-point warning
-        for +inf and -inf), so the products below raise no warnings; then the slack v = A p - b is
-        all finite and <= 0 iff its largest entry is <= 0 and its smallest > -inf (argmax/argmin
-        return the first NaN; einsum raises no warnings either; ndarray.max costs 2 us here).
+    def _unconstrained(self, free, xi_ref, cop_ref, cop_prev) -> np.ndarray:
+        """P0 (N, 2) from the free response Px xi_0 (N, 2) (see _build_hessian)."""
+        law = self._law(cop_prev)
+        cop0 = law.k_xi @ (xi_ref - free) + law.k_cop @ cop_ref
+        if self._uses_prev(cop_prev):
+            cop0 += np.outer(law.k_prev, cop_prev)
+        return cop0
+
+    def unconstrained(self, xi0, xi_ref, cop_ref, cop_prev=None) -> np.ndarray:
+        """Minimiser of J without constraints (N, 2): the closed form behind eq. 25.
+
+        With xi_ref consistent with cop_ref and r_rate = 0 this equals
+        ``cop_ref + unconstrained_gain(...)[:, None] * (xi0 - xi_ref_0)`` (eq. 25).
         """
-        n_ = self.horizon
-        if cp is None:
-            z = np.empty((2 * n_ + 1, 2))
-            cop_gain, pending = self._cop_gain_free, self._pending_free
-        else:
-            z = np.empty((2 * n_ + 2, 2))
-            z[2 * n_ + 1] = cp
-            cop_gain, pending = self._cop_gain_prev, self._pending_prev
-        if xi_ref.shape[0] == n_:
-            z[1 : n_ + 1] = xi_ref
-        else:
-            z[: n_ + 1] = xi_ref  # (xi_ref_0 is overwritten by xi0)
-        z[0] = xi0
-        z[n_ + 1 : 2 * n_ + 1] = cop_ref
-        zf = z.ravel()
-        if not math.isfinite(zf.dot(zf)):
-            return None
-        cop = cop_gain.dot(z)
-        v = _einsum("kmi,ki->km", A, cop)
-        v -= b
-        if not (v.item(v.argmax()) <= 0.0 and v.item(v.argmin()) > -math.inf):
-            return None
-        # warm start for a later proxsuite solve: cop itself (shared with the solution, as x is on
-        # the proxsuite path) and zero multipliers
-        self._x_prev = cop
-        self._z_prev = self._z_zero
-        pending = (_shortcut_prediction_and_cost, *pending, z, cp)
-        return MpcSolution._with_pending(cop, 0, "UNCONSTRAINED_OPTIMAL", pending)
+        xi0, xi_ref, cop_ref, cop_prev = self._check_state(xi0, xi_ref, cop_ref, cop_prev)
+        return self._unconstrained(self.Px[:, None] * xi0, xi_ref, cop_ref, cop_prev)
 
     # ------------------------------------------------------------------ solve
     def solve(self, xi0, xi_ref, cop_ref, A, b, cop_prev=None) -> MpcSolution:
@@ -483,100 +654,97 @@ class DcmMpc:
             b: (N, m') offsets: A[k] @ p_k <= b[k].
             cop_prev: optional (2,) CoP commanded at the previous tick (for the rate term).
 
-        Raises SolverError if the inputs are non-finite, the QP is infeasible or unsolved, or the
-        result is non-finite or violates the constraints.
+        Raises SolverError if the inputs are non-finite or misshapen, the QP is infeasible, or the
+        solver fails (iteration budget, failed optimality check).
         """
-        skip = self.skip_qp_when_inactive
-        hot = (skip and cop_prev is None
-               and type(xi0) is type(xi_ref) is type(cop_ref) is type(A) is type(b) is np.ndarray
-               and (xi0.shape, xi_ref.shape, cop_ref.shape, A.shape, b.shape, A.dtype, b.dtype) == self._hot)
-        if hot:
-            # the controller's call, every tick: straight to the shortcut (the assignments into z
-            # convert xi0 and the references as np.asarray(dtype=float) would)
-            sol = self._shortcut(xi0, xi_ref, cop_ref, A, b, None)
-            if sol is not None:
-                return sol
-        xi0 = np.asarray(xi0, dtype=float).reshape(2)
-        xi_ref, cop_ref = self._refs(xi_ref, cop_ref)
-        cp = None if cop_prev is None else np.asarray(cop_prev, dtype=float).reshape(2)
-        use_prev_h = cp is not None and self.r_rate > 0
-        n_ = self.horizon
-        A = np.asarray(A, dtype=float)
-        b = np.asarray(b, dtype=float)
-        sa = A.shape
-        if (skip and not hot and len(sa) == 3 and sa[0] == n_ and sa[2] == 2
-                and sa[1] <= self.n_poly_rows and b.shape == sa[:2]):
-            sol = self._shortcut(xi0, xi_ref, cop_ref, A, b, cp if use_prev_h else None)
-            if sol is not None:
-                return sol
-        if not (np.isfinite(xi0).all() and np.isfinite(xi_ref).all() and np.isfinite(cop_ref).all()):
-            raise SolverError("mpc: non-finite DCM state or reference")
-        if cp is not None and not np.isfinite(cp).all():
-            raise SolverError("mpc: non-finite cop_prev")
+        xi0, xi_ref, cop_ref, cop_prev = self._check_state(xi0, xi_ref, cop_ref, cop_prev)
         A, b = self._check_polygons(A, b)
-        g = self._gradient(xi0, xi_ref, cop_ref, cp)
-        A, b = self._pad(A, b)
-        self._C[self._c_rows, self._c_cols] = A.ravel()
-        u = b.ravel()
-        H = self._H if use_prev_h else self._H_free
-        if self._initialised and getattr(self, "_H_used", None) is not H:
-            self._hessian_dirty = True
-        qp = self._qp
-        if not self._initialised:
-            qp.init(H, g, None, None, self._C, self._l, u)
-            self._initialised = True
-        elif self._hessian_dirty:
-            qp.update(H=H, g=g, C=self._C, u=u, update_preconditioner=True)
+        free = self.Px[:, None] * xi0  # the DCM's response to xi0 alone (eq. 19 with P = 0)
+        cop0 = self._unconstrained(free, xi_ref, cop_ref, cop_prev)
+        slack0 = stage_slack(A, b, cop0)
+        if self.skip_qp_when_inactive and slack0.max() <= FEASIBILITY_TOL:  # eq. 25 is the optimum
+            self.reset()
+            self._x_prev = cop0.ravel()  # proxsuite's warm start: this point, zero multipliers
+            cop, iterations, status, n_active = cop0, 0, "UNCONSTRAINED_OPTIMAL", 0
+        elif self.solver == "active_set":
+            guess, factor = self._warm_start(A.shape[1])
+            res = dual_active_set(self._law(cop_prev).hs_inv, cop0, A, b, guess, self.max_iter, slack0=slack0,
+                                  factor=factor)
+            self._active = (res.active, A.shape[1], res.factor)
+            cop, iterations, status, n_active = res.cop, res.iterations, "ACTIVE_SET_SOLVED", len(res.active)
         else:
-            qp.update(g=g, C=self._C, u=u)
-        self._H_used = H
-        self._hessian_dirty = False
-        x_ws, z_ws = self._warm_start()
-        if x_ws is None:
-            qp.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
-            qp.solve()
+            cop, iterations, n_active = self._solve_proxsuite(xi0, xi_ref, cop_ref, A, b, cop_prev)
+            status = "PROXQP_SOLVED"
+        xi_pred = np.concatenate([xi0[None], free + self.Hx @ cop])
+        cost = self._cost(xi_pred[1:], xi_ref, cop_ref, cop, cop_prev)
+        return MpcSolution(cop, xi_pred, iterations, status, cost, n_active)
+
+    def _warm_start(self, m: int) -> tuple[np.ndarray | None, ActiveSetFactor | None]:
+        """The previous active rows moved ``warm_start_shift`` stages earlier (stage 0's dropped), as
+        sorted row indices of polygons with m rows a stage (none if m changed), and their factor
+        (unshifted only: Hs^-1 differs between stages)."""
+        if self._active is None or self._active[1] != m:
+            return None, None
+        rows, _, factor = self._active
+        if self.warm_start_shift == 0:
+            return rows, factor
+        rows = rows - self.warm_start_shift * m
+        return rows[rows >= 0], None
+
+    def _solve_proxsuite(self, xi0, xi_ref, cop_ref, A, b, cop_prev) -> tuple[np.ndarray, int, int]:
+        """The QP with proxsuite's dense solver: (cop, iterations, rows with a positive multiplier)."""
+        n_, m = self.horizon, self.n_poly_rows
+        A, b = pad_polygons(A, b, m)
+        C = np.zeros((n_ * m, 2 * n_))  # block diagonal: stage k's rows act on columns 2k, 2k+1
+        for i in range(2):
+            C[np.arange(n_ * m), 2 * np.repeat(np.arange(n_), m) + i] = A[:, :, i].ravel()
+        H = np.kron(self._Hs if self._uses_prev(cop_prev) else self._Hs_free, np.eye(2))
+        g = self._gradient(xi0, xi_ref, cop_ref, cop_prev).ravel()
+        u, low = b.ravel(), np.full(n_ * m, -_INF)
+        if self._qp is None:
+            self._qp = proxqp.dense.QP(2 * n_, 0, n_ * m)
+            self._qp.settings.eps_abs = self.eps_abs
+            self._qp.settings.eps_rel = 0.0
+            self._qp.settings.max_iter = self.max_iter
+            self._qp.init(H, g, None, None, C, low, u)
+        elif self._qp_hessian is None or not np.array_equal(self._qp_hessian, H):
+            self._qp.update(H=H, g=g, C=C, u=u, update_preconditioner=True)
         else:
-            qp.settings.initial_guess = proxqp.InitialGuess.WARM_START
-            qp.solve(x_ws, None, z_ws)
-        info = qp.results.info
-        status = info.status
-        x = np.asarray(qp.results.x, dtype=float).copy()
-        if status != proxqp.QPSolverOutput.PROXQP_SOLVED:
+            self._qp.update(g=g, C=C, u=u)
+        self._qp_hessian = H
+        if self._x_prev is None:
+            self._qp.settings.initial_guess = proxqp.InitialGuess.NO_INITIAL_GUESS
+            self._qp.solve()
+        else:
+            x_ws, z_ws = self._proxsuite_warm_start()
+            self._qp.settings.initial_guess = proxqp.InitialGuess.WARM_START
+            self._qp.solve(x_ws, None, z_ws)
+        info = self._qp.results.info
+        x = np.array(self._qp.results.x, dtype=float)
+        if info.status != proxqp.QPSolverOutput.PROXQP_SOLVED:
             self.reset()
             raise SolverError(
-                f"mpc: proxsuite returned {status.name} after {info.iter} iterations "
+                f"mpc: proxsuite returned {info.status.name} after {info.iter} iterations "
                 f"(primal residual {info.pri_res:.2e}); support polygons infeasible or problem ill-posed"
             )
         if not np.isfinite(x).all():
             self.reset()
             raise SolverError("mpc: proxsuite returned a non-finite CoP")
         cop = x.reshape(n_, 2)
-        v = _einsum("kmi,ki->km", A, cop)  # (= C x, without the zeros of the block-diagonal C)
-        v -= b
-        viol = v.item(v.argmax())
+        viol = float(stage_slack(A, b, cop).max())
         if viol > self.constraint_tol:
             self.reset()
             raise SolverError(f"mpc: solution violates the support polygon by {viol:.2e} m")
-        self._x_prev = x
-        self._z_prev = np.asarray(qp.results.z, dtype=float).copy()
-        # xi_pred and cost on first access (~40 us), from copies of what they depend on
-        pending = (_qp_prediction_and_cost, self.Px, self.Hx, self.q, self.s, self.r_rate, xi0.copy(),
-                   xi_ref.copy(), cop_ref.copy(), cop.copy(), None if cp is None else cp.copy())
-        return MpcSolution._with_pending(cop, int(info.iter), status.name, pending)
+        z = np.array(self._qp.results.z, dtype=float)
+        self._x_prev, self._z_prev = x, z
+        return cop, int(info.iter), int(np.sum(z > self.eps_abs))
 
-    def _cost(self, xi0, xi_ref, cop_ref, cop, cop_prev) -> float:
-        xi = self.Px[:, None] * xi0[None, :] + self.Hx @ cop
-        return _cost_value(self.q, self.s, self.r_rate, xi, xi_ref, cop, cop_ref, cop_prev)
-
-    def _warm_start(self) -> tuple[np.ndarray | None, np.ndarray | None]:
-        """Previous solution shifted by ``warm_start_shift`` stages (last stage repeated)."""
-        if self._x_prev is None:
-            return None, None
-        k = self.warm_start_shift
-        x_prev = self._x_prev.reshape(-1)  # (the shortcut stores its (N, 2) CoP)
+    def _proxsuite_warm_start(self) -> tuple[np.ndarray, np.ndarray]:
+        """Previous primal and dual shifted by ``warm_start_shift`` stages (last stage repeated)."""
+        k, m = self.warm_start_shift, self.n_poly_rows
+        x = self._x_prev
+        z = np.zeros(self.horizon * m) if self._z_prev is None else self._z_prev
         if k == 0:
-            return x_prev, self._z_prev
-        m = self.n_poly_rows
-        x = np.concatenate([x_prev[2 * k:], np.tile(x_prev[-2:], k)])
-        z = np.concatenate([self._z_prev[m * k:], np.tile(self._z_prev[-m:], k)])
-        return x, z
+            return x, z
+        return (np.concatenate([x[2 * k:], np.tile(x[-2:], k)]),
+                np.concatenate([z[m * k:], np.tile(z[-m:], k)]))
