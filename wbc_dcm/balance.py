@@ -81,7 +81,7 @@ class DcmMpcBalance:
         self._calls += 1
         support, A, b = schedule.horizon(times[:N])
         sol = self.mpc.solve(estimate.dcm, xi_ref, cop_ref[:N], A, b)
-        return BalanceCommand(sol.cop[0], xi_ref[0], cop_ref[0], support, sol.status, active_rows(A, b, sol.cop))
+        return BalanceCommand(sol.cop[0], xi_ref[0], cop_ref[0], support, sol.status, sol.n_active)
 
     def _tune(self, error: np.ndarray) -> None:
         """Paper eqs. 29-30: one EKF step over (q, s) from the error one stage period ago to now."""
@@ -128,11 +128,6 @@ class ZmpMpcBalance:
         self._cop = c - a / w2
         xi_ref, cop_ref = _reference(plan, np.array([t]))
         return BalanceCommand(self._cop, xi_ref[0], cop_ref[0], schedule.at(t), self._solved[3], self._solved[4])
-
-
-def active_rows(A: np.ndarray, b: np.ndarray, cop: np.ndarray, tol: float = 1e-6) -> int:
-    """How many polygon rows ``A[k] p_k <= b[k]`` hold with equality (within ``tol`` m) at ``cop``."""
-    return int(np.count_nonzero(np.einsum("kmi,ki->km", A, cop) - b > -tol))
 
 
 def make_balance(omega: float, cfg: ControllerConfig, cop0: np.ndarray) -> Balance:

@@ -23,18 +23,6 @@ import math
 
 import numpy as np
 
-# For the per-tick hot paths (dcm_planner, mpc): np.einsum without its Python wrapper (~2 us of a
-# ~6 us call; the C function is numpy.core.multiarray.c_einsum before numpy 2, np.einsum if neither
-# is found), and the dtype a float64 array is checked against to be used as is (np.asarray costs more).
-try:
-    from numpy._core.multiarray import c_einsum as _einsum
-except ImportError:  # pragma: no cover
-    try:
-        from numpy.core.multiarray import c_einsum as _einsum
-    except ImportError:
-        _einsum = np.einsum
-_F64 = np.dtype(np.float64)
-
 GRAVITY = 9.81
 """Gravitational acceleration (m/s^2) used throughout wbc-dcm."""
 
