@@ -16,14 +16,14 @@ def _per_call_us(fn, n: int) -> float:
     return (time.perf_counter() - t0) / n * 1e6
 
 
-def bench_plan(scenario: str = "flat") -> dict:
+def bench_plan(scenario: str = "flat", overrides=()) -> dict:
     """Full plan and 10-step replan times of a scenario's gait."""
     from .config import load_scenario
     from .dcm_planner import replan
     from .plan_export import make_plan
     from .robot import load_robot
 
-    sc = load_scenario(scenario)
+    sc = load_scenario(scenario, list(overrides))
     robot = load_robot(sc.robot)
     gait, plan = make_plan(sc, robot)
     i = 5
@@ -98,7 +98,7 @@ class _Timer:
         return self.total / max(self.calls, 1) * 1e6
 
 
-def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
+def bench_loop(scenario: str = "flat", duration: float = 6.0, overrides=()) -> dict:
     """Closed-loop timing: per-call us of the controller's parts (sensing, EKF, balance and its MPC,
     task stack, step adaptation) and of the plant (physics step, measure, sample); real-time factors."""
     from .config import load_scenario
@@ -107,7 +107,7 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
     from .controller import WalkingController
     from .plant import MujocoPlant
 
-    sc = load_scenario(scenario, [f"duration={duration}"])
+    sc = load_scenario(scenario, [*overrides, f"duration={duration}"])
     spec = load_robot(sc.robot)
     timers: dict = {}
     made: dict = {}
@@ -182,7 +182,7 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0) -> dict:
     }
 
 
-def bench_reference(scenario: str = "flat", repeat: int = 1) -> dict:
+def bench_reference(scenario: str = "flat", repeat: int = 1, overrides=()) -> dict:
     """PlaCo's own pattern generator, open loop in the same plant (:mod:`wbc_dcm.placo_walk`): as its
     example runs it (replanned every 0.1 s) and planned once (task stack and physics only); the
     fastest of ``repeat`` runs of each."""
@@ -190,7 +190,7 @@ def bench_reference(scenario: str = "flat", repeat: int = 1) -> dict:
     from .placo_walk import walk
     from .robot import load_robot
 
-    sc = load_scenario(scenario, [])
+    sc = load_scenario(scenario, list(overrides))
     spec = load_robot(sc.robot)
     replanned = _fastest(lambda: walk(sc, spec, replan_dt=0.1), repeat, "real_time_factor")
     once = _fastest(lambda: walk(sc, spec, replan_dt=0.0), repeat, "real_time_factor")
@@ -211,27 +211,48 @@ def _fastest(fn, repeat: int, key: str) -> dict:
     return max((fn() for _ in range(max(1, repeat))), key=lambda r: r[key])
 
 
+def bench_mpc(repeat: int = 200) -> dict:
+    """The DCM-MPC timed with its constraints binding (see :mod:`wbc_dcm.mpc_timing`) at 30, 60 and
+    120 stages, and one physics step for scale: ``mpc_bound_us`` is the 30-stage figure."""
+    from .mpc_timing import time_bound_solve
+
+    out = {}
+    for n in (30, 60, 120):
+        r = time_bound_solve(horizon=n, repeat=repeat)
+        suffix = "" if n == 30 else f"_{n}"
+        for k, v in r.items():
+            out[k + suffix] = v
+    return out
+
+
 def run(args) -> int:
+    """``wbc-dcm bench``: the parts asked for (``--only``), on the scenario with ``--set``,
+    ``--robot`` and ``--seed`` applied."""
     results: dict = {}
     only = set(args.only or [])
     repeat = args.repeat
-    if repeat < 1:
-        from .errors import ConfigError
-
-        raise ConfigError(f"--repeat: must be >= 1, got {repeat}")
+    overrides = list(args.overrides or [])
+    if args.robot:
+        overrides.append(f'robot="{args.robot}"')
+    if args.seed is not None:
+        overrides.append(f"seed={args.seed}")
     if not only or "plan" in only:
-        results.update(bench_plan(args.scenario))
+        results.update(bench_plan(args.scenario, overrides))
     if not only or "stack" in only:
         results.update(bench_stack())
+    if not only or "mpc" in only:
+        results.update(bench_mpc())
     if not only or "loop" in only:
-        results.update(_fastest(lambda: bench_loop(args.scenario, args.duration), repeat, "loop_rtf"))
+        results.update(_fastest(lambda: bench_loop(args.scenario, args.duration, overrides), repeat, "loop_rtf"))
+        if "mpc_bound_us" in results:
+            results["mpc_bound_over_physics"] = results["mpc_bound_us"] / results["physics_us"]
     if not only or "reference" in only:
-        results.update(bench_reference(args.scenario, repeat))
+        results.update(bench_reference(args.scenario, repeat, overrides))
         if "loop_rtf" in results:  # > 1: the closed loop runs faster than PlaCo's own walking loop
             results["loop_vs_reference"] = results["loop_rtf"] / results["reference_rtf"]
     if args.json:
         print(json.dumps(results))
     else:
         for k, v in results.items():
-            print(f"{k:>20s}  {v:10.2f}" if isinstance(v, float) else f"{k:>20s}  {v}")
+            print(f"{k:>24s}  {v:10.2f}" if isinstance(v, float) else f"{k:>24s}  {v}")
     return 0

@@ -357,10 +357,7 @@ def cmd_bench(args) -> int:
     from . import bench
     from .config import check_number
 
-    if args.overrides or args.robot is not None or args.seed is not None:
-        _scenario(args)  # bad input is still named
-        raise ConfigError("bench: --set, --robot and --seed are not applied by the benchmarks yet "
-                          "(they time the shipped scenario on its robot)")
+    _scenario(args)  # bad input named before any timing
     if not 1 <= args.repeat <= MAX_BENCH_REPEAT:
         raise ConfigError(f"--repeat: must be in 1..{MAX_BENCH_REPEAT}, got {args.repeat}")
     check_number("--duration", args.duration, 0.0, BENCH_MAX_DURATION, lo_open=True)
@@ -380,7 +377,8 @@ def _register_bench(sub) -> None:
     )
     _add_scenario_args(p, required=False)
     p.set_defaults(scenario="flat")
-    p.add_argument("--only", action="append", choices=["plan", "stack", "loop", "reference"], help="restrict to a part (repeatable)")
+    p.add_argument("--only", action="append", choices=["plan", "stack", "mpc", "loop", "reference"],
+                   help="restrict to a part (repeatable); mpc: the MPC with binding constraints (mpc_bound_us)")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--duration", type=float, default=6.0, help="simulated seconds of the loop benchmark (default 6)")
     p.add_argument("--repeat", type=int, default=3,
