@@ -19,6 +19,7 @@ All quantities SI (m, s, N, rad). Each dataclass field documents its unit and ra
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 import typing
@@ -53,8 +54,28 @@ def _choice(default, choices, doc=""):
     return field(default=default, metadata={"choices": tuple(choices), "doc": doc})
 
 
+@functools.lru_cache(maxsize=None)
+def _hints(cls: type) -> dict:
+    return typing.get_type_hints(cls)
+
+
+class _Checked:
+    """Every scenario dataclass checks its own fields when it is made (by :func:`build` or by
+    ``dataclasses.replace``): a value out of its range raises ConfigError naming ``SECTION + name``."""
+
+    SECTION: typing.ClassVar[str] = ""
+
+    def __post_init__(self):
+        hints = _hints(type(self))
+        for f in dataclasses.fields(self):
+            if f.metadata.get("internal") or dataclasses.is_dataclass(hints[f.name]):
+                continue
+            default = f.default if f.default is not dataclasses.MISSING else None
+            _check_value(self.SECTION + f.name, getattr(self, f.name), hints[f.name], dict(f.metadata), default)
+
+
 @dataclass(frozen=True)
-class GaitConfig:
+class GaitConfig(_Checked):
     """Gait parameters (paper section 5 defaults: 0.8 s steps, 0.1 m long, 0.14 m wide, 0.025 m swing).
 
     Timing model (eqs. 8-14): step ``i`` lasts ``step_duration`` in the instant-transfer model of
@@ -64,6 +85,8 @@ class GaitConfig:
     long enough for the Hermite blend of eqs. 12-14 to move the CoP between the feet smoothly and for
     a touchdown to settle, short enough to leave 0.6 s of swing for the 0.1 m steps.
     """
+
+    SECTION = 'gait.'
 
     step_duration: float = _f(0.8, 0.2, 5.0, doc="s, t_step of one step (SSP + DSP)")
     double_support_ratio: float = _f(0.25, 0.05, 0.9, doc="share of a step spent in double support")
@@ -80,8 +103,10 @@ class GaitConfig:
 
 
 @dataclass(frozen=True)
-class MpcConfig:
+class MpcConfig(_Checked):
     """DCM-MPC (eqs. 15-25): horizon, sampling period and the weights q (DCM) and s (CoP)."""
+
+    SECTION = 'controller.mpc.'
 
     horizon: int = _f(30, 2, 400, doc="number of stages")
     margin: float = _f(0.015, 0.0, 0.2, doc=(
@@ -95,8 +120,10 @@ class MpcConfig:
 
 
 @dataclass(frozen=True)
-class StepConfig:
+class StepConfig(_Checked):
     """Step-duration and step-location adaptation limits."""
+
+    SECTION = 'controller.step.'
 
     min_duration: float = _f(0.3, 0.05, 5.0, doc="s, shortest single support after adaptation")
     max_duration: float = _f(1.2, 0.1, 10.0, doc="s, longest single support after adaptation")
@@ -115,8 +142,10 @@ class StepConfig:
 
 
 @dataclass(frozen=True)
-class SwingConfig:
+class SwingConfig(_Checked):
     """The swing foot in flight and its touchdown."""
+
+    SECTION = 'controller.swing.'
 
     retarget_speed: float = _f(3.0, 0.0, 100.0, lo_open=True, doc="m/s, fastest motion of the landing target when adaptation moves it")
     contact_load: float = _f(0.25, 0.01, 1.0, doc="share of m g on the swing sole that is a contact")
@@ -130,8 +159,10 @@ class SwingConfig:
 
 
 @dataclass(frozen=True)
-class CopLoopConfig:
+class CopLoopConfig(_Checked):
     """The CoP tracking loop (``cop_mode = "tracking"``, :class:`wbc_dcm.cop_realisation.CopTracking`)."""
+
+    SECTION = 'controller.cop_loop.'
 
     bandwidth: float | str = _auto("auto", 0.0, 200.0, lo_open=True, doc=(
         "rad/s, closed-loop bandwidth of each sole's CoP; auto: 3 omega, three times the pendulum's (omega^2 = g / h)"))
@@ -141,8 +172,10 @@ class CopLoopConfig:
 
 
 @dataclass(frozen=True)
-class ControllerConfig:
+class ControllerConfig(_Checked):
     """Closed-loop controller settings."""
+
+    SECTION = 'controller.'
 
     dt: float = _f(0.005, 0.001, 0.1, doc="s, control period: MPC, step adaptation, task stack (a multiple of sim.dt)")
     estimator_dt: float = _f(0.0, 0.0, 0.1, doc="s, sensor processing and EKF period, a divisor of dt (0: dt)")
@@ -174,8 +207,10 @@ class ControllerConfig:
 
 
 @dataclass(frozen=True)
-class NoiseConfig:
+class NoiseConfig(_Checked):
     """Sensor noise (standard deviations) and biases; realistic defaults for a small humanoid."""
+
+    SECTION = 'noise.'
 
     encoder: float = _f(5e-4, 0.0, 1.0, doc="rad, joint encoder noise")
     gyro: float = _f(5e-3, 0.0, 10.0, doc="rad/s, gyro noise")
@@ -188,10 +223,15 @@ class NoiseConfig:
 
 
 @dataclass(frozen=True)
-class PushConfig:
-    """An external force on a named body at a point (body frame), for a duration."""
+class PushConfig(_Checked):
+    """An external force on a named body at a point (body frame), for a duration.
 
-    enabled: bool = False
+    A scenario holds a list of pushes (:attr:`Scenario.pushes`): TOML ``[[push]]`` entries, each of
+    which acts; or one ``[push]`` table, which acts when ``enabled``."""
+
+    SECTION = 'push.'
+
+    enabled: bool = True
     body: str = field(default="right_hip_roll", metadata={
         "doc": "a body of the robot, or <left|right>_<leg joint kind> for the body that joint moves"})
     point: tuple = _f((0.0, 0.0, 0.0), -MAX_BODY_REACH, MAX_BODY_REACH, doc="m, point of application in the body's frame")
@@ -201,8 +241,10 @@ class PushConfig:
 
 
 @dataclass(frozen=True)
-class TerrainConfig:
+class TerrainConfig(_Checked):
     """Ground: flat, a seeded random heightfield, or a height grid loaded from a ``.npy`` file."""
+
+    SECTION = 'terrain.'
 
     kind: str = _choice("flat", ("flat", "random", "file"))
     amplitude: float = _f(0.05, 0.0, 0.5, doc="m, heights span [-amplitude, +amplitude]")
@@ -216,15 +258,19 @@ class TerrainConfig:
 
 
 @dataclass(frozen=True)
-class SimConfig:
+class SimConfig(_Checked):
     """Physics plant settings."""
+
+    SECTION = 'sim.'
 
     dt: float = _f(0.001, 1e-4, 0.01, doc="s, MuJoCo timestep (implicitfast integrator)")
 
 
 @dataclass(frozen=True)
-class Scenario:
+class Scenario(_Checked):
     """A validated scenario. ``duration = 0`` means: until the plan has ended and settled."""
+
+    SECTION = ''
 
     name: str = "unnamed"
     description: str = ""
@@ -234,10 +280,22 @@ class Scenario:
     gait: GaitConfig = field(default_factory=GaitConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     noise: NoiseConfig = field(default_factory=NoiseConfig)
-    push: PushConfig = field(default_factory=PushConfig)
     terrain: TerrainConfig = field(default_factory=TerrainConfig)
     sim: SimConfig = field(default_factory=SimConfig)
+    pushes: tuple = field(default=(), metadata={"internal": True, "doc": "the pushes that act (PushConfig each)"})
     source: str = field(default="", metadata={"internal": True})
+
+    def __post_init__(self):
+        super().__post_init__()
+        for i, p in enumerate(self.pushes):
+            if not isinstance(p, PushConfig):
+                raise ConfigError(f"push[{i}]: expected a PushConfig, got {short_repr(p)}")
+        validate(self)
+
+    @property
+    def push(self) -> PushConfig:
+        """The first push (``summary.json``'s ``push``), or a disabled one when there is none."""
+        return self.pushes[0] if self.pushes else PushConfig(enabled=False)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -328,7 +386,7 @@ def build(cls: type, data: dict, prefix: str = "") -> Any:
     """Build the dataclass ``cls`` from a dict, rejecting unknown keys, wrong types and bad ranges."""
     if not isinstance(data, dict):
         raise ConfigError(f"{prefix.rstrip('.') or 'scenario'}: expected a table, got {short_repr(data)}")
-    hints = typing.get_type_hints(cls)
+    hints = _hints(cls)
     fields = {f.name: f for f in dataclasses.fields(cls) if not f.metadata.get("internal")}
     unknown = sorted(set(data) - set(fields))
     if unknown:
@@ -367,13 +425,34 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return key.split("."), value
 
 
-def apply_overrides(data: dict, overrides: list[str]) -> dict:
-    """Apply ``--set`` overrides to a raw scenario dict (a copy is returned)."""
+def _dotted(overrides: dict, prefix: str = "") -> list[tuple[list[str], Any]]:
+    """``(path, value)`` of every leaf of a nested dict of overrides (keys may be dotted)."""
+    out = []
+    for k, v in overrides.items():
+        if not isinstance(k, str) or not k or any(not part for part in k.split(".")):
+            raise ConfigError(f"override {prefix}{k!r}: expected a dotted key of the scenario")
+        key = prefix + k
+        if isinstance(v, dict) and v:
+            out += _dotted(v, key + ".")
+        else:
+            out.append((key.split("."), v))
+    return out
+
+
+def apply_overrides(data: dict, overrides: list[str] | dict) -> dict:
+    """Apply overrides to a raw scenario dict (a copy is returned): ``--set`` strings
+    ``key=value`` (value TOML-parsed), or a nested dict (``{"push": {"time": 6.0}}``, keys may be
+    dotted: ``{"push.time": 6.0}``). A list (e.g. of pushes) replaces what it lands on."""
     import copy
 
     out = copy.deepcopy(data)
-    for text in overrides or []:
-        path, value = parse_override(text)
+    if isinstance(overrides, dict):
+        pairs = _dotted(overrides)
+    else:
+        if isinstance(overrides, str):
+            raise ConfigError(f"overrides: expected a list of key=value strings or a dict, got {short_repr(overrides)}")
+        pairs = [parse_override(text) for text in overrides or []]
+    for path, value in pairs:
         node = out
         for part in path[:-1]:
             nxt = node.setdefault(part, {})
@@ -398,8 +477,23 @@ def find_scenario(name_or_path: str) -> Path:
     raise ConfigError(f"scenario {name_or_path!r}: unknown; shipped scenarios: {names} (or give a .toml path)")
 
 
-def load_scenario(name_or_path: str, overrides: list[str] | None = None) -> Scenario:
-    """Load, override and validate a scenario (see module docstring)."""
+def _pushes(raw: Any) -> tuple:
+    """The pushes of a scenario's raw ``push``: a ``[push]`` table (one push, acting if
+    ``enabled``), a list of tables (``[[push]]``: each acts unless ``enabled = false``), or none."""
+    if raw is None:
+        return ()
+    if isinstance(raw, dict):
+        p = build(PushConfig, {"enabled": False, **raw}, "push.")
+        return (p,) if p.enabled else ()
+    if not isinstance(raw, list):
+        raise ConfigError(f"push: expected a table or a list of tables, got {short_repr(raw)}")
+    pushes = tuple(build(PushConfig, entry, f"push[{i}].") for i, entry in enumerate(raw))
+    return tuple(p for p in pushes if p.enabled)
+
+
+def load_scenario(name_or_path: str, overrides: list[str] | dict | None = None) -> Scenario:
+    """Load, override and validate a scenario (see module docstring). ``overrides``: ``--set``
+    strings ``key=value`` or a nested dict, with the same validation (:func:`apply_overrides`)."""
     path = find_scenario(name_or_path)
     try:
         data = tomllib.loads(path.read_text(encoding="utf-8"))
@@ -418,10 +512,8 @@ def load_scenario(name_or_path: str, overrides: list[str] | None = None) -> Scen
         ctrl = data.get("controller", {})
         if isinstance(ctrl, dict):
             data["controller"] = _merged(robot_controller_defaults(robot), ctrl)
-    sc = build(Scenario, data)
-    sc = dataclasses.replace(sc, source=str(path))
-    validate(sc)
-    return sc
+    pushes = _pushes(data.pop("push", None))
+    return dataclasses.replace(build(Scenario, data), pushes=pushes, source=str(path))
 
 
 def _merged(under: dict, over: dict) -> dict:
@@ -489,9 +581,10 @@ def run_duration(sc: Scenario, plan_end: float, duration: float | None = None) -
     tick = sc.controller.tick
     if T < tick:
         raise ConfigError(f"{key}: {T!r} s is shorter than one controller tick ({tick} s)")
-    p = sc.push
-    if p.enabled and p.time + p.duration > T + 1e-9:
-        raise ConfigError(f"push.time: the push ({p.time} s + {p.duration} s) ends after the run ({T:.3f} s)")
+    for i, p in enumerate(sc.pushes):
+        if p.time + p.duration > T + 1e-9:
+            where = "push.time" if len(sc.pushes) == 1 else f"push[{i}].time"
+            raise ConfigError(f"{where}: the push ({p.time} s + {p.duration} s) ends after the run ({T:.3f} s)")
     return T
 
 
@@ -501,4 +594,4 @@ def _meta(cls: type, name: str) -> dict:
 
 def to_dict(sc: Scenario) -> dict:
     """The scenario as a plain dict (for logs and summaries)."""
-    return dataclasses.asdict(sc)
+    return {**dataclasses.asdict(sc), "push": dataclasses.asdict(sc.push)}

@@ -63,8 +63,20 @@ def push_body_id(model: mujoco.MjModel, spec: RobotSpec, name: str) -> int:
                       f"({', '.join(KINDS)}); bodies: {bodies}")
 
 
+@dataclass(frozen=True)
+class Push:
+    """A push the plant applies: its configuration and the MuJoCo body it acts on (id, name)."""
+
+    config: PushConfig
+    body: int
+    body_name: str
+
+    def active(self, t: float) -> bool:
+        return self.config.time <= t < self.config.time + self.config.duration
+
+
 class MujocoPlant:
-    """MuJoCo model of a robot with noisy sensors and optional pushes."""
+    """MuJoCo model of a robot with noisy sensors and pushes (any number, each on its own body)."""
 
     def __init__(
         self,
@@ -72,7 +84,7 @@ class MujocoPlant:
         noise: NoiseConfig,
         rng: np.random.Generator,
         terrain=None,
-        push: PushConfig | None = None,
+        pushes=(),
         dt: float = 0.001,
     ):
         self.spec = spec
@@ -84,11 +96,9 @@ class MujocoPlant:
         self.rng = rng
         self.gyro_bias = rng.normal(0.0, noise.gyro_bias, 3)
         self.acc_bias = rng.normal(0.0, noise.accel_bias, 3)
-        self.push = push if (push is not None and push.enabled) else None
-        self.push_body, self.push_body_name = -1, ""
-        if self.push is not None:
-            self.push_body = push_body_id(self.model, spec, self.push.body)
-            self.push_body_name = self.model.body(self.push_body).name  # (a generic name resolved)
+        self.pushes: list[Push] = []
+        for p in pushes:
+            self.add_push(p)
         self.qadr = np.array([self.mj.qpos_adr[n] for n in spec.leg_joints])
         self.vadr = np.array([self.mj.dof_adr[n] for n in spec.leg_joints])
         self._s = {n: slice(a, a + d) for n, (a, d) in self.mj.sensor_adr.items()}
@@ -110,7 +120,6 @@ class MujocoPlant:
         ft_idx = [sa[f"{s}_{k}"][0] + i for s in SIDES for k in ("force", "torque") for i in range(3)]
         if ft_idx != list(range(self._ft_adr, self._ft_adr + 12)):
             raise ConfigError(f"{spec.name}: sole force/torque sensors are not contiguous in sensordata")
-        self._push_point = np.asarray(self.push.point, dtype=float) if self.push is not None else None
         # the fields of a sample() row, in order, and their slices
         sizes = {"t": 1, "qpos": self.model.nq, "com": 3, "com_vel": 3, "feet_pos": 6, "feet_R": 18, "ft": 12,
                  "trunk_zz": 1, "push_point": 3}
@@ -168,9 +177,22 @@ class MujocoPlant:
         """True world pose (4x4) of a frame or link of the robot now."""
         return self.mj.frame_pose(self.data, name)
 
+    def add_push(self, push: PushConfig) -> Push:
+        """Apply ``push`` too (from the start, or from now: e.g. the viewer's push button); its body
+        named as in :func:`push_body_id`. Returns it with its body resolved."""
+        body = push_body_id(self.model, self.spec, push.body)
+        p = Push(push, body, self.model.body(body).name)  # (a generic name resolved)
+        self.pushes.append(p)
+        return p
+
+    @property
+    def push_body_name(self) -> str:
+        """The body the first push acts on ("" without pushes)."""
+        return self.pushes[0].body_name if self.pushes else ""
+
     def push_active(self, t: float | None = None) -> bool:
         t = self.t if t is None else t
-        return self.push is not None and self.push.time <= t < self.push.time + self.push.duration
+        return any(p.active(t) for p in self.pushes)
 
     def step(self, ctrl: np.ndarray, n: int = 1) -> None:
         """Hold the joint targets ``ctrl`` (``spec.joints``: 12 legs, then any free joints) for ``n``
@@ -182,24 +204,25 @@ class MujocoPlant:
         d.ctrl[:] = ctrl
         # (switching the sensors off in all but the last step saves nothing measurable here: the
         # toggle costs more than they do)
-        if self.push is None:
+        if not self.pushes:
             mujoco.mj_step(m, d, n)
         else:
             for _ in range(n):
-                self._apply_push()
+                self._apply_pushes()
                 mujoco.mj_step(m, d)
 
-    def _apply_push(self) -> None:
-        b = self.push_body
+    def _apply_pushes(self) -> None:
+        """The external wrench of every push active during the next physics step on its body (the
+        step integrates over [t, t + dt): a push acts while that interval's middle lies in it)."""
         xf = self.data.xfrc_applied
-        # the step integrates over [t, t + dt): push on while that interval overlaps the push
-        if self.push_active(self.t + 0.5 * self.model.opt.timestep):
-            p = self._push_point_world()
-            f = np.asarray(self.push.force, dtype=float)
-            xf[b, :3] = f
-            xf[b, 3:] = np.cross(p - self.data.xipos[b], f)
-        else:
-            xf[b] = 0.0
+        t = self.t + 0.5 * self.model.opt.timestep
+        for p in self.pushes:
+            xf[p.body] = 0.0
+        for p in self.pushes:
+            if p.active(t):
+                f = np.asarray(p.config.force, dtype=float)
+                xf[p.body, :3] += f
+                xf[p.body, 3:] += np.cross(self._push_point_world(p) - self.data.xipos[p.body], f)
 
     # -- what the controller sees ----------------------------------------------------------
     def measure(self) -> Measurement:
@@ -235,14 +258,24 @@ class MujocoPlant:
         (left f, tau, right f, tau), the trunk's z.z (cosine of its tilt), the push point."""
         d = self.data
         mujoco.mj_subtreeVel(self.model, d)
-        push_p = self._zero3 if self.push is None else self._push_point_world()
+        push_p = self._zero3 if not self.pushes else self._push_point_world(self._latest_push())
         self._t_buf[0] = d.time
         return np.concatenate((*self._sample_views, push_p))
 
-    def _push_point_world(self) -> np.ndarray:
-        """Where the push applies now (world, m): ``push.point`` in the pushed body's frame."""
-        b, d = self.push_body, self.data
-        return d.xpos[b] + d.xmat[b].reshape(3, 3).dot(self._push_point)
+    def push_force(self, t: float) -> np.ndarray:
+        """The force (3,) of the push that began last by ``t`` (zeros before any)."""
+        begun = [p for p in self.pushes if p.config.time <= t]
+        return np.asarray(max(begun, key=lambda p: p.config.time).config.force, float) if begun else np.zeros(3)
+
+    def _latest_push(self) -> Push:
+        """The push that began last by now (the first one before any has begun)."""
+        begun = [p for p in self.pushes if p.config.time <= self.data.time]
+        return max(begun, key=lambda p: p.config.time) if begun else self.pushes[0]
+
+    def _push_point_world(self, p: Push) -> np.ndarray:
+        """Where push ``p`` applies now (world, m): its ``point`` in the pushed body's frame."""
+        d = self.data
+        return d.xpos[p.body] + d.xmat[p.body].reshape(3, 3).dot(np.asarray(p.config.point, dtype=float))
 
     def fall_state(self, row: np.ndarray) -> tuple[float, float, list[str]]:
         """Trunk tilt (rad, trunk z against world z) and CoM height (m) of a :meth:`sample` row, and

@@ -74,6 +74,9 @@ class Plant(Protocol):
 
     def push_active(self, t: float) -> bool: ...
 
+    def push_force(self, t: float) -> np.ndarray:
+        """The force (3,) of the push that began last by ``t`` (the viewer's arrow)."""
+
     def frame_pose(self, name: str) -> np.ndarray:
         """True world pose (4x4) of a frame of the robot now (for the extra tasks' errors)."""
 
@@ -165,7 +168,7 @@ def simulate(
     terrain = make_terrain(sc.terrain, sc.seed) if terrain is None else terrain
     ctrl = WalkingController(sc, spec, height_map=_height_map(terrain), tasks=tasks)
     peak = PeakPoseErrors(ctrl.stack, ctrl.extra_tasks) if ctrl.extra_tasks else None
-    plant: Plant = MujocoPlant(spec, sc.noise, rng, terrain=terrain, push=sc.push, dt=sc.sim.dt)
+    plant: Plant = MujocoPlant(spec, sc.noise, rng, terrain=terrain, pushes=sc.pushes, dt=sc.sim.dt)
     plant.start(ctrl.initial_q(), ctrl.robot.model, SETTLE)
     T_end = duration if duration is not None else (sc.duration if sc.duration > 0 else ctrl.walk_end + sc.gait.final_settle)
     n_sub = int(round(sc.controller.tick / sc.sim.dt))  # physics steps per controller step
@@ -227,12 +230,16 @@ def simulate(
     log["sole_size"] = np.asarray(spec.sole_size, dtype=float)
     log["robot"] = np.array(spec.name)
     log["scenario"] = np.array(sc.name)
-    if sc.push.enabled:
-        log["push_time"] = np.float64(sc.push.time)
-        log["push_duration"] = np.float64(sc.push.duration)
-        log["push_force"] = np.asarray(sc.push.force, dtype=float)
+    log["pushes"] = np.array([[p.config.time, p.config.duration, *p.config.force, *p.config.point]
+                              for p in plant.pushes], dtype=float).reshape(-1, 8)
+    log["push_bodies"] = np.array([p.body_name for p in plant.pushes], dtype=str)
+    if plant.pushes:  # the first push, as single keys (the viewer's replay reads them)
+        first = plant.pushes[0].config
+        log["push_time"] = np.float64(first.time)
+        log["push_duration"] = np.float64(first.duration)
+        log["push_force"] = np.asarray(first.force, dtype=float)
         log["push_body"] = np.array(plant.push_body_name)
-        log["push_point"] = np.asarray(sc.push.point, dtype=float)
+        log["push_point"] = np.asarray(first.point, dtype=float)
     if terrain is not None:
         log["terrain_heights"] = terrain.heights
         log["terrain_cell"] = np.float64(terrain.cell)
@@ -315,7 +322,7 @@ def _frame(plant: Plant, row, report: ControlReport, pushed: bool, sc, spec, w: 
         "joint_names": np.array(plant.joint_names),
         "footsteps_planned": report.footsteps,
         "footsteps_executed": report.touchdowns,
-        "push_force": np.asarray(sc.push.force, dtype=float) if pushed else np.zeros(3),
+        "push_force": plant.push_force(tr["t"]) if pushed else np.zeros(3),
         "push_point": tr["push_point"],
         "sole_size": np.asarray(spec.sole_size, dtype=float),
     }
@@ -362,11 +369,9 @@ def _summary(sc, spec, log, fell, fall_time, fall_reason, wall, plant: Plant, er
     dcm_ref, dcm_plan = err("dcm", "dcm_ref"), err("dcm", "dcm_plan")
     com_ref, com_plan = err("com", "com_ref"), err("com", "com_plan")
     margin_min, centre_dev = cop_metrics(log, spec.sole_size) if n else (float("nan"), float("nan"))
-    push = None
-    if sc.push.enabled:
-        f = np.asarray(sc.push.force)
-        push = {"body": plant.push_body_name, "time": sc.push.time, "duration": sc.push.duration, "force": list(f),
-                "impulse": float(np.linalg.norm(f) * sc.push.duration)}
+    pushes = [{"body": p.body_name, "time": p.config.time, "duration": p.config.duration,
+               "force": list(map(float, p.config.force)),
+               "impulse": float(np.linalg.norm(p.config.force) * p.config.duration)} for p in plant.pushes]
     return {
         "scenario": sc.name,
         "robot": spec.name,
@@ -378,7 +383,8 @@ def _summary(sc, spec, log, fell, fall_time, fall_reason, wall, plant: Plant, er
         "steps": int(len(log["touchdowns"])),
         "distance": float(log["com"][-1, 0] - log["com"][0, 0]) if n else 0.0,
         "mass": float(plant.total_mass),
-        "push": push,
+        "push": pushes[0] if pushes else None,  # the first push
+        "pushes": pushes,
         "max_dcm_error": float(dcm_ref.max()) if n else float("nan"),
         "rms_dcm_error": _rms(dcm_ref),
         "max_dcm_error_plan": float(dcm_plan.max()) if n else float("nan"),
