@@ -226,7 +226,7 @@ PROBES = [
     (["study", "ekf", "--workers", "-1"], "--workers", "1..64"),
     (["study", "ekf", "--set", "gait.n_steps=3"], "study ekf", "push-map only"),
     (["study", "push-map", "--set", "gait.n_stepz=3"], "gait.n_stepz", "unknown key"),
-    (["bench", "--set", "gait.n_steps=3"], "bench", "not applied"),
+    (["bench", "--set", "gait.n_step=3"], "gait.n_step", "unknown key"),
     (["run", "flat", "--viz", "--host", "0.0.0.0"], "--host 0.0.0.0", "--allow-remote"),
     (["run", "flat", "--viz", "--host", "nosuch.invalid"], "--host", "not an IP address"),
 ]

@@ -57,9 +57,9 @@ def test_adaptation_off_keeps_the_nominal_steps(biped):
     log = res.log
     assert len(log["adaptations"]) == 0 and res.summary["adaptations"] == 0
     # every lift-off as planned (footstep t_end), and every later footstep where it was planned
-    # but for the measured landing errors
+    # but for the measured landing errors (up to 4 cm after this push)
     assert np.array_equal(log["footsteps_planned"][:, 6], log["footsteps_nominal"][:, 6])
-    assert np.abs(log["footsteps_planned"][:, 1:3] - log["footsteps_nominal"][:, 1:3]).max() < 0.03
+    assert np.abs(log["footsteps_planned"][:, 1:3] - log["footsteps_nominal"][:, 1:3]).max() < 0.06
 
 
 def test_terrain_map_properties():

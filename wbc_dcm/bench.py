@@ -26,7 +26,7 @@ def bench_plan(scenario: str = "flat", overrides=()) -> dict:
     sc = load_scenario(scenario, list(overrides))
     robot = load_robot(sc.robot)
     gait, plan = make_plan(sc, robot)
-    i = 5
+    i = min(5, len(gait.cops) - 2)  # a step in the middle of the walk (the last one before the final stance)
     t = float(gait.step_t0[i] + 0.3)
     xi = plan.dcm(t)[0] + 0.01
     c = plan.com(t)[0]

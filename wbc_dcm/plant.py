@@ -290,7 +290,7 @@ class MujocoPlant:
         ``tilt`` (K,) of the trunk; ``fz`` (K, 2) normal forces (N, >= 0); ``cop`` (K, 2) of the
         true sole wrenches on the plane of the loaded soles (nan when no sole carries 1 N);
         ``push_point`` (K, 3), where the push applies (zeros without one)."""
-        X = np.asarray(rows, dtype=float).reshape(len(rows), -1)
+        X = np.asarray(rows, dtype=float).reshape(len(rows), self._row["push_point"].stop)
         K, r = len(X), self._row
         pos = X[:, r["feet_pos"]].reshape(K, 2, 3)
         R = X[:, r["feet_R"]].reshape(K, 2, 3, 3)

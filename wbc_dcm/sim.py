@@ -279,7 +279,7 @@ def _log(plant: Plant, samples: list, reports: list, pushes: list, ctrl: Walking
                push_point_world=tr["push_point"])
     K = len(reports)
     for k in _REPORTED:
-        log[k] = np.array([getattr(r, k) for r in reports]).reshape(K, -1)
+        log[k] = np.array([getattr(r, k) for r in reports]).reshape(K, 3 if k == "com_cmd" else 2)
     log["com_est"] = np.array([r.com_est for r in reports]).reshape(K, 3)
     log["mpc_active"] = np.array([r.active for r in reports], dtype=int)
     support = log["support"] = np.full((K, 8, 2), np.nan)
