@@ -131,7 +131,9 @@ class ZmpMpcBalance:
 
 
 def make_balance(omega: float, cfg: ControllerConfig, cop0: np.ndarray) -> Balance:
-    """The balance controller ``controller.mpc.kind`` names: ``dcm`` (the paper's) or ``zmp``."""
-    if cfg.mpc.kind == "zmp":
+    """The balance controller ``controller.mpc.kind`` names: ``dcm`` (the paper's) or the ZMP MPC
+    (``zmp``, ``zmp_fixed``: the same balance part; the controller keeps the footsteps fixed for
+    ``zmp_fixed``)."""
+    if cfg.mpc.kind in ("zmp", "zmp_fixed"):
         return ZmpMpcBalance(omega, cfg, cop0)
     return DcmMpcBalance(omega, cfg)

@@ -115,8 +115,11 @@ class MpcConfig(_Checked):
     dt: float = _f(0.02, 0.001, 0.5, lo_open=True, doc="s, stage period T of eq. 17")
     q: float = _f(1.0, 0.0, 1e9, lo_open=True, doc="DCM tracking weight (eq. 31)")
     s: float = _f(2.0, 0.0, 1e9, lo_open=True, doc="CoP deviation weight (eq. 31)")
-    kind: str = _choice("dcm", ("dcm", "zmp"), doc="dcm: the paper's DCM-MPC; zmp: the cart-table ZMP MPC baseline (Fig. 10)")
-    zmp_horizon: int = _f(75, 2, 400, doc="stages of the ZMP MPC's preview (kind = zmp; 1.5 s at 0.02 s)")
+    kind: str = _choice("dcm", ("dcm", "zmp", "zmp_fixed"), doc=(
+        "dcm: the paper's DCM-MPC; zmp: the cart-table ZMP preview MPC in its place, sharing the DCM loop's step "
+        "adaptation and CoP realisation; zmp_fixed: the baseline as the paper ran it (Fig. 10), the ZMP MPC on "
+        "fixed footsteps and timing (no step adaptation, no early lift-off)"))
+    zmp_horizon: int = _f(75, 2, 400, doc="stages of the ZMP MPC's preview (kind = zmp, zmp_fixed; 1.5 s at 0.02 s)")
 
 
 @dataclass(frozen=True)

@@ -122,8 +122,10 @@ class WalkingController:
         self.cop_cmd = self.plan.cops[0].copy()
         self.balance = make_balance(self.omega, cfg, self.cop_cmd)
         self.realisation = self._make_realisation()
+        # the paper's ZMP baseline walks its footsteps as planned: no step adaptation (nor early lift-off)
+        adapts = cfg.step_adaptation and cfg.mpc.kind != "zmp_fixed"
         self.adaptation = (StepAdaptationPolicy(self.omega, cfg.step, plan.t_ds, plan.ds_split, cfg.replan_steps)
-                           if cfg.step_adaptation else None)
+                           if adapts else None)
         self.swing_foot = SwingFoot(sc.gait.swing_height, cfg.swing.retarget_speed, cfg.swing.late_descent,
                                     cfg.swing.late_max, cfg.dt)
         self.ticks_per_decision = max(1, round(cfg.dt / cfg.tick))

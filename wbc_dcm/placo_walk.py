@@ -16,7 +16,8 @@ What runs, as in PlaCo's ``walk/walk.py`` example:
   plans the whole walk once instead;
 - every ``controller.dt``: ``WalkTasks.update_tasks_from_trajectory`` and one ``KinematicsSolver``
   solve, the leg joints sent as position-servo targets; nothing is measured (no feedback);
-- MuJoCo at ``sim.dt``, settled first exactly like :func:`wbc_dcm.sim.simulate`; the same fall test.
+- MuJoCo at ``sim.dt``, settled first exactly like :func:`wbc_dcm.sim.simulate`, with the scenario's
+  pushes (so its push map is measured in the same plant, beside the closed loop's); the same fall test.
 
 Units SI, world frame (x forward, z up). The DCM reference is PlaCo's planned CoM plus its planned
 velocity over omega; the truth is the plant's.
@@ -76,8 +77,8 @@ def walk(sc: Scenario, spec: RobotSpec, duration: float | None = None, replan_dt
     from .plant import MujocoPlant
     from .sim import CONTACT_FORCE, SETTLE, fall_cause, touchdowns
 
-    if sc.terrain.kind != "flat" or sc.push.enabled:
-        raise ConfigError("the PlaCo reference walker runs flat ground without pushes only")
+    if sc.terrain.kind != "flat":
+        raise ConfigError("the PlaCo reference walker runs flat ground only")
     if sc.gait.direction != 0.0 or sc.gait.first_swing != "right":
         raise ConfigError("the PlaCo reference walker walks straight along +x, right foot first")
     com_height = sc.gait.com_height or standing_com_height(spec)
@@ -113,7 +114,7 @@ def walk(sc: Scenario, spec: RobotSpec, duration: float | None = None, replan_dt
     plan_time = time.perf_counter() - t0
 
     rng = np.random.default_rng(sc.seed)  # (unused noise: the walker reads no sensor)
-    plant = MujocoPlant(spec, sc.noise, rng, dt=sc.sim.dt)
+    plant = MujocoPlant(spec, sc.noise, rng, pushes=sc.pushes, dt=sc.sim.dt)  # the scenario's pushes act on it too
     plant.start(robot.state.q, robot.model, SETTLE)
     truth0 = plant.truth_series([plant.sample()])
     z0 = float(truth0["com"][0, 2])
@@ -161,12 +162,14 @@ def walk(sc: Scenario, spec: RobotSpec, duration: float | None = None, replan_dt
     e_com = np.linalg.norm(tr["com"][:, :2] - ref_a[:, :2], axis=1)
     log = {"t": tr["t"], "fz": tr["fz"], "feet_pos": tr["feet_pos"]}
     touch = touchdowns(log, truth0["fz"][0] > CONTACT_FORCE)
+    push_end = max((p.time + p.duration for p in sc.pushes), default=None)
     sim_t = float(tr["t"][-1])
     return {
         "fell": fell,
         "fall_time": fall_time,
         "fall_reason": fall_reason,
         "steps": int(len(touch)),
+        "steps_after_push": None if push_end is None else int(np.count_nonzero(touch[:, 0] > push_end)),
         "distance": float(tr["com"][-1, 0] - tr["com"][0, 0]),
         "planned_distance": float(planned_distance),
         "max_dcm_error": float(e_dcm.max()),

@@ -381,6 +381,8 @@ def _summary(sc, spec, log, fell, fall_time, fall_reason, wall, plant: Plant, er
         "fall_reason": fall_reason,
         "error": error,
         "steps": int(len(log["touchdowns"])),
+        "steps_after_push": (int(np.count_nonzero(log["touchdowns"][:, 0] > max(p["time"] + p["duration"] for p in pushes)))
+                             if pushes else None),  # touchdowns after the last push ended
         "distance": float(log["com"][-1, 0] - log["com"][0, 0]) if n else 0.0,
         "mass": float(plant.total_mass),
         "push": pushes[0] if pushes else None,  # the first push
