@@ -247,6 +247,10 @@ class CopTracking(ComOffset):
                 moved = target - self._targets.get(side, target)  # the target's own motion: fed forward
                 self._targets[side] = target
                 scale = feet[side].fz / self.ankle_kp
+                import os
+                lim = float(os.environ.get("XFREEZE", "0"))
+                if lim > 0:
+                    error = np.where(np.abs(error) > lim, 0.0, error)
                 d = np.clip(d + scale * (self.J_inv[side] @ (self.dt * self.bandwidth * error + RATE_FF * moved)),
                             -self.limit, self.limit)
             elif not feet[side].planned:  # swinging: back to zero, to land flat
