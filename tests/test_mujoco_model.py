@@ -11,7 +11,7 @@ from wbc_dcm.mujoco_model import TIMESTEP, build_model
 from wbc_dcm.robot import build_placo, list_robots, load_robot
 
 
-@pytest.fixture(scope="module", params=["biped12", "talos"])
+@pytest.fixture(scope="module", params=["biped12", "talos", "romeo"])
 def pair(request):
     spec = load_robot(request.param)
     mjr = build_model(spec)

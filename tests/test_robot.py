@@ -58,7 +58,7 @@ def test_generated_urdf_is_up_to_date():
     assert gen.urdf() == (BIPED_DIR / "biped12.urdf").read_text()
 
 
-@pytest.mark.parametrize("name", ["biped12", "talos"])
+@pytest.mark.parametrize("name", ["biped12", "talos", "romeo"])
 def test_standing_posture_in_placo(name):
     spec = load_robot(name)
     robot = build_placo(spec)
@@ -210,7 +210,8 @@ def test_joint_map_permuted_order_both_ways():
 
 
 def test_third_humanoid_needs_only_a_robot_toml(tmp_path):
-    """Unitree G1 from example-robot-data, described by a robot.toml alone (sole offset approximate)."""
+    """Unitree G1 from example-robot-data, described by a robot.toml alone (sole offset approximate;
+    com_height left out: the standing posture's)."""
     legs = {s: [f"{s}_{k}_joint" for k in ("hip_yaw", "hip_roll", "hip_pitch", "knee", "ankle_pitch", "ankle_roll")]
             for s in ("left", "right")}
     upper = ["waist_yaw", "waist_roll", "waist_pitch"] + [f"{s}_{k}" for s in ("left", "right") for k in (
@@ -218,7 +219,6 @@ def test_third_humanoid_needs_only_a_robot_toml(tmp_path):
     locked = "\n".join(f"{n}_joint = 0.0" for n in upper)
     (tmp_path / "robot.toml").write_text(f"""
 name = "g1"
-com_height = 0.65
 sole_size = [0.2, 0.08]
 [urdf]
 package = "example-robot-data"
@@ -243,10 +243,53 @@ right_ankle_pitch_joint = -0.3
     spec = load_robot(tmp_path)
     robot = build_placo(spec)
     assert robot.model.nv == 18 and abs(robot.get_T_world_frame("right_foot")[2, 3]) < 1e-9
+    assert spec.com_height == pytest.approx(robot.com_world()[2], abs=1e-6)  # soles at z = 0
     from wbc_dcm.mujoco_model import build_model
 
     mjr = build_model(spec)
     assert mjr.model.body_mass.sum() == pytest.approx(robot.total_mass(), abs=1e-9)
+
+
+def test_com_height_is_checked_against_the_model(tmp_path):
+    """robot.toml's com_height: left out, the standing posture's CoM (biped12: 0.7796 m); a value
+    more than 1 cm off is an error naming both numbers; within 1 cm it is kept."""
+    p = tmp_path / "robot.toml"
+    p.write_text(GOOD.replace("com_height = 0.78", "", 1))
+    spec = load_robot(p)
+    assert spec.com_height == pytest.approx(standing_com_height(spec), abs=1e-12)
+    assert spec.com_height == pytest.approx(0.7796, abs=1e-4)
+    p.write_text(GOOD.replace("com_height = 0.78", "com_height = 0.72", 1))  # 6 cm off
+    with pytest.raises(ConfigError) as e:
+        load_robot(p)
+    msg = str(e.value)
+    assert "[com_height]" in msg and "0.72" in msg and "0.7796" in msg and "\n" not in msg
+    p.write_text(GOOD.replace("com_height = 0.78", "com_height = 0.771", 1))  # 8.6 mm off
+    assert load_robot(p).com_height == 0.771
+
+
+def test_romeo_is_facts_only():
+    """The third humanoid: no [controller] table, com_height from the model, every leg servo's
+    force limit the URDF's effort, and it stands in MuJoCo on its servos (the soles carry m g)."""
+    import mujoco
+
+    from wbc_dcm.mujoco_model import build_model
+
+    spec = load_robot("romeo")
+    assert spec.controller == {} and "romeo" in list_robots()
+    assert spec.com_height == pytest.approx(standing_com_height(spec), abs=1e-12)
+    assert all(spec.actuators[n].force_limit == spec.limits[n].effort > 0 for n in spec.leg_joints)
+    robot = build_placo(spec)
+    mjr = build_model(spec)
+    m, d = mjr.model, mujoco.MjData(mjr.model)
+    assert m.body_mass.sum() == pytest.approx(robot.total_mass(), abs=1e-9)
+    d.qpos[:] = mjr.joint_map(robot.model).pin_q_to_mj_qpos(robot.state.q)
+    d.ctrl[:] = [spec.standing[n] for n in spec.leg_joints]
+    z0 = d.qpos[2]
+    for _ in range(2000):
+        mujoco.mj_step(m, d)
+    fz = mjr.sensor(d, "left_foot_force")[2] + mjr.sensor(d, "right_foot_force")[2]
+    assert fz == pytest.approx(-m.body_mass.sum() * 9.81, rel=0.01)
+    assert abs(d.qpos[2] - z0) < 0.005 and mjr.non_foot_floor_contacts(d) == []
 
 
 # ---- a robot's controller settings ------------------------------------------------------------

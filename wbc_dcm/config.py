@@ -139,17 +139,27 @@ class PushConfig:
 
 @dataclass(frozen=True)
 class TerrainConfig:
-    """Ground: flat, a seeded random heightfield, or a height grid loaded from a ``.npy`` file."""
+    """Ground: flat, a seeded random heightfield, seeded steps, or a height grid from a ``.npy`` file.
 
-    kind: str = _choice("flat", ("flat", "random", "file"))
-    amplitude: float = _f(0.05, 0.0, 0.5, doc="m, heights span [-amplitude, +amplitude]")
-    correlation: float = _f(0.4, 0.01, 10.0, doc="m, correlation length of the roughness")
-    cell: float = _f(0.02, 0.001, 1.0, lo_open=True, doc="m, heightfield cell size")
-    size: tuple = (3.6, 1.0)
-    origin: tuple = (-0.6, -0.5)
-    flat_radius: float = _f(0.3, 0.0, 10.0, doc="m, flat patch under the start stance")
-    file: str = ""
-    known: bool = True
+    ``random``: ``amplitude``, ``correlation``, ``cell``, ``band``; ``steps``: ``max_rise``,
+    ``tread``; both: ``size``, ``origin``, ``flat_radius`` and ``seed`` (see :mod:`wbc_dcm.terrain`).
+    """
+
+    kind: str = _choice("flat", ("flat", "random", "steps", "file"),
+                        doc="flat: a plane; random: rough heightfield; steps: flat treads with risers; file: a .npy grid")
+    amplitude: float = _f(0.05, 0.0, 0.5, doc="m, random: heights span [-amplitude, +amplitude] over the walked band")
+    correlation: float = _f(0.4, 0.01, 10.0, doc="m, random: correlation length of the roughness")
+    cell: float = _f(0.02, 0.001, 1.0, lo_open=True, doc="m, heightfield cell size (steps: of the drawn grid only)")
+    band: float = _f(0.5, 0.0, 100.0, lo_open=True,
+                     doc="m, random: width of the walked band (centred on the start's y) that spans the amplitude")
+    max_rise: float = _f(0.04, 0.0, 0.5, doc="m, steps: each tread's height differs from the one before by U[-max_rise, +max_rise]")
+    tread: tuple = _f((0.25, 0.5), doc="m (min, max) steps: tread depth along x, drawn uniformly")
+    seed: int = _f(-1, -1, 2**32 - 1, doc="seed of the terrain's draw; -1: the scenario's seed")
+    size: tuple = _f((3.6, 1.0), doc="m (x, y) extent of the map")
+    origin: tuple = _f((-0.6, -0.5), doc="m, world (x, y) of the map's corner (sample [0, 0])")
+    flat_radius: float = _f(0.3, 0.0, 10.0, doc="m, flat patch under the start stance (steps: the first tread's end x)")
+    file: str = field(default="", metadata={"doc": "kind = file: path of a (ny, nx) .npy height grid (m)"})
+    known: bool = field(default=True, metadata={"doc": "the controller reads the map (footstep heights and tilts)"})
 
 
 @dataclass(frozen=True)
@@ -347,14 +357,25 @@ def validate(sc: Scenario, sole_size: tuple[float, float] | None = None) -> None
         raise ConfigError("controller.step.min_duration: larger than controller.step.max_duration")
     if st.min_width > st.max_width:
         raise ConfigError("controller.step.min_width: larger than controller.step.max_width")
-    if sc.terrain.kind == "file" and not sc.terrain.file:
-        raise ConfigError("terrain.file: required when terrain.kind = \"file\"")
+    _validate_terrain(sc.terrain)
     if sole_size is not None:
         length, width = sole_size
         if g.step_width < width:
             raise ConfigError(
                 f"gait.step_width: {g.step_width} m is smaller than the foot width {width} m (the soles would overlap)"
             )
+
+
+def _validate_terrain(t: TerrainConfig) -> None:
+    """Cross-field checks of ``[terrain]``."""
+    if t.kind == "file" and not t.file:
+        raise ConfigError("terrain.file: required when terrain.kind = \"file\"")
+    if not 0.0 < t.tread[0] <= t.tread[1]:
+        raise ConfigError(f"terrain.tread: expected 0 < min <= max, got {list(t.tread)}")
+    if min(t.size) <= 0.0:
+        raise ConfigError(f"terrain.size: expected two lengths > 0, got {list(t.size)}")
+    if t.kind in ("random", "steps") and min(t.size) < 2 * t.cell:
+        raise ConfigError(f"terrain.size: {list(t.size)} m is less than two cells ({t.cell} m) across")
 
 
 def to_dict(sc: Scenario) -> dict:

@@ -6,10 +6,17 @@ trunk frames added) through ``mujoco.MjSpec`` with ``fusestatic="false"`` (frame
 
 - a free joint on the root body (``qpos[:7] = [x y z qw qx qy qz]``, ``qvel[:6]`` = world linear,
   body angular velocity; convert with :class:`wbc_dcm.robot.JointMap`);
-- a floor plane at z = 0, or a heightfield (``terrain``);
-- a box collision geom on each sole frame body whose bottom face is exactly the ``sole_size``
-  rectangle at the sole frame (z = 0 of ``left_foot`` / ``right_foot``); the feet's other collision
-  geoms are disabled;
+- the ground: a floor plane at z = 0, a heightfield (a ``terrain`` grid), or one box per tread
+  (a :class:`wbc_dcm.terrain.Steps`: exact vertical risers);
+- a box geom on each sole frame body whose bottom face is exactly the ``sole_size`` rectangle at the
+  sole frame (z = 0 of ``left_foot`` / ``right_foot``): the sole's collision geom on a plane and on
+  treads. On a heightfield the sole collides through a grid of small spheres instead (bottoms on
+  the same rectangle, corners included; the box stays as its visual): MuJoCo makes one contact per
+  heightfield prism a geom penetrates, at most ``mjMAXCONPAIR`` = 50 per pair, taken in row order.
+  A 0.22 x 0.12 m box on 2 cm cells covers about 130 prisms, so standing flat it kept the 50 of its
+  -y strip only (contacts at y -0.052..-0.015 m of a +-0.06 m sole, measured), at 137 us of
+  narrow phase a step; the sphere grid touches the whole rectangle with 2 contacts a sphere. The
+  feet's other collision geoms are disabled;
 - contact filtering: soles collide with the floor and with each other; every other collision geom
   collides with the floor only (so a fall is detectable as a non-foot contact, see
   :meth:`MjRobot.non_foot_floor_contacts`), never with the robot itself;
@@ -32,6 +39,7 @@ both sides, and no stiff locking dynamics cost step time or compliance.
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import mujoco
 import numpy as np
@@ -40,7 +48,14 @@ from .robot import JointMap, RobotSpec, urdf_text
 
 TIMESTEP = 0.001
 SOLE_THICKNESS = 0.01  # m; the sole box spans z in [0, SOLE_THICKNESS] of the foot frame
+SOLE_FRICTION = (1.0, 0.005, 0.0001)  # sliding, torsional, rolling
+# the sole on a heightfield: SOLE_GRID (along the sole's x, y) spheres of SOLE_SPHERE_RADIUS whose
+# lowest points lie on the sole rectangle, evenly spaced from corner to corner (see the module docstring)
+SOLE_GRID = (3, 3)
+SOLE_SPHERE_RADIUS = 0.005  # m: well under a 2 cm cell (2 prisms touched a sphere on flat cells)
+TERRAIN_BASE = 0.1  # m, depth of the heightfield's base / the tread boxes below the lowest ground
 _FLOOR, _SOLE, _BODY = 1, 2, 4  # contype bits
+_MUJOCO_MESH_FILES = (".stl", ".obj", ".msh")  # mesh files MuJoCo decodes itself
 
 
 @dataclass
@@ -56,8 +71,10 @@ class MjRobot:
     sole_geom_ids: dict[str, int]  # "left_foot" / "right_foot" -> sole box geom id
     foot_body_ids: dict[str, frozenset[int]]  # side -> bodies from the ankle-roll link down
     frame_body_ids: dict[str, int]  # "trunk" / "left_foot" / "right_foot" -> body id
-    floor_geom_id: int
+    floor_geom_id: int  # the plane, the heightfield, or the first tread
     site_ids: dict[str, int] = field(default_factory=dict)
+    ground_geom_ids: frozenset[int] = frozenset()  # every ground geom (the treads of steps)
+    sole_contact_geom_ids: dict[str, tuple[int, ...]] = field(default_factory=dict)  # side -> colliding sole geoms
 
     @property
     def all_foot_body_ids(self) -> frozenset[int]:
@@ -78,22 +95,48 @@ class MjRobot:
         for c in data.contact[: data.ncon]:
             for g, other in ((c.geom1, c.geom2), (c.geom2, c.geom1)):
                 b = int(self.model.geom_bodyid[g])
-                if other == self.floor_geom_id and b not in feet and b != 0:
+                if other in self.ground_geom_ids and b not in feet and b != 0:
                     out.append(b)
         return out
 
 
 def _add_terrain(mjs: mujoco.MjSpec, terrain) -> None:
-    """Heightfield: ``terrain.heights[i, j]`` (m) at ``(x0 + j cell, y0 + i cell)``, rows along y."""
+    """The ground of ``terrain``: one box per tread if it has ``treads()`` (steps), else a
+    heightfield of ``terrain.heights[i, j]`` (m) at ``(x0 + j cell, y0 + i cell)``, rows along y."""
     h = np.asarray(terrain.heights, float)
     ny, nx = h.shape
     x0, y0 = terrain.origin
-    hmin, span = float(h.min()), max(float(h.max() - h.min()), 1e-6)
     rx, ry = 0.5 * (nx - 1) * terrain.cell, 0.5 * (ny - 1) * terrain.cell
-    mjs.add_hfield(name="terrain", size=[rx, ry, span, 0.1], nrow=ny, ncol=nx,
+    ground = dict(contype=_FLOOR, conaffinity=_SOLE | _BODY)
+    if hasattr(terrain, "treads"):
+        treads = np.asarray(terrain.treads(), float)
+        bottom = float(treads[:, 2].min()) - TERRAIN_BASE
+        for k, (xa, xb, z) in enumerate(treads):
+            mjs.worldbody.add_geom(name="floor" if k == 0 else f"tread_{k}", type=mujoco.mjtGeom.mjGEOM_BOX,
+                                   size=[0.5 * (xb - xa), ry, 0.5 * (z - bottom)],
+                                   pos=[0.5 * (xa + xb), y0 + ry, 0.5 * (z + bottom)], **ground)
+        return
+    hmin, span = float(h.min()), max(float(h.max() - h.min()), 1e-6)
+    mjs.add_hfield(name="terrain", size=[rx, ry, span, TERRAIN_BASE], nrow=ny, ncol=nx,
                    userdata=((h - hmin) / span).ravel().tolist())
     mjs.worldbody.add_geom(name="floor", type=mujoco.mjtGeom.mjGEOM_HFIELD, hfieldname="terrain",
-                           pos=[x0 + rx, y0 + ry, hmin], contype=_FLOOR, conaffinity=_SOLE | _BODY)
+                           pos=[x0 + rx, y0 + ry, hmin], **ground)
+
+
+def _add_sole(body, side: str, size: tuple[float, float], spheres: bool) -> None:
+    """The sole box of ``side`` (colliding unless ``spheres``) and, with ``spheres``, the
+    ``SOLE_GRID`` of colliding spheres on its bottom rectangle (see the module docstring)."""
+    L, W = size
+    contact = dict(contype=_SOLE, conaffinity=_SOLE | _FLOOR, condim=3, friction=list(SOLE_FRICTION))
+    box = contact if not spheres else dict(contype=0, conaffinity=0)
+    body.add_geom(name=f"{side}_sole", type=mujoco.mjtGeom.mjGEOM_BOX, size=[L / 2, W / 2, SOLE_THICKNESS / 2],
+                  pos=[0, 0, SOLE_THICKNESS / 2], rgba=[0.2, 0.6, 0.2, 1], **box)
+    if spheres:
+        r = SOLE_SPHERE_RADIUS
+        for i, x in enumerate(np.linspace(-L / 2, L / 2, SOLE_GRID[0])):
+            for j, y in enumerate(np.linspace(-W / 2, W / 2, SOLE_GRID[1])):
+                body.add_geom(name=f"{side}_sole_{i}_{j}", type=mujoco.mjtGeom.mjGEOM_SPHERE, size=[r, 0, 0],
+                              pos=[x, y, r], rgba=[0.2, 0.6, 0.2, 1], **contact)
 
 
 def build_spec(spec: RobotSpec, terrain=None) -> mujoco.MjSpec:
@@ -102,7 +145,13 @@ def build_spec(spec: RobotSpec, terrain=None) -> mujoco.MjSpec:
     opts = '<mujoco><compiler fusestatic="false" discardvisual="false" strippath="false"/></mujoco>'
     i = text.index(">", text.index("<robot")) + 1
     mjs = mujoco.MjSpec.from_string(text[:i] + opts + text[i:])
+    for mesh in mjs.meshes:
+        if Path(mesh.file).suffix.lower() not in _MUJOCO_MESH_FILES:
+            mesh.uservert, mesh.file = _mesh_vertices(mesh.file), ""
     mjs.compiler.inertiafromgeom = mujoco.mjtInertiaFromGeom.mjINERTIAFROMGEOM_FALSE
+    # a body whose URDF inertia breaks the triangle inequality (A + B >= C) gets the least diagonal
+    # added that fixes it: Romeo's RShoulderYawLink (locked arm); biped12's and Talos's are unchanged
+    mjs.compiler.balanceinertia = True
     mjs.option.timestep = TIMESTEP
     mjs.option.integrator = mujoco.mjtIntegrator.mjINT_IMPLICITFAST
     mjs.option.cone = (mujoco.mjtCone.mjCONE_ELLIPTIC if spec.cone == "elliptic" else mujoco.mjtCone.mjCONE_PYRAMIDAL)
@@ -126,12 +175,10 @@ def build_spec(spec: RobotSpec, terrain=None) -> mujoco.MjSpec:
                                contype=_FLOOR, conaffinity=_SOLE | _BODY)
     else:
         _add_terrain(mjs, terrain)
-    L, W = spec.sole_size
+    on_hfield = terrain is not None and not hasattr(terrain, "treads")
     for side in ("left_foot", "right_foot"):
         b = mjs.body(side)
-        b.add_geom(name=f"{side}_sole", type=mujoco.mjtGeom.mjGEOM_BOX, size=[L / 2, W / 2, SOLE_THICKNESS / 2],
-                   pos=[0, 0, SOLE_THICKNESS / 2], contype=_SOLE, conaffinity=_SOLE | _FLOOR, condim=3,
-                   friction=[1.0, 0.005, 0.0001], rgba=[0.2, 0.6, 0.2, 1])
+        _add_sole(b, side, spec.sole_size, spheres=on_hfield)
         b.add_site(name=f"{side}_ft", pos=[0, 0, 0])
     mjs.body("trunk").add_site(name="imu", pos=[0, 0, 0])
 
@@ -155,6 +202,16 @@ def build_spec(spec: RobotSpec, terrain=None) -> mujoco.MjSpec:
                              ("right_foot_force", S.mjSENS_FORCE, "right_foot_ft"), ("right_foot_torque", S.mjSENS_TORQUE, "right_foot_ft")):
         mjs.add_sensor(name=name, type=kind, objtype=O, objname=site)
     return mjs
+
+
+def _mesh_vertices(path: str) -> list[float]:
+    """Vertices (m, flat) of a mesh file MuJoCo cannot decode (COLLADA ``.dae``, as the iCub and
+    Romeo URDFs of example-robot-data use), read with coal's mesh loader (assimp, which Pinocchio
+    loads these meshes with too). MuJoCo collides with their convex hull either way."""
+    import coal
+
+    bvh = coal.MeshLoader().load(path, np.ones(3))
+    return np.asarray(bvh.vertices(), float).ravel().tolist()
 
 
 def _subtree(body) -> list:
@@ -181,6 +238,7 @@ def build_model(spec: RobotSpec, terrain=None) -> MjRobot:
     for side, k in (("left_foot", 5), ("right_foot", 11)):
         top = int(m.jnt_bodyid[jid[spec.leg_joints[k]]])
         feet[side] = frozenset(b for b in range(m.nbody) if _is_descendant(m, b, top))
+    feet_frame = {s: mujoco.mj_name2id(m, J.mjOBJ_BODY, s) for s in ("left_foot", "right_foot")}
     return MjRobot(
         model=m, spec=spec, joint_names=tuple(spec.leg_joints),
         qpos_adr={n: int(m.jnt_qposadr[i]) for n, i in jid.items()},
@@ -191,6 +249,9 @@ def build_model(spec: RobotSpec, terrain=None) -> MjRobot:
         frame_body_ids={f: mujoco.mj_name2id(m, J.mjOBJ_BODY, f) for f in ("trunk", "left_foot", "right_foot")},
         floor_geom_id=mujoco.mj_name2id(m, J.mjOBJ_GEOM, "floor"),
         site_ids={s: mujoco.mj_name2id(m, J.mjOBJ_SITE, s) for s in ("imu", "left_foot_ft", "right_foot_ft")},
+        ground_geom_ids=frozenset(g for g in range(m.ngeom) if m.geom_bodyid[g] == 0 and m.geom_contype[g] & _FLOOR),
+        sole_contact_geom_ids={s: tuple(g for g in range(m.ngeom) if m.geom_bodyid[g] == feet_frame[s]
+                                        and m.geom_contype[g] & _SOLE) for s in feet_frame},
     )
 
 

@@ -137,6 +137,7 @@ class MujocoPlant:
         self._sole_ids = [self.mj.frame_body_ids[s] for s in SIDES]
         # geoms whose contact with the floor is a fall (every colliding geom not on a foot)
         self._fall_geoms = frozenset(np.nonzero(~self._foot_or_world[self.model.geom_bodyid])[0].tolist())
+        self._ground = np.array(sorted(self.mj.ground_geom_ids))  # the floor, or every tread of steps
         # views of the MjData arrays read every tick, made once (each attribute read of MjData makes
         # a new view: ~0.3 us); MjData's buffers never move
         d, (l, r), a, sd = self.data, self._sole_ids, self._ft_adr, self.data.sensordata
@@ -298,7 +299,7 @@ class MujocoPlant:
             return []  # the usual case: feet only
         g = c.geom[:n]
         b = self.model.geom_bodyid[g]
-        bad = (g[:, ::-1] == self.mj.floor_geom_id) & ~self._foot_or_world[b]
+        bad = np.isin(g[:, ::-1], self._ground) & ~self._foot_or_world[b]
         return sorted(set(b[bad].tolist()))
 
     def trunk_R(self) -> np.ndarray:

@@ -20,6 +20,7 @@ Pinocchio ``q`` = ``[x y z qx qy qz qw, joints...]``; joints are matched by name
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import importlib.metadata
 import math
 import os
@@ -87,7 +88,7 @@ class RobotSpec:
     leg_joints: tuple[str, ...]  # 12 names: left 6 then right 6, hip_yaw .. ankle_roll
     frames: dict[str, FrameSpec]  # keys "trunk", "left_foot", "right_foot"
     sole_size: tuple[float, float]  # (length_x, width_y), m
-    com_height: float  # nominal CoM height above the soles, m
+    com_height: float  # nominal CoM height above the soles, m (robot.toml's, or the standing posture's)
     locked: dict[str, float] = field(default_factory=dict)  # joint -> angle (rad)
     standing: dict[str, float] = field(default_factory=dict)  # leg joint -> angle (rad), all 12
     actuators: dict[str, ActuatorSpec] = field(default_factory=dict)  # leg joint -> servo
@@ -265,10 +266,10 @@ def load_robot(name_or_path: str | Path) -> RobotSpec:
         frames[key] = FrameSpec(key, parent, xyz, rpy, added)
 
     sole = _vec(toml, "sole_size", raw.get("sole_size"), 2)
-    com_height = _num(toml, "com_height", raw.get("com_height"))
+    com_height = None if raw.get("com_height") is None else _num(toml, "com_height", raw.get("com_height"))
     if not (sole[0] > 0 and sole[1] > 0):
         raise _fail(toml, "sole_size", f"must be positive, got {list(sole)}")
-    if not com_height > 0:
+    if com_height is not None and not com_height > 0:
         raise _fail(toml, "com_height", f"must be positive, got {com_height}")
 
     limits = {n: _urdf_limits(joints[n]) for n in leg_joints}
@@ -281,8 +282,30 @@ def load_robot(name_or_path: str | Path) -> RobotSpec:
             raise _fail(toml, f"standing.{n}", f"{standing[n]} outside the URDF limits [{limits[n].lower}, {limits[n].upper}]")
 
     actuators = _actuators(toml, _table(toml, "actuators", raw.get("actuators", {})), leg_joints, limits)
-    return RobotSpec(name, toml, urdf_path, mesh_dir, tuple(leg_joints), frames, (sole[0], sole[1]), com_height,
+    spec = RobotSpec(name, toml, urdf_path, mesh_dir, tuple(leg_joints), frames, (sole[0], sole[1]), 0.0,
                      locked, standing, actuators, limits, _controller_table(toml, raw), *_mujoco_options(toml, raw))
+    return dataclasses.replace(spec, com_height=_checked_com_height(spec, com_height))
+
+
+# largest disagreement (m) accepted between a robot.toml's com_height and its standing posture's CoM
+COM_HEIGHT_TOLERANCE = 0.01
+
+
+def _checked_com_height(spec: RobotSpec, given: float | None) -> float:
+    """The standing posture's CoM height (:func:`standing_com_height`) when ``com_height`` is left
+    out; the given value if it is within :data:`COM_HEIGHT_TOLERANCE` of it, else a ConfigError
+    naming both numbers."""
+    try:
+        model = pin_model(spec)
+        standing = standing_com_height(spec, model)
+    except Exception as e:  # noqa: BLE001 - a URDF Pinocchio cannot build is the file's fault
+        raise _fail(spec.toml_path, "urdf", f"Pinocchio cannot build {spec.urdf_path.name}: {e}") from None
+    if given is None:
+        return standing
+    if abs(given - standing) > COM_HEIGHT_TOLERANCE:
+        raise _fail(spec.toml_path, "com_height", f"{given} m disagrees with the standing posture's CoM height "
+                    f"{standing:.4f} m by more than {COM_HEIGHT_TOLERANCE} m (leave it out to use the model's)")
+    return given
 
 
 def _mujoco_options(toml: Path, raw: dict) -> tuple[str, float]:

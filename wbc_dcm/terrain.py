@@ -1,4 +1,4 @@
-"""Ground height maps: flat, a seeded random heightfield, or a grid loaded from a ``.npy`` file.
+"""Ground height maps: flat, a seeded random heightfield, seeded steps, or a grid from a ``.npy`` file.
 
 A :class:`Terrain` is a regular grid ``heights[i, j]`` (m) at world ``(x0 + j cell, y0 + i cell)``
 (rows along y), the same layout as the MuJoCo heightfield built by :mod:`wbc_dcm.mujoco_model`.
@@ -6,9 +6,18 @@ Between grid points the height is interpolated on the triangles MuJoCo uses (eac
 its ``(i, j) - (i+1, j+1)`` diagonal), so :meth:`Terrain.height_at` matches ray casts on the plant.
 
 The random terrain is Gaussian noise smoothed with a Gaussian kernel of the correlation length,
-scaled so heights span exactly ``[-amplitude, +amplitude]`` over the walked area, blended to 0 on a
-disc of ``flat_radius`` around the start stance. Known-terrain controllers may read it (the only
-truth they may read); numpy only.
+scaled so heights span exactly ``[-amplitude, +amplitude]`` over the walked band, blended to 0 on a
+disc of ``flat_radius`` around the start stance.
+
+:class:`Steps` is a staircase of flat treads along x (the walking direction of the shipped
+scenarios), each spanning the map's whole width: tread ``k`` covers ``edges[k] <= x < edges[k+1]``
+at height ``levels[k]``, with vertical risers between treads. The plant builds it from one box per
+tread (:meth:`Steps.treads`), so its heights are exact; its ``heights`` grid (the treads sampled at
+``cell``) is only for the viewer and the log.
+
+Known-terrain controllers may read the map (the only truth they may read). Every draw comes from
+``terrain.seed`` (default: the scenario's seed) on a stream of its own, so terrain and sensor noise
+can be varied separately. numpy only.
 """
 
 from __future__ import annotations
@@ -63,9 +72,42 @@ class Terrain:
         n = np.array([-gx, -gy, 1.0])
         return float(z0), n / np.linalg.norm(n)
 
-    def max_slope_deg(self) -> float:
-        gy, gx = np.gradient(self.heights, self.cell)
-        return float(np.degrees(np.arctan(np.hypot(gx, gy)).max()))
+    def max_slope_deg(self, band: float | None = None, center_y: float = 0.0) -> float:
+        """Steepest slope (degrees) of the height surface: the largest tilt of MuJoCo's triangles
+        (:meth:`height_at`) over the cells whose centre lies within ``band / 2`` of ``center_y``
+        (``band`` None: every cell)."""
+        h, c = self.heights, self.cell
+        h00, h01, h10, h11 = h[:-1, :-1], h[:-1, 1:], h[1:, :-1], h[1:, 1:]
+        # lower triangle (0,0)-(0,1)-(1,1) and upper triangle (0,0)-(1,0)-(1,1) of each cell
+        lower = np.hypot(h01 - h00, h11 - h01) / c
+        upper = np.hypot(h10 - h00, h11 - h10) / c
+        grad = np.maximum(lower, upper)
+        if band is not None:
+            yc = self.origin[1] + c * (np.arange(h.shape[0] - 1) + 0.5)
+            grad = grad[np.abs(yc - center_y) <= 0.5 * band]
+        return float(np.degrees(np.arctan(grad.max()))) if grad.size else 0.0
+
+
+@dataclass
+class Steps(Terrain):
+    """Flat treads along x: tread ``k`` spans ``edges[k] <= x < edges[k+1]`` (and the map's whole
+    width) at height ``levels[k]``; vertical risers between them (see the module docstring)."""
+
+    edges: np.ndarray = None  # (K + 1,) m, increasing x
+    levels: np.ndarray = None  # (K,) m
+
+    def height_at(self, x, y) -> np.ndarray:
+        """Height (m) at world x, y: the level of the tread under x (the edge tread beyond the ends)."""
+        k = np.clip(np.searchsorted(self.edges, np.asarray(x, float), side="right") - 1, 0, len(self.levels) - 1)
+        return self.levels[k] + 0.0 * np.asarray(y, float)
+
+    def treads(self) -> np.ndarray:
+        """(K, 3) rows ``(x_start, x_end, height)`` (m), one per tread, for the plant's boxes."""
+        return np.column_stack([self.edges[:-1], self.edges[1:], self.levels])
+
+    def rises(self) -> np.ndarray:
+        """(K - 1,) m, height of each tread above the one before it."""
+        return np.diff(self.levels)
 
 
 def random_terrain(
@@ -77,10 +119,10 @@ def random_terrain(
     origin: tuple[float, float],
     flat_radius: float,
     flat_center: tuple[float, float] = (0.0, 0.0),
-    walk_halfwidth: float = 0.25,
+    band: float = 0.5,
 ) -> Terrain:
     """Seeded rough ground, flat near ``flat_center``; heights span exactly [-amplitude, +amplitude]
-    over the walked band (``walk_halfwidth`` either side of the start's y) and stay within it elsewhere."""
+    over the walked band (``band`` wide, centred on the start's y) and stay within it elsewhere."""
     nx = int(round(size[0] / cell)) + 1
     ny = int(round(size[1] / cell)) + 1
     pad = int(math.ceil(3 * correlation / cell))
@@ -100,7 +142,7 @@ def random_terrain(
     r = np.hypot(X - flat_center[0], Y - flat_center[1])
     blend = np.clip((r - flat_radius) / max(correlation, 1e-6), 0.0, 1.0)
     blend = blend * blend * (3 - 2 * blend)  # smoothstep from the flat disc to full roughness
-    walked = np.abs(Y - flat_center[1]) <= walk_halfwidth  # the band the feet cover
+    walked = np.abs(Y - flat_center[1]) <= 0.5 * band  # the band the feet cover
     h = (h - h[walked].mean()) * blend
     # scale each sign so the walked band spans exactly [-amplitude, +amplitude]; clip the rest
     hi, lo = max(h[walked].max(), 1e-12), max(-h[walked].min(), 1e-12)
@@ -122,11 +164,49 @@ def load_terrain_file(path: str, cell: float, origin: tuple[float, float]) -> Te
     return Terrain(h.astype(float), float(cell), (float(origin[0]), float(origin[1])))
 
 
+def step_terrain(
+    rng: np.random.Generator,
+    max_rise: float,
+    tread: tuple[float, float],
+    cell: float,
+    size: tuple[float, float],
+    origin: tuple[float, float],
+    flat_radius: float,
+    flat_center: tuple[float, float] = (0.0, 0.0),
+) -> Steps:
+    """Seeded steps along x: a first tread at height 0 from the map's start to ``flat_radius`` past
+    ``flat_center`` (flat under the start), then treads of depths drawn uniformly in ``tread``
+    (min, max; m), each ``rise ~ U[-max_rise, +max_rise]`` above the one before, to the map's end."""
+    x_end = origin[0] + size[0]
+    edges = [float(origin[0]), float(flat_center[0] + flat_radius)]
+    while edges[-1] < x_end:
+        edges.append(edges[-1] + float(rng.uniform(*tread)))
+    edges[-1] = x_end  # the last tread ends with the map
+    rises = rng.uniform(-max_rise, max_rise, len(edges) - 2)
+    levels = np.concatenate([[0.0], np.cumsum(rises)])
+    nx = int(round(size[0] / cell)) + 1
+    ny = int(round(size[1] / cell)) + 1
+    edges = np.asarray(edges)
+    xs = origin[0] + cell * np.arange(nx)
+    row = levels[np.clip(np.searchsorted(edges, xs, side="right") - 1, 0, len(levels) - 1)]
+    return Steps(np.tile(row, (ny, 1)), float(cell), (float(origin[0]), float(origin[1])), edges, levels)
+
+
+# the terrain's own random streams (one per kind): a terrain draw never shifts the sensor noise
+_RANDOM_STREAM, _STEPS_STREAM = 0x7E44A1, 0x57E95
+
+
 def make_terrain(cfg, seed: int) -> Terrain | None:
-    """Terrain of a scenario's ``[terrain]`` table (None for flat ground)."""
+    """Terrain of a scenario's ``[terrain]`` table (None for flat ground); ``seed`` is the
+    scenario's, used unless ``cfg.seed`` (>= 0) sets the terrain's own."""
     if cfg.kind == "flat":
         return None
     if cfg.kind == "file":
         return load_terrain_file(cfg.file, cfg.cell, cfg.origin)
-    rng = np.random.default_rng([seed, 0x7E44A1])  # its own stream: terrain does not shift the noise
-    return random_terrain(rng, cfg.amplitude, cfg.correlation, cfg.cell, cfg.size, cfg.origin, cfg.flat_radius)
+    s = cfg.seed if cfg.seed >= 0 else seed
+    if cfg.kind == "steps":
+        rng = np.random.default_rng([s, _STEPS_STREAM])
+        return step_terrain(rng, cfg.max_rise, cfg.tread, cfg.cell, cfg.size, cfg.origin, cfg.flat_radius)
+    rng = np.random.default_rng([s, _RANDOM_STREAM])
+    return random_terrain(rng, cfg.amplitude, cfg.correlation, cfg.cell, cfg.size, cfg.origin, cfg.flat_radius,
+                          band=cfg.band)
