@@ -151,3 +151,105 @@ def test_heightfield_matches_samples():
         dist = mujoco.mj_ray(m, d, p, np.array([0, 0, -1.0]), None, 1, -1, geomid)
         assert geomid[0] == mjr.floor_geom_id
         assert 1.0 - dist == pytest.approx(heights[i, j], abs=1e-6)
+
+
+def _stand(mjr, spec, steps=2000):
+    """Stand the robot on its servos for ``steps`` physics steps; returns the MjData."""
+    m = mjr.model
+    d = mujoco.MjData(m)
+    robot = build_placo(spec)
+    d.qpos[:] = mjr.joint_map(robot.model).pin_q_to_mj_qpos(robot.state.q)
+    d.ctrl[:] = [spec.standing[n] for n in spec.leg_joints]
+    for _ in range(steps):
+        mujoco.mj_step(m, d)
+    return d
+
+
+def _sole_contacts(mjr, d, side):
+    """Contact points of one sole (in its sole frame) and their count."""
+    geoms = set(mjr.sole_contact_geom_ids[side])
+    b = mjr.frame_body_ids[side]
+    pts = np.array([c.pos for c in d.contact[: d.ncon] if c.geom1 in geoms or c.geom2 in geoms])
+    return (pts - d.xpos[b]) @ d.xmat[b].reshape(3, 3)
+
+
+def test_heightfield_sole_touches_its_whole_rectangle():
+    """On a flat heightfield (2 cm cells) the sole spheres stand like the box on a plane: each sole
+    supported from corner to corner, at the plane's sink and centred CoP. (A box sole made one
+    contact per prism up to MuJoCo's 50 a pair: it kept the -y strip y -0.052..-0.015 m only, the
+    soles sank unequally and the right sole's CoP sat 44 mm off centre.)"""
+    spec = load_robot("biped12")
+    L, W = spec.sole_size
+    plane = build_model(spec)
+    flat = SimpleNamespace(heights=np.zeros((51, 181)), cell=0.02, origin=(-0.6, -0.5))
+    hf = build_model(spec, terrain=flat)
+    m = hf.model
+    for side in ("left_foot", "right_foot"):
+        ids = hf.sole_contact_geom_ids[side]
+        assert len(ids) == 9 and all(m.geom_type[g] == mujoco.mjtGeom.mjGEOM_SPHERE for g in ids)
+        lowest = np.array([m.geom_pos[g] - [0, 0, m.geom_size[g][0]] for g in ids])
+        assert np.allclose(lowest[:, 2], 0.0) and np.allclose(np.ptp(lowest[:, :2], axis=0), [L, W])
+        assert plane.sole_contact_geom_ids[side] == (plane.sole_geom_ids[side],)  # the box on a plane
+    d_plane, d_hf = _stand(plane, spec), _stand(hf, spec)
+    for side in ("left_foot", "right_foot"):
+        p = _sole_contacts(hf, d_hf, side)
+        assert len(p) <= 2 * 9
+        assert np.allclose(p[:, :2].min(axis=0), [-L / 2, -W / 2], atol=2e-3)
+        assert np.allclose(p[:, :2].max(axis=0), [L / 2, W / 2], atol=2e-3)
+        b = hf.frame_body_ids[side]
+        assert abs(d_hf.xpos[b][2] - d_plane.xpos[b][2]) < 1e-3  # sinks like the plane's box (~1 mm)
+        f, t = hf.sensor(d_hf, f"{side}_force"), hf.sensor(d_hf, f"{side}_torque")
+        assert abs(t[0] / f[2]) < 0.005 and abs(t[1] / f[2]) < 0.01  # CoP near the sole centre
+
+
+def _steps_terrain(seed=21):
+    from wbc_dcm.config import load_scenario
+    from wbc_dcm.terrain import make_terrain
+
+    sc = load_scenario("steps", [f"seed={seed}"])
+    return make_terrain(sc.terrain, sc.seed)
+
+
+def test_steps_are_boxes_at_the_map_heights():
+    """Steps: one box per tread, vertical risers; ray casts hit the tread height_at gives, 1 mm
+    either side of every riser too, and the sole collides as its box."""
+    ter = _steps_terrain()
+    mjr = build_model(load_robot("biped12"), terrain=ter)
+    m = mjr.model
+    d = mujoco.MjData(m)
+    d.qpos[0] = 50.0  # robot out of the way of the rays
+    mujoco.mj_forward(m, d)
+    assert len(mjr.ground_geom_ids) == len(ter.levels) and mjr.floor_geom_id in mjr.ground_geom_ids
+    assert all(m.geom_type[g] == mujoco.mjtGeom.mjGEOM_BOX for g in mjr.ground_geom_ids)
+    for side in ("left_foot", "right_foot"):
+        assert mjr.sole_contact_geom_ids[side] == (mjr.sole_geom_ids[side],)
+    x0, x1, y0, y1 = ter.extent
+    rng = np.random.default_rng(0)
+    xs = np.concatenate([rng.uniform(x0 + 0.01, x1 - 0.01, 100), ter.edges[1:-1] - 1e-3, ter.edges[1:-1] + 1e-3])
+    gid = np.array([-1], dtype=np.int32)
+    for x in xs:
+        y = rng.uniform(y0 + 0.01, y1 - 0.01)
+        dist = mujoco.mj_ray(m, d, np.array([x, y, 1.0]), np.array([0, 0, -1.0]), None, 1, -1, gid)
+        assert gid[0] in mjr.ground_geom_ids
+        assert 1.0 - dist == pytest.approx(float(ter.height_at(x, y)), abs=1e-9)
+
+
+def test_fall_on_steps_is_detectable():
+    """A body lying on any tread (not only the first ground geom) is a fall, for the model and the plant."""
+    from wbc_dcm.config import NoiseConfig
+    from wbc_dcm.plant import MujocoPlant
+
+    ter = _steps_terrain()
+    spec = load_robot("biped12")
+    plant = MujocoPlant(spec, NoiseConfig(), np.random.default_rng(0), terrain=ter)
+    d = plant.data
+    d.qpos[0] = 1.5  # over a later tread, not the first ("floor") box
+    d.qpos[2] = 0.3 + float(ter.height_at(1.5, 0.0))
+    d.qpos[3:7] = [np.cos(np.pi / 4), np.sin(np.pi / 4), 0, 0]  # lying on its side
+    for _ in range(300):
+        mujoco.mj_step(plant.model, d)
+    trunk = plant.mj.frame_body_ids["trunk"]
+    touching = {int(plant.model.geom_bodyid[c.geom1 if c.geom2 in plant.mj.ground_geom_ids else c.geom2])
+                for c in d.contact[: d.ncon]}
+    assert plant.mj.floor_geom_id not in {c.geom1 for c in d.contact[: d.ncon]} | {c.geom2 for c in d.contact[: d.ncon]}
+    assert trunk in plant.non_foot_contacts() and trunk in plant.mj.non_foot_floor_contacts(d) and trunk in touching

@@ -31,6 +31,10 @@ import numpy as np
 from .errors import ConfigError
 
 
+# the sole-plane fit's samples: a 5 x 5 grid over the unit rectangle, centred (see Terrain.plane_under)
+_SOLE_A, _SOLE_B = (g.ravel() for g in np.meshgrid(np.linspace(-0.5, 0.5, 5), np.linspace(-0.5, 0.5, 5)))
+
+
 @dataclass
 class Terrain:
     heights: np.ndarray  # (ny, nx), m
@@ -61,16 +65,17 @@ class Terrain:
         """Least-squares plane under a sole rectangle: (z at centre, unit normal (3,)).
 
         Samples a 5 x 5 grid over the sole; the normal is what a slope-aligned sole should match.
+        The grid is symmetric about the sole centre, so in the sole's axes (a, b) the normal
+        equations of ``z = z0 + g_a a + g_b b`` are diagonal: ``z0`` is the mean sample height,
+        ``g_a = sum(a z) / sum(a^2)``, ``g_b = sum(b z) / sum(b^2)``; the world gradient is
+        ``(g_a, g_b)`` turned by ``yaw``.
         """
         c, s = math.cos(yaw), math.sin(yaw)
-        a, b = np.meshgrid(np.linspace(-0.5, 0.5, 5) * length, np.linspace(-0.5, 0.5, 5) * width)
-        px = x + c * a - s * b
-        py = y + s * a + c * b
-        pz = self.height_at(px, py)
-        A = np.stack([px.ravel() - x, py.ravel() - y, np.ones(px.size)], axis=1)
-        (gx, gy, z0), *_ = np.linalg.lstsq(A, pz.ravel(), rcond=None)
-        n = np.array([-gx, -gy, 1.0])
-        return float(z0), n / np.linalg.norm(n)
+        a, b = _SOLE_A * length, _SOLE_B * width
+        pz = self.height_at(x + c * a - s * b, y + s * a + c * b)
+        ga, gb = float(a @ pz) / float(a @ a), float(b @ pz) / float(b @ b)
+        n = np.array([-(c * ga - s * gb), -(s * ga + c * gb), 1.0])
+        return float(pz.mean()), n / math.sqrt(float(n @ n))
 
     def max_slope_deg(self, band: float | None = None, center_y: float = 0.0) -> float:
         """Steepest slope (degrees) of the height surface: the largest tilt of MuJoCo's triangles
