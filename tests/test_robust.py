@@ -124,9 +124,16 @@ def test_short_terrain_walk_known_heights(biped):
     for i in range(2, len(ctrl.fs_pos)):  # footstep heights are the map's (known terrain)
         z, n = ter.plane_under(ctrl.fs_pos[i, 0], ctrl.fs_pos[i, 1], ctrl.fs_yaw[i], L, W)
         assert ctrl.fs_pos[i, 2] == pytest.approx(z, abs=1e-9)
-    # the true soles came down on the ground where the map says
-    for t, x, y, z in res.log["touchdowns"]:
-        assert abs(z - float(ter.height_at(x, y))) < 0.012
+    # the true soles came down on the ground where the map says: 0.1 s after each touchdown the
+    # sole sits on the map's plane under it (measured 0.9-5.8 mm above it; at the first contact the
+    # sole is still tilted, heel or edge first: 4-18 mm)
+    log = res.log
+    for t, x, y, z in log["touchdowns"]:
+        i = np.searchsorted(log["t"], t + 0.1)
+        side = 0 if y > 0 else 1
+        p = log["feet_pos"][i, side]
+        z_map, _ = ter.plane_under(p[0], p[1], float(log["feet_yaw"][i, side]), L, W)
+        assert -0.002 < p[2] - z_map < 0.009
 
 
 def test_push_map_stops_at_the_first_fall_and_passes_overrides():

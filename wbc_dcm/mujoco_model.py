@@ -14,9 +14,11 @@ trunk frames added) through ``mujoco.MjSpec`` with ``fusestatic="false"`` (frame
   the same rectangle, corners included; the box stays as its visual): MuJoCo makes one contact per
   heightfield prism a geom penetrates, at most ``mjMAXCONPAIR`` = 50 per pair, taken in row order.
   A 0.22 x 0.12 m box on 2 cm cells covers about 130 prisms, so standing flat it kept the 50 of its
-  -y strip only (contacts at y -0.052..-0.015 m of a +-0.06 m sole, measured), at 137 us of
-  narrow phase a step; the sphere grid touches the whole rectangle with 2 contacts a sphere. The
-  feet's other collision geoms are disabled;
+  -y strip only (contacts at y -0.052..-0.015 m of a +-0.06 m sole, measured; the soles sank
+  unequally, one CoP 44 mm off centre), and walking it averaged 58 contacts and 234 constraint
+  rows. The sphere grid touches the whole rectangle with about 2 contacts a sphere (14 contacts,
+  58 rows walking; physics 3.5x faster a step) and stands like the box on a plane. The feet's other
+  collision geoms are disabled;
 - contact filtering: soles collide with the floor and with each other; every other collision geom
   collides with the floor only (so a fall is detectable as a non-foot contact, see
   :meth:`MjRobot.non_foot_floor_contacts`), never with the robot itself;
@@ -44,6 +46,7 @@ from pathlib import Path
 import mujoco
 import numpy as np
 
+from .errors import ConfigError
 from .robot import JointMap, RobotSpec, urdf_text
 
 TIMESTEP = 0.001
@@ -51,6 +54,9 @@ SOLE_THICKNESS = 0.01  # m; the sole box spans z in [0, SOLE_THICKNESS] of the f
 SOLE_FRICTION = (1.0, 0.005, 0.0001)  # sliding, torsional, rolling
 # the sole on a heightfield: SOLE_GRID (along the sole's x, y) spheres of SOLE_SPHERE_RADIUS whose
 # lowest points lie on the sole rectangle, evenly spaced from corner to corner (see the module docstring)
+# 3 x 3: over random sole placements on seeds 1-16 the ground rises at most 3.1 mm (correlation
+# 0.4 m; 6.7 mm at 0.2 m) above the surface the spheres span, against 8.7 (19) mm with the 4
+# corners alone; terrain seeds 1-16 walked 14 of 16 with it, 13 with the corners (the box: 13)
 SOLE_GRID = (3, 3)
 SOLE_SPHERE_RADIUS = 0.005  # m: well under a 2 cm cell (2 prisms touched a sphere on flat cells)
 TERRAIN_BASE = 0.1  # m, depth of the heightfield's base / the tread boxes below the lowest ground
@@ -210,7 +216,10 @@ def _mesh_vertices(path: str) -> list[float]:
     loads these meshes with too). MuJoCo collides with their convex hull either way."""
     import coal
 
-    bvh = coal.MeshLoader().load(path, np.ones(3))
+    try:
+        bvh = coal.MeshLoader().load(path, np.ones(3))
+    except Exception as e:  # noqa: BLE001 - a mesh the URDF names but nothing can read
+        raise ConfigError(f"mesh {path}: cannot read it: {e}") from None
     return np.asarray(bvh.vertices(), float).ravel().tolist()
 
 
