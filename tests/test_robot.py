@@ -355,24 +355,6 @@ def test_shipped_robots_carry_their_controller_settings():
     assert (t.cone, t.impratio) == ("elliptic", 10.0)
 
 
-def test_compliance_estimate_matches_the_working_values():
-    """The pendulum-on-servo estimate of compliance_ff: 0.24 for biped12 (runs 0.2), 0.35 for Talos."""
-    import dataclasses
-
-    from wbc_dcm.robot import compliance_estimate
-
-    b, t = load_robot("biped12"), load_robot("talos")
-    assert compliance_estimate(b, 74.8) == pytest.approx(0.236, abs=2e-3)
-    assert compliance_estimate(t, 90.27) == pytest.approx(0.35, abs=5e-3)
-    ankle = b.leg_joints[4]
-    soft = dataclasses.replace(b, actuators={**b.actuators, ankle: dataclasses.replace(b.actuators[ankle], kp=500.0)})
-    with pytest.raises(ConfigError, match="cannot hold"):
-        compliance_estimate(soft, 74.8)
-    rows = {line.split()[0]: line.split() for line in robots_report().splitlines()[1:]}
-    assert rows["biped12"][7:] == ["0.20", "0.24", "pyramidal", "1"]
-    assert rows["talos"][7:] == ["0.35", "0.35", "elliptic", "10"]
-
-
 def test_placo_missing_frame_warnings_are_dropped_and_nothing_else(capfd):
     import os
 

@@ -134,6 +134,25 @@ def model_gains(cfg, mass: float, height: float, ankle_kp: float) -> dict:
 
 RATE_FF = 0.0
 LIFT_LIMIT = 0.01  # m, largest height difference of the soles' targets the load control may ask
+def robot_gains(spec, cfg=None) -> dict:
+    """Every gain of the CoP realisation for a robot, from its model (the module docstring's
+    formulas): ``omega`` (1/s), ``cop_gain`` (kappa), ``compliance_ff``, the CoP loop's
+    ``bandwidth`` (rad/s) and the legs' vertical ``leg_stiffness`` (N/m); ``cfg``: a
+    :class:`~wbc_dcm.config.ControllerConfig` whose numbers replace the ``"auto"`` ones (default:
+    the robot's own ``[controller]`` table over the defaults)."""
+    import pinocchio as pin
+
+    from .config import ControllerConfig, build
+    from .robot import KINDS, pin_model
+
+    if cfg is None:
+        cfg = build(ControllerConfig, spec.controller, "controller.")
+    model = pin_model(spec)
+    kp = spec.actuators[spec.leg_joints[KINDS.index("ankle_pitch")]].kp
+    gains = model_gains(cfg, float(pin.computeTotalMass(model)), spec.com_height, kp)
+    return {"omega": float(np.sqrt(GRAVITY / spec.com_height)), **gains, "leg_stiffness": leg_stiffness(spec, model)}
+
+
 BANDWIDTH_PER_OMEGA = 8.0  # the CoP loop's auto bandwidth in units of the pendulum's omega (measured: 30 rad/s on biped12)
 
 

@@ -665,43 +665,29 @@ def standing_com_height(spec: RobotSpec, model=None) -> float:
     return float(c[2] - z)
 
 
-def compliance_estimate(spec: RobotSpec, mass: float, g: float = 9.81) -> float:
-    """A starting value of ``controller.compliance_ff`` for a robot: the body as an inverted pendulum
-    of ``mass`` (kg) at ``spec.com_height`` (m) on its ankle-pitch servo (``kp``, N m/rad) sways by
-    ``k = omega^2 / (kp / (m h^2) - omega^2)`` of the CoM offset, ``omega^2 = g / h``. Measured
-    working values: biped12 0.2 (estimate 0.24), Talos 0.35 (estimate 0.35)."""
-    h = spec.com_height
-    kp = spec.actuators[spec.leg_joints[KINDS.index("ankle_pitch")]].kp  # the left one
-    w2, servo = g / h, kp / (mass * h * h)
-    if servo <= w2:
-        raise ConfigError(f"{spec.name}: ankle servo kp {kp} N m/rad cannot hold the {mass:.1f} kg body at {h} m "
-                          f"(kp / (m h^2) = {servo:.2f} <= g / h = {w2:.2f})")
-    return w2 / (servo - w2)
-
-
 def robots_report(robots: list | None = None) -> str:
-    """Table of the shipped robots (or of ``robots``: names or paths): name, DoF, mass, thigh/shank, nominal and standing CoM height,
-    the compliance feedforward the robot runs with beside its pendulum estimate
-    (:func:`compliance_estimate`), and the plant's friction cone / impratio.
+    """Table of the shipped robots (or of ``robots``: names or paths): name, DoF, mass, thigh and
+    shank, the nominal and standing CoM heights, the CoP realisation's gains as the robot runs them
+    (each derived from the model unless its ``[controller]`` table sets it: see
+    :func:`wbc_dcm.cop_realisation.robot_gains`) and the plant's friction cone / impratio.
 
     Loads and validates every ``robot.toml`` (raises ConfigError on a bad one).
     """
     import pinocchio as pin
 
-    from .config import ControllerConfig
+    from .cop_realisation import robot_gains
 
-    rows = [("robot", "DoF", "mass kg", "thigh m", "shank m", "com_height m", "standing CoM m", "compliance_ff",
-             "pendulum k", "contact")]
+    rows = [("robot", "DoF", "mass kg", "thigh m", "shank m", "com_height m", "standing CoM m", "cop_gain",
+             "compliance_ff", "CoP loop rad/s", "leg kN/m", "contact")]
     for which in robots or list_robots():
         spec = load_robot(which)
-        name = spec.name
         model = pin_model(spec)
         thigh, shank = leg_lengths(spec, model)
-        mass = pin.computeTotalMass(model)
-        k = spec.controller.get("compliance_ff", ControllerConfig.compliance_ff)
-        rows.append((name, str(model.nv - 6), f"{mass:.2f}", f"{thigh:.3f}", f"{shank:.3f}",
-                     f"{spec.com_height:.3f}", f"{standing_com_height(spec, model):.4f}", f"{k:.2f}",
-                     f"{compliance_estimate(spec, mass):.2f}", f"{spec.cone} {spec.impratio:g}"))
+        g = robot_gains(spec)
+        rows.append((spec.name, str(model.nv - 6), f"{pin.computeTotalMass(model):.2f}", f"{thigh:.3f}",
+                     f"{shank:.3f}", f"{spec.com_height:.3f}", f"{standing_com_height(spec, model):.4f}",
+                     f"{g['cop_gain']:.2f}", f"{g['compliance_ff']:.3f}", f"{g['bandwidth']:.1f}",
+                     f"{g['leg_stiffness'] / 1e3:.0f}", f"{spec.cone} {spec.impratio:g}"))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
 
