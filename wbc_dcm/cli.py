@@ -331,7 +331,13 @@ def _register_replay(sub) -> None:
     register_replay(sub)
 
 
-_EXTRA: list = [_register_bench, _register_replay, _register_study]  # subcommands defined next to their code
+def _register_sweep(sub) -> None:
+    from .sweep import register
+
+    register(sub)
+
+
+_EXTRA: list = [_register_bench, _register_replay, _register_study, _register_sweep]  # subcommands defined next to their code
 
 
 def main(argv: list[str] | None = None) -> int:
