@@ -130,14 +130,16 @@ def test_short_terrain_walk_known_heights(biped):
 
 
 def test_push_map_stops_at_the_first_fall_and_passes_overrides():
-    """studies.push_map: the ladder stops at the first fall; ``overrides`` reach every run (here a
-    10x shorter push turns the 200 N s rung into 20 N s, which is recovered)."""
+    """studies.push_map: the ladder stops at the first rung no seed recovers; ``overrides`` reach
+    every run (here a 10x shorter push turns the 200 N s rung into 20 N s, which is recovered).
+    2.5 s after the push leaves room for the 3 steps that make a recovery."""
     from wbc_dcm import studies
 
-    kw = dict(directions=["+y"], phases=(0.5,), ladder=(5, 200), settle=1.0, workers=2)
+    kw = dict(directions=["+y"], phases=(0.5,), ladder=(5, 200), settle=2.5, seeds=(0,), workers=2, progress=False)
     pm = studies.push_map(**kw)
     (row,) = pm["table"]
     assert row["with_adaptation"] == 5 and row["without_adaptation"] == 5 and pm["runs"] == 4
+    assert row["with_adaptation_recovered"] == {"5": "1/1", "200": "0/1"}
     pm = studies.push_map(**kw, overrides=["push.duration=0.001"])
     assert pm["table"][0]["with_adaptation"] == 200
 

@@ -275,54 +275,103 @@ def _register_bench(sub) -> None:
 
 
 def cmd_study(args) -> int:
-    import json
-
     from . import studies
+    from .sweep import parse_seeds
 
     out = Path(args.out)
+    kw = dict(workers=args.workers, scheduler=args.scheduler, out=out / f"{args.name}.parquet",
+              progress=not args.quiet, overrides=list(getattr(args, "overrides", None) or []))
+    seeds = {"seeds": parse_seeds(args.seeds)} if args.seeds else {}
     if args.name == "push-map":
-        data = studies.push_map(args.robot or "biped12", workers=args.workers)
-        print(f"push map on {data['robot']} ({data['runs']} runs): largest impulse (N s) recovered with every smaller one")
-        print(f"{'dir':>4} {'phase':>5} {'adapt':>6} {'fixed':>6} {'LIPM 0-step':>11} {'LIPM 1-step':>11}")
+        data = studies.push_map(args.robot or "biped12", **seeds, **kw)
+        n = len(data["seeds"])
+        print(f"push map on {data['robot']} ({data['runs']} runs, seeds {_seed_range(data['seeds'])}): largest impulse "
+              f"(N s) recovered on {n} of {n} seeds with every smaller one; then the next rungs as recovered-on-k-of-{n}")
+        print(f"  recovered: {data['recovered_when']}")
+        print(f"{'dir':>4} {'phase':>5} {'adapt':>6} {'fixed':>6} {'LIPM 0-step':>11} {'LIPM 1-step':>11}   "
+              "adapt k-of-n above / fixed k-of-n above")
         for r in data["table"]:
             print(f"{r['direction']:>4} {r['phase']:5.2f} {r['with_adaptation']:6.0f} {r['without_adaptation']:6.0f} "
-                  f"{r['lipm_zero_step']:11.1f} {r['lipm_one_step']:11.1f}")
+                  f"{r['lipm_zero_step']:11.1f} {r['lipm_one_step']:11.1f}   {_above(r, 'with_adaptation')} / "
+                  f"{_above(r, 'without_adaptation')}")
     elif args.name == "mpc":
-        data = studies.mpc_comparison(workers=args.workers)
-        print(f"DCM-MPC against the ZMP MPC baseline (flat: mean over seeds {data['seeds']}; push map: mid right support)")
-        print(f"{'mpc':>4} {'flat max DCM err':>16} {'rms':>6} {'CoP centre-line':>15} {'falls':>5} {'RTF':>5}   "
-              "push map adapt / fixed (N s): +y -y +x -x")
+        data = studies.mpc_comparison(**seeds, **kw)
+        print(f"DCM-MPC against the ZMP MPC baseline (flat: mean over seeds {_seed_range(data['seeds'])}; push map: "
+              f"mid right support, largest impulse recovered on every seed)")
+        print(f"  note: {data['note']}")
+        print(f"{'mpc':>4} {'flat max DCM err':>16} {'rms':>6} {'CoP centre-line':>15} {'CoP margin':>10} {'falls':>5} "
+              f"{'RTF':>5}   push map adapt / fixed (N s): +y -y +x -x")
         for k in ("dcm", "zmp"):
             f = data[k]["flat"]
             pm = {r["direction"]: r for r in data[k]["push_map"]}
             cells = "  ".join(f"{pm[d]['with_adaptation']:.0f}/{pm[d]['without_adaptation']:.0f}" for d in ("+y", "-y", "+x", "-x"))
-            print(f"{k:>4} {f['max_dcm_error'] * 100:13.1f} cm {f['rms_dcm_error'] * 100:3.1f} cm "
-                  f"{f['cop_centerline_dev'] * 1000:12.1f} mm {f['fell']:5d} {f['real_time_factor']:5.1f}   {cells}")
+            print(f"{k:>4} {_cm(f['max_dcm_error']):>13} cm {_cm(f['rms_dcm_error']):>3} cm {_mm(f['cop_centerline_dev']):>12} mm "
+                  f"{_mm(f['min_cop_margin']):>7} mm {f['fell']:2d}/{f['runs']} {_num(f['real_time_factor']):>5}   {cells}")
     elif args.name == "ekf":
-        data = studies.ekf_comparison(workers=args.workers)
-        for k in ("ekf", "raw"):
-            print(k, json.dumps(data[k]))
+        data = studies.ekf_comparison(**seeds, **kw)
+        print(f"EKF on/off on {data['scenario']} (mean over seeds {_seed_range(data['seeds'])}); Fig. 11: the CoP's mean "
+              "distance from the stance sole's centre line in single support")
+        print(f"{'variant':>16} {'ekf':>5} {'adapt':>5} {'est. rmse':>9} {'max DCM err':>11} {'CoP centre-line':>15} "
+              f"{'CoP margin':>10} {'steps':>5} {'falls':>5}")
+        for k, v in data["variants"].items():
+            r = data[k]
+            print(f"{k:>16} {str(v['controller.ekf']):>5} {str(v['controller.step_adaptation']):>5} "
+                  f"{_cm(r['estimation_rmse']):>6} cm {_cm(r['max_dcm_error']):>8} cm {_mm(r['cop_centerline_dev']):>12} mm "
+                  f"{_mm(r['min_cop_margin']):>7} mm {_num(r['steps']):>5} {r['fell']:2d}/{r['runs']}")
     else:
-        data = studies.terrain_sweep(workers=args.workers)
+        data = studies.terrain_sweep(**seeds, **kw)
         for r in data["rows"]:
+            dist = f"{r['distance']:.2f}" if r["distance"] is not None else "-"
+            dcm = f"{r['max_dcm_error']:.3f}" if r["max_dcm_error"] is not None else "-"
             print(f"seed {r['seed']} adaptation {str(r['step_adaptation']):5s}: fell {r['fell']} steps {r['steps']} "
-                  f"distance {r['distance']:.2f} m max DCM error {r['max_dcm_error']:.3f} m")
-    studies.write(out, args.name, data)
-    print(f"-> {out / (args.name + '.json')}")
+                  f"distance {dist} m max DCM error {dcm} m" + (f"  ({r['error']})" if r["error"] else ""))
+        print(f"upright: with adaptation {data['upright']['with_adaptation']}, without {data['upright']['without_adaptation']}")
+    path = studies.write(out, args.name, data)
+    print(f"-> {path} (rows: {kw['out']})")
     return 0
+
+
+def _seed_range(seeds) -> str:
+    return f"{seeds[0]}-{seeds[-1]}" if list(seeds) == list(range(seeds[0], seeds[-1] + 1)) else ",".join(map(str, seeds))
+
+
+def _num(v, scale: float = 1.0, fmt: str = ".1f") -> str:
+    return "-" if v is None else format(v * scale, fmt)
+
+
+def _cm(v) -> str:
+    return _num(v, 100.0)
+
+
+def _mm(v) -> str:
+    return _num(v, 1000.0)
+
+
+def _above(row: dict, name: str) -> str:
+    """The rungs above the all-seeds largest as ``J:k/n`` (the recovered-on-k-of-n of the ladder)."""
+    rec = row[f"{name}_recovered"]
+    cells = [f"{J}:{k}" for J, k in rec.items() if float(J) > row[name]]
+    return " ".join(cells) or "-"
 
 
 def _register_study(sub) -> None:
     p = _subcommand(
         sub, "study", cmd_study,
-        help="parameter studies: push-recovery map, EKF on/off, DCM- vs ZMP-MPC, terrain seeds (many runs, in parallel)",
-        description="Run a study of many closed-loop simulations and print / save its table.",
-        epilog="examples:\n  wbc-dcm study push-map\n  wbc-dcm study ekf\n  wbc-dcm study mpc\n  wbc-dcm study terrain",
+        help="parameter studies over seeds: push-recovery map, EKF on/off, DCM- vs ZMP-MPC, terrain seeds (on a Dask cluster)",
+        description="Run a study of many closed-loop simulations over seeds on the sweep engine (a LocalCluster of "
+        "--workers processes, or --scheduler ADDRESS); print its table, save it as OUT/NAME.json beside its rows "
+        "(OUT/NAME.parquet). Rerun with the same --out to finish an interrupted study.",
+        epilog="examples:\n  wbc-dcm study push-map\n  wbc-dcm study push-map --seeds 0-4 --workers 2\n  wbc-dcm study ekf\n"
+        "  wbc-dcm study mpc\n  wbc-dcm study terrain --seeds 1-16",
     )
     p.add_argument("name", choices=["push-map", "ekf", "mpc", "terrain"])
     p.add_argument("--robot", help="robot (push-map only; default biped12)")
-    p.add_argument("--out", default="runs/studies", help="folder for the JSON result (default runs/studies)")
-    p.add_argument("--workers", type=int, help="parallel processes (default: one per core)")
+    p.add_argument("--seeds", metavar="A-B", help="seeds: A-B inclusive, N, or a comma list (default 0-2; terrain 1-3)")
+    p.add_argument("--out", default="runs/studies", help="folder for NAME.json and the rows NAME.parquet (default runs/studies)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=int, help="processes of the local cluster (default: one per core)")
+    g.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://127.0.0.1:8786")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
 
 
 def _register_replay(sub) -> None:

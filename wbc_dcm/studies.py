@@ -1,50 +1,150 @@
 """Parameter studies behind the paper's comparisons: push-recovery map, EKF on/off, DCM-MPC against
-the ZMP MPC baseline, terrain seeds.
+the ZMP MPC baseline, terrain seeds; over several seeds, on the sweep engine.
 
-Each study runs many closed-loop simulations (in parallel processes, one core each) and returns
-plain dicts; ``wbc-dcm study NAME`` prints them and writes ``study.json`` (+ a plot).
+Every run of a study is a row of the study's Parquet dataset (:mod:`wbc_dcm.sweep`: a Dask cluster,
+rows as runs finish, a rerun with the same ``out`` finishes an interrupted study without redoing
+a run); the study's table is made from the rows and returned as a plain dict; ``wbc-dcm study
+NAME`` prints it and writes ``DIR/NAME.json`` beside the rows in ``DIR/NAME.parquet``.
+
+Seeds: push and terrain outcomes flip on rounding, so every figure is over ``seeds`` (default
+:data:`DEFAULT_SEEDS`, three) and a recovery is reported as recovered-on-k-of-n.
+
+Recovered (push runs): the robot does not fall and the controller does not stop before the
+scenario ends (``settle`` s after the push), and it takes at least :data:`RECOVERY_STEPS` more
+steps (touchdowns of either sole, from the log's ``touchdowns``) after the push has ended: still
+walking, not standing on the spot it was pushed to.
 
 Push map: for each push direction (+y, -y, +x, -x) and phase of the right single support (25, 50,
-75 %), the largest impulse (N s) such that it and every smaller impulse of the ladder are recovered
-(no fall, no controller error, still walking 4 s after the push), with and without step adaptation,
-beside the LIPM capturability bounds (0-step: the DCM stays over the stance sole; 1-step: one
-step within the step limits after the shortest allowed swing).
+75 %), with and without step adaptation, the impulse ladder is climbed while at least one seed
+recovers; each rung reports k of n seeds recovered, and ``with_adaptation`` / ``without_adaptation``
+is the largest impulse (N s) that was recovered on every seed with every smaller rung. Beside
+them the LIPM capturability bounds (0-step: the DCM stays over the stance sole; 1-step: one step
+within the step limits after the shortest allowed swing).
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
-import os
-from concurrent.futures import ProcessPoolExecutor
+import tempfile
 from pathlib import Path
 
 import numpy as np
 
 DIRECTIONS = {"+y": (0.0, 1.0), "-y": (0.0, -1.0), "+x": (1.0, 0.0), "-x": (-1.0, 0.0)}
 LADDER = (5, 10, 15, 20, 25, 30, 35, 40, 45, 50, 60)
+DEFAULT_SEEDS = (0, 1, 2)
+TERRAIN_SEEDS = (1, 2, 3)  # terrain seed 0 is the flat-start map of the scenario file; 1-3 are drawn maps
+RECOVERY_STEPS = 3  # touchdowns after the push that make "still walking" (module docstring)
+METRICS = ("max_dcm_error", "rms_dcm_error", "rms_com_error", "estimation_rmse", "cop_centerline_dev",
+           "min_cop_margin", "steps", "distance", "adaptations", "real_time_factor")
+ZMP_NOTE = ("the ZMP baseline replaces the DCM-MPC only: it shares the DCM loop's step adaptation and its "
+            "CoP realisation (CoM-offset mapping), so it is not the paper's fixed-footstep ZMP preview controller")
 
 
-def _run_one(job: tuple) -> dict:
-    scenario, overrides, robot = job
-    from .config import load_scenario
-    from .robot import load_robot
-    from .sim import simulate
-
-    sc = load_scenario(scenario, list(overrides) + ([f'robot="{robot}"'] if robot else []))
-    s = simulate(sc, load_robot(sc.robot)).summary
-    keys = ("fell", "fall_time", "error", "steps", "distance", "max_dcm_error", "rms_dcm_error", "rms_com_error",
-            "estimation_rmse", "cop_centerline_dev", "min_cop_margin", "adaptations", "real_time_factor")
-    return {k: s.get(k) for k in keys}
+# ---- per run, in the workers ---------------------------------------------------------------------
 
 
-def run_parallel(jobs: list[tuple], workers: int | None = None) -> list[dict]:
-    """Summaries of ``(scenario, overrides, robot)`` jobs, in order, on ``workers`` processes."""
-    workers = workers or max(1, min(len(jobs), os.cpu_count() or 1))
-    if workers == 1:
-        return [_run_one(j) for j in jobs]
-    with ProcessPoolExecutor(workers, max_tasks_per_child=1) as ex:
-        return list(ex.map(_run_one, jobs))
+def push_outcome(res) -> dict:
+    """Columns a push study needs beyond the summary (a ``derive`` of :func:`wbc_dcm.sweep.execute`):
+    ``steps_after_push``, the touchdowns after the (first) push has ended (None without a push)."""
+    push = res.summary.get("push")
+    if not push:
+        return {"steps_after_push": None}
+    t_end = float(push["time"]) + float(push["duration"])
+    td = np.asarray(res.log["touchdowns"], float).reshape(-1, 4)
+    return {"steps_after_push": int(np.count_nonzero(td[:, 0] > t_end))}
+
+
+def recovered(row: dict) -> bool:
+    """A push run's row is recovered (module docstring): upright to the end, no error, and at least
+    :data:`RECOVERY_STEPS` touchdowns after the push."""
+    return (row.get("error") is None and row.get("fell") is False
+            and (row.get("steps_after_push") or 0) >= RECOVERY_STEPS)
+
+
+def largest_recovered(ladder, counts: dict, n: int) -> float:
+    """The largest rung of ``ladder`` recovered on all ``n`` seeds together with every smaller rung
+    (``counts``: rung -> seeds recovered; a rung not run counts as none); 0 if the first is not."""
+    best = 0.0
+    for J in ladder:
+        if counts.get(J, 0) < n:
+            break
+        best = float(J)
+    return best
+
+
+def _mean(rows: list[dict], key: str):
+    vals = [r.get(key) for r in rows]
+    vals = [float(v) for v in vals if isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)]
+    return float(np.mean(vals)) if vals else None
+
+
+def _falls(rows: list[dict]) -> int:
+    return sum(bool(r.get("fell") or r.get("error")) for r in rows)
+
+
+def aggregate(rows: list[dict]) -> dict:
+    """Means over seeds of :data:`METRICS` and the falls (or stops) as a count, with ``runs``."""
+    return {**{m: _mean(rows, m) for m in METRICS}, "fell": _falls(rows), "runs": len(rows),
+            "fall_times": [r.get("fall_time") for r in rows]}
+
+
+# ---- the engine: one cluster, one dataset, one bar per study -------------------------------------------
+
+
+class Engine:
+    """Runs of one study: a Dask client, the study's Parquet dataset and one progress bar.
+    ``Engine(out=None, client=None, workers=None, scheduler=None, progress=True, desc="study")``;
+    ``out=None`` keeps the rows in a temporary folder (no resuming)."""
+
+    def __init__(self, out=None, client=None, workers=None, scheduler=None, progress=True, desc="study"):
+        self._stack = contextlib.ExitStack()
+        self.out = out
+        self.client = client
+        self.options = (workers, scheduler)
+        self.progress, self.desc = progress, desc
+        self.bar = None
+
+    def __enter__(self):
+        from . import progress as prog
+        from . import sweep
+
+        if self.out is None:
+            self.out = Path(self._stack.enter_context(tempfile.TemporaryDirectory(prefix="wbc-study-"))) / "rows"
+        if self.client is None:
+            self.client = self._stack.enter_context(sweep.cluster(*self.options))
+        self.bar = self._stack.enter_context(prog.bar(0, desc=self.desc, unit="run", enabled=self.progress))
+        return self
+
+    def __exit__(self, *exc):
+        return self._stack.__exit__(*exc)
+
+    def run(self, runs, derive=None) -> list[dict]:
+        """The rows of ``runs`` (see :func:`wbc_dcm.sweep.execute`), in their order."""
+        from . import sweep
+
+        return sweep.execute(runs, self.out, self.client, derive=derive, bar=self.bar)
+
+
+@contextlib.contextmanager
+def _engine(engine: Engine | None, **kw):
+    if engine is not None:
+        yield engine
+        return
+    with Engine(**kw) as e:
+        yield e
+
+
+def _fixed(overrides) -> dict:
+    """``key=value`` strings (``--set``) as the sweep's fixed parameters."""
+    from .sweep import parse_assignment
+
+    return dict(parse_assignment(o) for o in overrides)
+
+
+# ---- push map ----------------------------------------------------------------------------------------
 
 
 def _push_time(gait, phase: float) -> float:
@@ -93,97 +193,147 @@ def capturability(robot, direction: tuple, phase: float, sc=None) -> dict:
 
 
 def push_map(robot_name: str = "biped12", phases=(0.25, 0.5, 0.75), directions=None, ladder=LADDER,
-             settle: float = 4.0, workers: int | None = None, overrides=()) -> dict:
-    """Largest recovered impulse per direction, phase and adaptation setting (see module docstring);
-    ``overrides``: extra ``key=value`` settings of every run."""
+             settle: float = 4.0, seeds=DEFAULT_SEEDS, overrides=(), workers: int | None = None,
+             scheduler: str | None = None, client=None, out=None, progress: bool = True,
+             engine: Engine | None = None) -> dict:
+    """The push map of the module docstring over ``seeds``; ``overrides``: extra ``key=value``
+    settings of every run; ``settle``: simulated seconds after the push (the scenario's end)."""
     from .config import load_scenario
+    from .plan_export import make_plan
     from .robot import load_robot
+    from .sweep import Run, scenario_ref
 
     robot = load_robot(robot_name)
-    sc = load_scenario("push")
-    from .plan_export import make_plan
-
+    sc = load_scenario("push", [f'robot="{robot_name}"'])
     gait, _ = make_plan(sc, robot)
-    directions = directions or list(DIRECTIONS)
+    directions = list(directions or DIRECTIONS)
+    seeds = [int(s) for s in seeds]
+    fixed = {"robot": robot_name, **_fixed(overrides)}
+    scenario = scenario_ref("push")
     configs = [(dname, ph, adapt) for dname in directions for ph in phases for adapt in (True, False)]
-    best = {c: 0.0 for c in configs}
-    alive = set(configs)
-    level = 0
+    counts: dict = {c: {} for c in configs}
+    alive = list(configs)
     runs = 0
-    while alive and level < len(ladder):
-        J = ladder[level]
-        jobs, keys = [], []
-        for c in sorted(alive):
-            dname, ph, adapt = c
-            d = DIRECTIONS[dname]
-            t = _push_time(gait, ph)
-            F = J / sc.push.duration
-            ov = [f"push.time={t}", f"push.force=[{F * d[0]}, {F * d[1]}, 0.0]", f"duration={t + settle}",
-                  f"controller.step_adaptation={'true' if adapt else 'false'}", *overrides]
-            jobs.append(("push", ov, robot_name))
-            keys.append(c)
-        for c, s in zip(keys, run_parallel(jobs, workers)):
-            runs += 1
-            if s["fell"] or s["error"]:
-                alive.discard(c)
-            else:
-                best[c] = float(J)
-        level += 1
+    with _engine(engine, client=client, workers=workers, scheduler=scheduler, out=out, progress=progress,
+                 desc="push map") as eng:
+        for J in ladder:
+            if not alive:
+                break
+            level = []
+            for c in alive:
+                dname, ph, adapt = c
+                d = DIRECTIONS[dname]
+                t = _push_time(gait, ph)
+                F = J / sc.push.duration
+                params = {"push.time": t, "push.force": [F * d[0], F * d[1], 0.0], "duration": t + settle,
+                          "controller.step_adaptation": adapt, **fixed}
+                level += [(c, Run(scenario, params, s)) for s in seeds]
+            rows = eng.run([r for _, r in level], derive=push_outcome)
+            runs += len(rows)
+            for (c, _), row in zip(level, rows):
+                counts[c][J] = counts[c].get(J, 0) + recovered(row)
+            alive = [c for c in alive if counts[c][J] > 0]
+    n = len(seeds)
     table = []
     for dname in directions:
         for ph in phases:
             cap = capturability(robot, DIRECTIONS[dname], ph, sc)
-            table.append({"direction": dname, "phase": ph, "with_adaptation": best[(dname, ph, True)],
-                          "without_adaptation": best[(dname, ph, False)],
-                          "lipm_zero_step": round(cap["zero_step"], 1), "lipm_one_step": round(cap["one_step"], 1),
-                          "push_time": round(cap["time"], 3)})
-    return {"robot": robot_name, "ladder": list(ladder), "runs": runs, "table": table}
+            row = {"direction": dname, "phase": ph}
+            for adapt, name in ((True, "with_adaptation"), (False, "without_adaptation")):
+                k = counts[(dname, ph, adapt)]
+                row[name] = largest_recovered(ladder, k, n)
+                row[f"{name}_recovered"] = {f"{J:g}": f"{k[J]}/{n}" for J in ladder if J in k}
+            row.update(lipm_zero_step=round(cap["zero_step"], 1), lipm_one_step=round(cap["one_step"], 1),
+                       push_time=round(cap["time"], 3))
+            table.append(row)
+    return {"robot": robot_name, "ladder": list(ladder), "seeds": seeds, "settle": settle,
+            "recovered_when": f"no fall or stop before the end ({settle:g} s after the push) and >= {RECOVERY_STEPS} "
+            "touchdowns after the push", "runs": runs, "table": table}
 
 
-def mpc_comparison(seeds=(0, 1, 2), workers: int | None = None) -> dict:
-    """The DCM-MPC against the cart-table ZMP MPC baseline (paper Figure 10), in the same loop: flat
-    walking over ``seeds`` (tracking, CoP) and the push map at mid right support (both adaptation
-    settings)."""
-    kinds = ("dcm", "zmp")
-    jobs = [("flat", [f"seed={s}", f'controller.mpc.kind="{k}"'], None) for k in kinds for s in seeds]
-    res = run_parallel(jobs, workers)
-    out: dict = {"seeds": list(seeds)}
-    for i, k in enumerate(kinds):
-        rows = res[i * len(seeds) : (i + 1) * len(seeds)]
-        flat = {m: float(np.mean([r[m] for r in rows])) for m in ("max_dcm_error", "rms_dcm_error", "rms_com_error",
-                                                                 "cop_centerline_dev", "real_time_factor")}
-        flat["fell"] = sum(bool(r["fell"] or r["error"]) for r in rows)
-        pm = push_map(phases=(0.5,), workers=workers, overrides=[f'controller.mpc.kind="{k}"'])
-        out[k] = {"flat": flat, "push_map": pm["table"], "runs": len(rows) + pm["runs"]}
+# ---- the other studies ---------------------------------------------------------------------------------
+
+
+def _runs(scenario: str, variants: dict[str, dict], seeds, fixed: dict):
+    """Runs of each variant (name -> parameters) on every seed: ``[(variant, Run)]``."""
+    from .sweep import Run, scenario_ref
+
+    ref = scenario_ref(scenario)
+    return [(name, Run(ref, {**params, **fixed}, int(s))) for name, params in variants.items() for s in seeds]
+
+
+def _by_variant(pairs, rows) -> dict[str, list[dict]]:
+    out: dict[str, list[dict]] = {}
+    for (name, _), row in zip(pairs, rows):
+        out.setdefault(name, []).append(row)
     return out
 
 
-def ekf_comparison(scenario: str = "flat", seeds=(0, 1, 2), workers: int | None = None) -> dict:
-    """EKF on vs off (raw measurements): DCM estimation error, tracking, CoP centre-line deviation."""
-    jobs = [(scenario, [f"seed={s}", f"controller.ekf={'true' if on else 'false'}"], None) for on in (True, False)
-            for s in seeds]
-    res = run_parallel(jobs, workers)
-    out = {}
-    for i, on in enumerate((True, False)):
-        rows = res[i * len(seeds) : (i + 1) * len(seeds)]
-        out["ekf" if on else "raw"] = {
-            k: float(np.mean([r[k] for r in rows])) if all(r[k] is not None for r in rows) else None
-            for k in ("estimation_rmse", "max_dcm_error", "rms_dcm_error", "cop_centerline_dev", "min_cop_margin")
-        } | {"fell": sum(bool(r["fell"] or r["error"]) for r in rows), "runs": len(rows)}
-    return {"scenario": scenario, "seeds": list(seeds), **out}
+def mpc_comparison(seeds=DEFAULT_SEEDS, workers: int | None = None, scheduler: str | None = None, client=None,
+                   out=None, progress: bool = True, overrides=(), push_ladder=LADDER) -> dict:
+    """The DCM-MPC against the cart-table ZMP MPC baseline (paper Figure 10), in the same loop: flat
+    walking over ``seeds`` (tracking, CoP centre-line distance and margin) and the push map at mid
+    right support (both adaptation settings) over the same seeds."""
+    kinds = ("dcm", "zmp")
+    fixed = _fixed(overrides)
+    pairs = _runs("flat", {k: {"controller.mpc.kind": k} for k in kinds}, seeds, fixed)
+    result: dict = {"seeds": [int(s) for s in seeds], "note": ZMP_NOTE}
+    with Engine(out=out, client=client, workers=workers, scheduler=scheduler, progress=progress, desc="study mpc") as eng:
+        flat = _by_variant(pairs, eng.run([r for _, r in pairs]))
+        for k in kinds:
+            pm = push_map(phases=(0.5,), seeds=seeds, ladder=push_ladder, engine=eng,
+                          overrides=[*overrides, f'controller.mpc.kind="{k}"'])
+            result[k] = {"flat": aggregate(flat[k]), "push_map": pm["table"], "runs": len(flat[k]) + pm["runs"]}
+    return result
 
 
-def terrain_sweep(seeds=(1, 2, 3), workers: int | None = None) -> dict:
-    """Terrain seeds with and without step adaptation (known terrain)."""
-    jobs = [("terrain", [f"seed={s}", f"controller.step_adaptation={'true' if a else 'false'}"], None)
-            for s in seeds for a in (True, False)]
-    res = run_parallel(jobs, workers)
-    rows = []
-    for (sc, ov, _), r in zip(jobs, res):
-        rows.append({"seed": int(ov[0].split("=")[1]), "step_adaptation": ov[1].endswith("true"), **r})
-    return {"rows": rows}
+EKF_VARIANTS = {  # name -> parameters: the paper's Fig. 11 pair, and the raw estimate without step adaptation
+    "ekf": {"controller.ekf": True, "controller.step_adaptation": True},
+    "raw": {"controller.ekf": False, "controller.step_adaptation": True},
+    "raw_fixed_steps": {"controller.ekf": False, "controller.step_adaptation": False},
+}
 
 
-def write(out: Path, name: str, data: dict) -> None:
+def ekf_comparison(scenario: str = "flat", seeds=DEFAULT_SEEDS, workers: int | None = None,
+                   scheduler: str | None = None, client=None, out=None, progress: bool = True, overrides=()) -> dict:
+    """EKF on against off (raw measurements), the latter with and without step adaptation: DCM
+    estimation error, tracking, and the paper's measure (Fig. 11), the CoP's mean distance from the
+    stance sole's centre line in single support (``cop_centerline_dev``), with the CoP margin."""
+    pairs = _runs(scenario, EKF_VARIANTS, seeds, _fixed(overrides))
+    with Engine(out=out, client=client, workers=workers, scheduler=scheduler, progress=progress, desc="study ekf") as eng:
+        by = _by_variant(pairs, eng.run([r for _, r in pairs]))
+    return {"scenario": scenario, "seeds": [int(s) for s in seeds],
+            "variants": {k: dict(v) for k, v in EKF_VARIANTS.items()},
+            **{k: aggregate(by[k]) for k in EKF_VARIANTS}}
+
+
+def terrain_sweep(seeds=TERRAIN_SEEDS, workers: int | None = None, scheduler: str | None = None, client=None,
+                  out=None, progress: bool = True, overrides=()) -> dict:
+    """Terrain seeds with and without step adaptation (known terrain): one row per run, and the
+    upright count per setting."""
+    variants = {a: {"controller.step_adaptation": a} for a in (True, False)}
+    pairs = _runs("terrain", variants, seeds, _fixed(overrides))
+    with Engine(out=out, client=client, workers=workers, scheduler=scheduler, progress=progress, desc="study terrain") as eng:
+        rows = eng.run([r for _, r in pairs])
+    keys = ("fell", "fall_time", "error", "steps", "distance", "max_dcm_error", "rms_dcm_error", "min_cop_margin",
+            "adaptations")
+    table = [{"seed": run.seed, "step_adaptation": a, **{k: row.get(k) for k in keys}}
+             for (a, run), row in zip(pairs, rows)]
+    table.sort(key=lambda r: (r["seed"], not r["step_adaptation"]))
+    upright = {("with_adaptation" if a else "without_adaptation"):
+               f"{sum(not (r['fell'] or r['error']) for r in table if r['step_adaptation'] == a)}/{len(seeds)}"
+               for a in (True, False)}
+    return {"seeds": [int(s) for s in seeds], "upright": upright, "rows": table}
+
+
+def write(out: Path, name: str, data: dict) -> Path:
+    """``out/NAME.json`` (the study's table), written whole: a temporary file renamed into place."""
+    import os
+
+    out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"{name}.json").write_text(json.dumps(data, indent=2) + "\n")
+    path = out / f"{name}.json"
+    tmp = out / f".{name}.json.tmp"
+    tmp.write_text(json.dumps(data, indent=2) + "\n")
+    os.replace(tmp, path)
+    return path
