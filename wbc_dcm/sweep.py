@@ -314,6 +314,23 @@ def conform(table, schema):
     return pa.Table.from_arrays(cols, schema=schema)
 
 
+@contextlib.contextmanager
+def _signals_deferred():
+    """SIGINT and SIGTERM held back for the block (main thread only), delivered after it."""
+    import signal
+    import threading
+
+    held = {signal.SIGINT, signal.SIGTERM}
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    old = signal.pthread_sigmask(signal.SIG_BLOCK, held)
+    try:
+        yield
+    finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, old)
+
+
 class Dataset:
     """A sweep's Parquet dataset: a folder of part files (see the module docstring)."""
 
@@ -349,9 +366,14 @@ class Dataset:
         return ds.dataset([str(p) for p in parts], schema=self.schema(), format="parquet").to_table().to_pylist()
 
     def append(self, rows: list[dict]) -> Path | None:
-        """Write ``rows`` as a new part file (widening the first part's schema if needed)."""
+        """Write ``rows`` as a new part file (widening the first part's schema if needed); Ctrl-C
+        and SIGTERM wait until it is written, so a batch is on disk once or not at all."""
         if not rows:
             return None
+        with _signals_deferred():
+            return self._append(rows)
+
+    def _append(self, rows: list[dict]) -> Path:
         pa = _need("pyarrow")
         pq = _need("pyarrow.parquet")
         names = list(dict.fromkeys(k for r in rows for k in r))
@@ -452,8 +474,9 @@ def execute(runs: list[Run], out, client, *, derive: Callable | None = None, bat
             if failed:
                 bar.set_postfix_str(f"failed {failed}", refresh=False)
             if len(buffer) >= batch or time.monotonic() - flushed >= FLUSH_SECONDS:
-                ds.append(buffer)
-                buffer, flushed = [], time.monotonic()
+                full, buffer = buffer, []  # (an interrupt during the write must not write them twice)
+                ds.append(full)
+                flushed = time.monotonic()
     finally:
         ds.append(buffer)  # also when interrupted: what finished is kept
         client.cancel([f for f in futures if not f.done()])
