@@ -92,6 +92,7 @@ ARROW_LENGTH = 0.45  # m
 FOLLOW_TAU = 0.5  # s, smoothing of the view following the CoM
 VIEW_HEIGHT = 0.4  # m, height above the ground of the point the camera looks at
 _EXT_F32 = 0x17  # meshcat's msgpack extension code for Float32Array
+IFRAME_HEIGHT = 480  # px, a notebook cell's view (Viewer.iframe_html): the scene and its controls fit
 
 
 def marker_path(key: str) -> str:
@@ -563,6 +564,24 @@ class Viewer:
         with open(path, "w", encoding="utf-8") as f:
             f.write(self.static_html(title=title))
         return path
+
+    def iframe_html(self, height: int = IFRAME_HEIGHT) -> str:
+        """The view as an ``<iframe>`` for a notebook cell (or any HTML page): the live server's
+        page while a server runs (the browser showing the notebook must reach ``url``: the same
+        machine, or a tunnel), else the self-contained page of :meth:`static_html` inline
+        (``srcdoc``: the scene and, if recorded, its animation; no server, works offline)."""
+        import html
+
+        if self.server is not None and self.server.alive():
+            src = f'src="{html.escape(self.url)}"'
+        else:
+            src = f'srcdoc="{html.escape(self.static_html())}"'
+        return (f'<iframe {src} style="width: 100%; height: {int(height)}px; border: 0" '
+                'title="wbc-dcm viewer" allowfullscreen></iframe>')
+
+    def _repr_html_(self) -> str:
+        """A ``Viewer`` as a notebook cell's value shows itself: :meth:`iframe_html`."""
+        return self.iframe_html()
 
     def flush(self) -> None:
         """Wait until the server has taken every command sent so far."""

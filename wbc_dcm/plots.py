@@ -1,20 +1,45 @@
-"""Matplotlib figures (Agg backend, headless): the plan's top view and time plots, and the paper's
-Figures 7-11 for closed-loop runs. World frame: x forward (sagittal), y left (coronal)."""
+"""Matplotlib figures: the plan's top view and time plots, the paper's Figures 7-11 for
+closed-loop runs, the kinematic walk's tracking. World frame: x forward (sagittal), y left (coronal).
+
+Each ``*_figure`` function returns a :class:`matplotlib.figure.Figure` made without pyplot: the
+caller's backend is left alone (a notebook keeps its inline backend, a GUI session its windows) and
+no figure stays open in pyplot's registry. Saving works headless (``fig.savefig(path)``: the file's
+format picks its renderer). In a notebook a figure shows as a cell's value (through the inline
+backend, or without one: :class:`ShownFigure` renders itself as PNG). The ``plot_*`` functions
+are the CLI's: they draw, save to ``path`` and return the figure.
+
+>>> from wbc_dcm.plots import run_figure
+>>> fig = run_figure(result.log, result.summary)     # result = simulate(...)
+>>> fig.savefig("run.png", dpi=100)
+"""
 
 from __future__ import annotations
 
+import io
 from pathlib import Path
 
 import numpy as np
+from matplotlib.figure import Figure  # (no backend is chosen by importing it)
+
+DPI = 100  # pixels per inch of the saved images (a 16 x 11 in run figure: 1600 x 1100 pixels)
 
 
-def _plt():
-    import matplotlib
+class ShownFigure(Figure):
+    """A :class:`~matplotlib.figure.Figure` that IPython shows as a PNG without any backend."""
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    def _repr_png_(self) -> bytes:
+        buf = io.BytesIO()
+        self.savefig(buf, format="png", dpi=DPI)
+        return buf.getvalue()
 
-    return plt
+
+def _figure(figsize) -> ShownFigure:
+    return ShownFigure(figsize=figsize)
+
+
+def _save(fig, path) -> None:
+    if path is not None:
+        fig.savefig(path, dpi=DPI)
 
 
 def _draw_feet(ax, feet: np.ndarray, sole_size, **kw) -> None:
@@ -31,10 +56,16 @@ def _draw_feet(ax, feet: np.ndarray, sole_size, **kw) -> None:
                              ls=kw.get("ls", "-"), alpha=0.6))
 
 
-def plot_plan(path: str | Path, plan: dict, sole_size=(0.22, 0.12)) -> None:
+def plot_plan(path: str | Path | None, plan: dict, sole_size=(0.22, 0.12)):
+    """:func:`plan_figure`, saved to ``path`` (None: not saved); returns the figure."""
+    fig = plan_figure(plan, sole_size)
+    _save(fig, path)
+    return fig
+
+
+def plan_figure(plan: dict, sole_size=(0.22, 0.12)):
     """Top view (footsteps, CoP, DCM, CoM paths) and x / y against time of a ``wbc-dcm plan`` export."""
-    plt = _plt()
-    fig = plt.figure(figsize=(12, 8))
+    fig = _figure((12, 8))
     ax = fig.add_subplot(2, 1, 1)
     _draw_feet(ax, plan["footsteps"], sole_size)
     ax.plot(plan["cop"][:, 0], plan["cop"][:, 1], color="tab:green", lw=1.2, label="CoP reference")
@@ -58,11 +89,17 @@ def plot_plan(path: str | Path, plan: dict, sole_size=(0.22, 0.12)) -> None:
         a.set_ylabel(f"{lab} (m)")
         a.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    return fig
 
 
-def plot_run(path: str | Path, log: dict, summary: dict, compare: dict | None = None) -> None:
+def plot_run(path: str | Path | None, log: dict, summary: dict, compare: dict | None = None):
+    """:func:`run_figure`, saved to ``path`` (None: not saved); returns the figure."""
+    fig = run_figure(log, summary, compare)
+    _save(fig, path)
+    return fig
+
+
+def run_figure(log: dict, summary: dict, compare: dict | None = None):
     """The paper's figures for one closed-loop run (``log.npz`` arrays).
 
     Row 1: CoM in the coronal plane (y, Fig. 7), sagittal plane (x, Fig. 8) and its height (Fig. 9).
@@ -70,9 +107,9 @@ def plot_run(path: str | Path, log: dict, summary: dict, compare: dict | None = 
     the reference (Fig. 10-11). Row 3: top view of nominal, adapted and executed footsteps with the
     CoM, DCM and CoP paths. ``compare``: another run's log (e.g. EKF off) overlaid in grey.
     """
-    plt = _plt()
     t = log["t"]
-    fig, axes = plt.subplots(3, 3, figsize=(16, 11))
+    fig = _figure((16, 11))
+    axes = fig.subplots(3, 3)
     title = (f"{summary.get('scenario', '')} on {summary.get('robot', '')}: {summary.get('steps', 0)} steps, "
              f"{summary.get('distance', 0):.2f} m, max DCM error {100 * summary.get('max_dcm_error', 0):.1f} cm"
              + (f", FELL at {summary['fall_time']:.2f} s ({summary.get('fall_reason', '')})" if summary.get("fell") else ""))
@@ -131,15 +168,21 @@ def plot_run(path: str | Path, log: dict, summary: dict, compare: dict | None = 
     ax.set_title("top view: footsteps (dotted: nominal, blue/red: adapted), touchdowns, CoM, DCM, CoP")
     ax.legend(fontsize=7, loc="upper left")
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return fig
 
 
-def plot_ik(path: str | Path, res: dict) -> None:
+def plot_ik(path: str | Path | None, res: dict):
+    """:func:`ik_figure`, saved to ``path`` (None: not saved); returns the figure."""
+    fig = ik_figure(res)
+    _save(fig, path)
+    return fig
+
+
+def ik_figure(res: dict):
     """Kinematic walk (``wbc-dcm ik``): CoM and sole trajectories against their references, errors."""
-    plt = _plt()
     t = res["t"]
-    fig, ax = plt.subplots(2, 2, figsize=(13, 8))
+    fig = _figure((13, 8))
+    ax = fig.subplots(2, 2)
     for i, lab in enumerate("xy"):
         ax[0, i].plot(t, res["com_ref"][:, i], color="k", lw=2, alpha=0.4, label="CoM reference")
         ax[0, i].plot(t, res["com"][:, i], color="tab:red", lw=0.8, label="CoM achieved")
@@ -157,5 +200,4 @@ def plot_ik(path: str | Path, res: dict) -> None:
         a.set_xlabel("t [s]")
         a.legend(fontsize=8)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
+    return fig

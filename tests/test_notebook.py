@@ -1,0 +1,73 @@
+"""examples/walk.ipynb runs under nbclient in a kernel of this interpreter: the figure is a PNG
+output, the replay an inline iframe, the notebook's matplotlib backend untouched; and the figure
+functions leave a script's backend and pyplot alone too."""
+
+from __future__ import annotations
+
+import base64
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+EXAMPLE = Path(__file__).resolve().parents[1] / "examples" / "walk.ipynb"
+
+
+def _kernel_here(root: Path) -> str:
+    """A kernelspec that starts ipykernel on this very interpreter (not whatever ``python3`` is)."""
+    d = root / "kernels" / "wbc-dcm-test"
+    d.mkdir(parents=True)
+    (d / "kernel.json").write_text(json.dumps({
+        "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
+        "display_name": "wbc-dcm test", "language": "python"}))
+    return "wbc-dcm-test"
+
+
+def test_walk_notebook_runs(tmp_path, monkeypatch):
+    nbformat = pytest.importorskip("nbformat")
+    nbclient = pytest.importorskip("nbclient")
+    pytest.importorskip("ipykernel")
+    monkeypatch.setenv("JUPYTER_PATH", str(tmp_path / "jupyter"))
+    monkeypatch.delenv("MPLBACKEND", raising=False)  # the kernel's own default (inline), not the tests' Agg
+    name = _kernel_here(tmp_path / "jupyter")
+    nb = nbformat.read(EXAMPLE, as_version=4)
+    client = nbclient.NotebookClient(nb, timeout=300, kernel_name=name, resources={"metadata": {"path": str(tmp_path)}})
+    try:
+        client.km = client.create_kernel_manager()
+        client.start_new_kernel()
+        client.start_new_kernel_client()
+    except Exception as e:  # noqa: BLE001  (no kernel on this machine: nothing to test here)
+        if client.km is not None and client.km.has_kernel:
+            client.km.shutdown_kernel(now=True)
+        pytest.skip(f"a Jupyter kernel cannot start here: {type(e).__name__}: {e}")
+    client.execute()  # raises CellExecutionError with the cell's traceback if a cell fails
+
+    outs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "execute_result"]
+    summary, figure, replay, backend = (o["data"] for o in outs)
+    assert "'fell': False" in summary["text/plain"]
+    png = base64.b64decode(figure["image/png"])
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 50_000  # a drawn 16 x 11 in figure, not a blank
+    html = replay["text/html"]
+    assert html.startswith("<iframe srcdoc=") and "MeshCat.Viewer" in html and "set_animation" in html
+    assert "inline" in backend["text/plain"]
+
+
+def test_figures_leave_the_backend_and_pyplot_alone(tmp_path):
+    import matplotlib
+
+    from wbc_dcm.plots import plot_run, run_figure
+    from wbc_dcm.robot import load_robot
+    from wbc_dcm.viz.replay import fake_log
+
+    before = matplotlib.get_backend()
+    log = fake_log(load_robot("biped12"), duration=1.0)
+    log["footsteps_nominal"] = log["footsteps_planned"]
+    summary = {"scenario": "fake", "robot": "biped12", "steps": 2, "distance": 0.25, "max_dcm_error": 0.03}
+    fig = run_figure(log, summary)
+    assert len(fig.axes) == 7 and callable(fig._repr_png_)  # (its PNG: the notebook test)
+    assert plot_run(tmp_path / "p.png", log, summary).get_size_inches().tolist() == [16.0, 11.0]
+    assert (tmp_path / "p.png").stat().st_size > 50_000
+    assert matplotlib.get_backend() == before
+    if "matplotlib.pyplot" in sys.modules:
+        assert sys.modules["matplotlib.pyplot"].get_fignums() == []
