@@ -71,3 +71,24 @@ def test_figures_leave_the_backend_and_pyplot_alone(tmp_path):
     assert matplotlib.get_backend() == before
     if "matplotlib.pyplot" in sys.modules:
         assert sys.modules["matplotlib.pyplot"].get_fignums() == []
+
+
+def test_viewer_shows_in_a_cell_live_or_recorded(biped):
+    """A live viewer's cell is an iframe of its server's page (which answers); a viewer without a
+    server, its own page inline; a closed live viewer says so."""
+    import urllib.request
+
+    from wbc_dcm.viz.viewer import Viewer
+
+    v = Viewer(biped)
+    try:
+        html = v._repr_html_()
+        assert html.startswith(f'<iframe src="{v.url}"')
+        with urllib.request.urlopen(v.url, timeout=10) as r:
+            assert r.status == 200
+    finally:
+        v.close()
+    assert "closed" in v._repr_html_()
+    with Viewer(biped, open_server=False) as v:
+        html = v._repr_html_()
+    assert html.startswith("<iframe srcdoc=") and "MeshCat.Viewer" in html

@@ -36,6 +36,10 @@ leaves its marker as it was: ``t`` (s), ``qpos`` (MuJoCo order ``[x y z qw qx qy
 yaw, t_start, t_end), ``footsteps_executed`` (n, 5: side, t, x, y, z), ``push_active``,
 ``push_force`` (3,), ``push_point`` (3,), ``sole_size`` (2,).
 
+In a notebook a ``Viewer`` as a cell's value shows itself (:meth:`Viewer.iframe_html`): the live
+server's page in an iframe, or, for a recording viewer without a server (e.g.
+:func:`wbc_dcm.viz.replay.build_replay` of a finished run's log), the self-contained replay page.
+
 Cost (the view must cost the loop little): only what changed is sent, every frame in ONE batched
 ZMQ message (see :mod:`wbc_dcm.viz.server`), and the reply is read at the next frame, so the loop
 pays the packing, not the round trip. ``update`` drops frames closer than ``min_period`` (1/60 s)
@@ -572,10 +576,12 @@ class Viewer:
         (``srcdoc``: the scene and, if recorded, its animation; no server, works offline)."""
         import html
 
-        if self.server is not None and self.server.alive():
+        if self.server is not None and self.server.alive:
             src = f'src="{html.escape(self.url)}"'
-        else:
+        elif self.local is not None:
             src = f'srcdoc="{html.escape(self.static_html())}"'
+        else:
+            return "<p>wbc-dcm viewer: closed (no server, nothing recorded)</p>"
         return (f'<iframe {src} style="width: 100%; height: {int(height)}px; border: 0" '
                 'title="wbc-dcm viewer" allowfullscreen></iframe>')
 
