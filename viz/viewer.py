@@ -576,7 +576,7 @@ class Viewer:
         (``srcdoc``: the scene and, if recorded, its animation; no server, works offline)."""
         import html
 
-        if self.server is not None and self.server.alive:
+        if self.server is not None and not self._closed and self.server.alive:
             src = f'src="{html.escape(self.url)}"'
         elif self.local is not None:
             src = f'srcdoc="{html.escape(self.static_html())}"'
