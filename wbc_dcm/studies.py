@@ -115,7 +115,7 @@ class Engine:
             self.out = Path(self._stack.enter_context(tempfile.TemporaryDirectory(prefix="wbc-study-"))) / "rows"
         if self.client is None:
             self.client = self._stack.enter_context(sweep.cluster(*self.options))
-        self.bar = self._stack.enter_context(prog.bar(0, desc=self.desc, unit="run", enabled=self.progress))
+        self.bar = self._stack.enter_context(prog.bar(0, desc=self.desc, unit="run", enabled=self.progress, delay=0.5))
         return self
 
     def __exit__(self, *exc):
