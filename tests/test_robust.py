@@ -133,15 +133,17 @@ def test_push_map_stops_at_the_first_fall_and_passes_overrides():
     """studies.push_map: the ladder stops at the first rung no seed recovers; ``overrides`` reach
     every run (here a 10x shorter push turns the 200 N s rung into 20 N s, which is recovered).
     2.5 s after the push leaves room for the 3 steps that make a recovery."""
-    from wbc_dcm import studies
+    from wbc_dcm import studies, sweep
 
-    kw = dict(directions=["+y"], phases=(0.5,), ladder=(5, 200), settle=2.5, seeds=(0,), workers=2, progress=False)
-    pm = studies.push_map(**kw)
-    (row,) = pm["table"]
-    assert row["with_adaptation"] == 5 and row["without_adaptation"] == 5 and pm["runs"] == 4
-    assert row["with_adaptation_recovered"] == {"5": "1/1", "200": "0/1"}
-    pm = studies.push_map(**kw, overrides=["push.duration=0.001"])
-    assert pm["table"][0]["with_adaptation"] == 200
+    with sweep.cluster(workers=2) as client:
+        kw = dict(directions=["+y"], phases=(0.5,), ladder=(5, 200), settle=2.5, seeds=(0,), client=client,
+                  progress=False)
+        pm = studies.push_map(**kw)
+        (row,) = pm["table"]
+        assert row["with_adaptation"] == 5 and row["without_adaptation"] == 5 and pm["runs"] == 4
+        assert row["with_adaptation_recovered"] == {"5": "1/1", "200": "0/1"}
+        pm = studies.push_map(**kw, overrides=["push.duration=0.001"])
+        assert pm["table"][0]["with_adaptation"] == 200
 
 
 def test_push_body_by_leg_joint_kind_on_every_robot(biped):

@@ -236,11 +236,17 @@ def test_sweep_on_a_scheduler_and_two_workers(tmp_path):
     assert all(p.poll() is not None for p in procs)
 
 
-def test_cli_errors_are_one_line(tmp_path):
-    rc, so, se = run_cli("sweep", "push", "--grid", "push.force=[0, 1500, 0]x", "--out", str(tmp_path / "e"))
-    assert rc == 2 and se.count("\n") == 1
-    rc, so, se = run_cli("sweep", "push", "--grid", "push.time=[9.0]", "--seeds", "4-2", "--out", str(tmp_path / "e"))
-    assert rc == 2 and "--seeds" in se and se.count("\n") == 1
+def test_cli_errors_are_one_line(tmp_path, capsys):
+    from wbc_dcm.cli import main
+
+    def err(*args):
+        assert main(["sweep", "push", *args]) == 2
+        return capsys.readouterr().err
+
+    assert err("--grid", "push.force=[0, 1500, 0]x", "--out", str(tmp_path / "e")).count("\n") == 1
+    e = err("--grid", "push.time=[9.0]", "--seeds", "4-2", "--out", str(tmp_path / "e"))
+    assert "--seeds" in e and e.count("\n") == 1
     (tmp_path / "x.txt").write_text("")
-    rc, so, se = run_cli("sweep", "push", "--grid", "push.time=[9.0]", "--out", str(tmp_path / "x.txt"))
-    assert rc == 2 and "not a folder" in se and not (tmp_path / "e").exists()
+    assert "not a folder" in err("--grid", "push.time=[9.0]", "--out", str(tmp_path / "x.txt"))
+    assert "--workers" in err("--grid", "push.time=[9.0]", "--workers", "0", "--out", str(tmp_path / "e"))
+    assert not (tmp_path / "e").exists()

@@ -332,7 +332,9 @@ def cmd_study(args) -> int:
 
 
 def _seed_range(seeds) -> str:
-    return f"{seeds[0]}-{seeds[-1]}" if list(seeds) == list(range(seeds[0], seeds[-1] + 1)) else ",".join(map(str, seeds))
+    if len(seeds) > 1 and list(seeds) == list(range(seeds[0], seeds[-1] + 1)):
+        return f"{seeds[0]}-{seeds[-1]}"
+    return ",".join(map(str, seeds))
 
 
 def _num(v, scale: float = 1.0, fmt: str = ".1f") -> str:
