@@ -514,6 +514,10 @@ def cmd_sweep(args) -> int:
     old = signal.signal(signal.SIGTERM, stop)
     try:
         with cluster(args.workers, args.scheduler) as client:
+            many = max(client.nthreads().values(), default=1)
+            if many > 1:
+                print(f"note: workers with {many} threads run {many} simulations in one process, which the GIL "
+                      "serialises: start them with --nthreads 1", file=sys.stderr)
             rows = execute(runs, args.out, client, batch=args.batch, progress=not args.quiet, desc=f"sweep {args.scenario}")
     finally:
         signal.signal(signal.SIGTERM, old)
