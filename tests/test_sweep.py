@@ -250,3 +250,18 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert "not a folder" in err("--grid", "push.time=[9.0]", "--out", str(tmp_path / "x.txt"))
     assert "--workers" in err("--grid", "push.time=[9.0]", "--workers", "0", "--out", str(tmp_path / "e"))
     assert not (tmp_path / "e").exists()
+
+
+def test_study_ekf_runs_its_three_variants_on_the_engine(client, tmp_path):
+    """study ekf: EKF on, raw with and without step adaptation, each over the seeds; the rows (one
+    per run, in OUT) carry the settings the summary reports."""
+    data = studies.ekf_comparison(seeds=(0, 1), client=client, out=tmp_path / "ekf.parquet", progress=False,
+                                  overrides=["duration=1.0"])
+    assert list(data["variants"]) == ["ekf", "raw", "raw_fixed_steps"]
+    assert all(data[k]["runs"] == 2 and data[k]["fell"] == 0 for k in data["variants"])
+    df = pd.read_parquet(tmp_path / "ekf.parquet")
+    assert len(df) == 6
+    assert sorted(zip(df["controller.ekf"], df["controller.step_adaptation"], df["ekf"], df["step_adaptation"])) == \
+        sorted([(False, False, False, False)] * 2 + [(False, True, False, True)] * 2 + [(True, True, True, True)] * 2)
+    ekf = df[df["controller.ekf"]]
+    assert data["ekf"]["cop_centerline_dev"] == pytest.approx(ekf["cop_centerline_dev"].mean())

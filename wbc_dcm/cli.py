@@ -360,8 +360,8 @@ def _register_study(sub) -> None:
     p = _subcommand(
         sub, "study", cmd_study,
         help="parameter studies over seeds: push-recovery map, EKF on/off, DCM- vs ZMP-MPC, terrain seeds (on a Dask cluster)",
-        description="Run a study of many closed-loop simulations over seeds on the sweep engine (a LocalCluster of "
-        "--workers processes, or --scheduler ADDRESS); print its table, save it as OUT/NAME.json beside its rows "
+        description="Run a study of many closed-loop simulations over seeds on the sweep engine (a LocalCluster of\n"
+        "--workers processes, or --scheduler ADDRESS); print its table, save it as OUT/NAME.json beside its rows\n"
         "(OUT/NAME.parquet). Rerun with the same --out to finish an interrupted study.",
         epilog="examples:\n  wbc-dcm study push-map\n  wbc-dcm study push-map --seeds 0-4 --workers 2\n  wbc-dcm study ekf\n"
         "  wbc-dcm study mpc\n  wbc-dcm study terrain --seeds 1-16",

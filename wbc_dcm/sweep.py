@@ -8,6 +8,9 @@ cluster, one row per run into a Parquet dataset that a rerun completes.
 ...     rows = sweep.execute(runs, "s.parquet", client)      # list of dicts, in the order of runs
 >>> import pandas; pandas.read_parquet("s.parquet")          # the same rows as a DataFrame
 
+(In a script, start a local cluster under ``if __name__ == "__main__":``: its worker processes
+are spawned and import the script's main module.)
+
 ``wbc-dcm sweep SCENARIO --grid 'KEY=[V1, V2]' --seeds A-B --set KEY=VALUE --out DIR`` is this
 from the command line (:func:`cmd_sweep`); ``wbc-dcm study`` runs its studies on it
 (:mod:`wbc_dcm.studies`).
@@ -537,10 +540,10 @@ def register(sub) -> None:
     p = _subcommand(
         sub, "sweep", cmd_sweep,
         help="run a scenario over a grid of values and seeds on a Dask cluster; rows into a Parquet dataset",
-        description="Run SCENARIO for every combination of the --grid values and every seed, on a Dask "
-        "distributed cluster (a LocalCluster of --workers processes, or --scheduler ADDRESS), one row per run "
-        "(the grid and --set values, the seed, the summary's figures, error) into the Parquet dataset --out. "
-        "Rerun with the same --out to finish an interrupted sweep: only runs without a row are run.",
+        description="Run SCENARIO for every combination of the --grid values and every seed on a Dask distributed\n"
+        "cluster (a LocalCluster of --workers processes, or --scheduler ADDRESS); one row per run (the grid and\n"
+        "--set values, the seed, the summary's figures, error) into the Parquet dataset --out. Rerun with the\n"
+        "same --out to finish an interrupted sweep: only the runs without a row are run.",
         epilog="examples:\n"
         "  wbc-dcm sweep push --grid 'push.force=[[0, 1500, 0], [0, -1500, 0]]' --seeds 0-1 --workers 2 --out s.parquet\n"
         "  wbc-dcm sweep flat --grid 'gait.step_length=[0.08, 0.10, 0.12]' --grid 'controller.mpc.q=[0.5, 1, 2]' "
