@@ -328,6 +328,9 @@ def cmd_study(args) -> int:
         print(f"upright: with adaptation {data['upright']['with_adaptation']}, without {data['upright']['without_adaptation']}")
     path = studies.write(out, args.name, data)
     print(f"-> {path} (rows: {kw['out']})")
+    if data.get("reused_rows"):
+        print(f"note: {data['reused_rows']} runs were not run again: their rows were already in {kw['out']} "
+              "(give another --out after changing the code)", file=sys.stderr)
     return 0
 
 

@@ -4,7 +4,9 @@ the ZMP MPC baseline, terrain seeds; over several seeds, on the sweep engine.
 Every run of a study is a row of the study's Parquet dataset (:mod:`wbc_dcm.sweep`: a Dask cluster,
 rows as runs finish, a rerun with the same ``out`` finishes an interrupted study without redoing
 a run); the study's table is made from the rows and returned as a plain dict; ``wbc-dcm study
-NAME`` prints it and writes ``DIR/NAME.json`` beside the rows in ``DIR/NAME.parquet``.
+NAME`` prints it and writes ``DIR/NAME.json`` beside the rows in ``DIR/NAME.parquet``. A row is
+reused whenever its run (scenario, values, seed) is already there, whatever code made it: after
+changing the controller, give a new ``out`` (the table's ``reused_rows`` counts them).
 
 Seeds: push and terrain outcomes flip on rounding, so every figure is over ``seeds`` (default
 :data:`DEFAULT_SEEDS`, three) and a recovery is reported as recovered-on-k-of-n.
@@ -106,6 +108,7 @@ class Engine:
         self.options = (workers, scheduler)
         self.progress, self.desc = progress, desc
         self.bar = None
+        self.reused = 0  # runs whose rows were already in ``out`` (an earlier, interrupted or finished, study)
 
     def __enter__(self):
         from . import progress as prog
@@ -125,6 +128,7 @@ class Engine:
         """The rows of ``runs`` (see :func:`wbc_dcm.sweep.execute`), in their order."""
         from . import sweep
 
+        self.reused += len({r.run_id for r in runs} & sweep.Dataset(self.out).run_ids())
         return sweep.execute(runs, self.out, self.client, derive=derive, bar=self.bar)
 
 
@@ -233,6 +237,7 @@ def push_map(robot_name: str = "biped12", phases=(0.25, 0.5, 0.75), directions=N
             for (c, _), row in zip(level, rows):
                 counts[c][J] = counts[c].get(J, 0) + recovered(row)
             alive = [c for c in alive if counts[c][J] > 0]
+        reused = eng.reused
     n = len(seeds)
     table = []
     for dname in directions:
@@ -248,7 +253,7 @@ def push_map(robot_name: str = "biped12", phases=(0.25, 0.5, 0.75), directions=N
             table.append(row)
     return {"robot": robot_name, "ladder": list(ladder), "seeds": seeds, "settle": settle,
             "recovered_when": f"no fall or stop before the end ({settle:g} s after the push) and >= {RECOVERY_STEPS} "
-            "touchdowns after the push", "runs": runs, "table": table}
+            "touchdowns after the push", "runs": runs, "reused_rows": reused, "table": table}
 
 
 # ---- the other studies ---------------------------------------------------------------------------------
@@ -284,6 +289,7 @@ def mpc_comparison(seeds=DEFAULT_SEEDS, workers: int | None = None, scheduler: s
             pm = push_map(phases=(0.5,), seeds=seeds, ladder=push_ladder, engine=eng,
                           overrides=[*overrides, f'controller.mpc.kind="{k}"'])
             result[k] = {"flat": aggregate(flat[k]), "push_map": pm["table"], "runs": len(flat[k]) + pm["runs"]}
+        result["reused_rows"] = eng.reused
     return result
 
 
@@ -302,7 +308,7 @@ def ekf_comparison(scenario: str = "flat", seeds=DEFAULT_SEEDS, workers: int | N
     pairs = _runs(scenario, EKF_VARIANTS, seeds, _fixed(overrides))
     with Engine(out=out, client=client, workers=workers, scheduler=scheduler, progress=progress, desc="study ekf") as eng:
         by = _by_variant(pairs, eng.run([r for _, r in pairs]))
-    return {"scenario": scenario, "seeds": [int(s) for s in seeds],
+    return {"scenario": scenario, "seeds": [int(s) for s in seeds], "reused_rows": eng.reused,
             "variants": {k: dict(v) for k, v in EKF_VARIANTS.items()},
             **{k: aggregate(by[k]) for k in EKF_VARIANTS}}
 
@@ -315,6 +321,7 @@ def terrain_sweep(seeds=TERRAIN_SEEDS, workers: int | None = None, scheduler: st
     pairs = _runs("terrain", variants, seeds, _fixed(overrides))
     with Engine(out=out, client=client, workers=workers, scheduler=scheduler, progress=progress, desc="study terrain") as eng:
         rows = eng.run([r for _, r in pairs])
+        reused = eng.reused
     keys = ("fell", "fall_time", "error", "steps", "distance", "max_dcm_error", "rms_dcm_error", "min_cop_margin",
             "adaptations")
     table = [{"seed": run.seed, "step_adaptation": a, **{k: row.get(k) for k in keys}}
@@ -323,7 +330,7 @@ def terrain_sweep(seeds=TERRAIN_SEEDS, workers: int | None = None, scheduler: st
     upright = {("with_adaptation" if a else "without_adaptation"):
                f"{sum(not (r['fell'] or r['error']) for r in table if r['step_adaptation'] == a)}/{len(seeds)}"
                for a in (True, False)}
-    return {"seeds": [int(s) for s in seeds], "upright": upright, "rows": table}
+    return {"seeds": [int(s) for s in seeds], "reused_rows": reused, "upright": upright, "rows": table}
 
 
 def write(out: Path, name: str, data: dict) -> Path:
