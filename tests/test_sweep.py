@@ -265,6 +265,8 @@ def test_study_ekf_runs_its_three_variants_on_the_engine(client, tmp_path):
     ekf = df[df["controller.ekf"]]
     assert data["ekf"]["cop_centerline_dev"] == pytest.approx(ekf["cop_centerline_dev"].mean())
     assert data["reused_rows"] == 0
+    table = studies.report("ekf", data).splitlines()
+    assert len(table) == 5 and table[-1].split()[:3] == ["raw_fixed_steps", "False", "False"]
     again = studies.ekf_comparison(seeds=(0, 1), client=client, out=tmp_path / "ekf.parquet", progress=False,
                                    overrides=["duration=1.0"])
     assert again["reused_rows"] == 6 and again["raw"] == data["raw"]  # nothing run again

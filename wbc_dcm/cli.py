@@ -279,84 +279,22 @@ def cmd_study(args) -> int:
     from .sweep import parse_seeds
 
     out = Path(args.out)
-    kw = dict(workers=args.workers, scheduler=args.scheduler, out=out / f"{args.name}.parquet",
-              progress=not args.quiet, overrides=list(getattr(args, "overrides", None) or []))
-    seeds = {"seeds": parse_seeds(args.seeds)} if args.seeds else {}
+    rows = out / f"{args.name}.parquet"
+    kw = dict(workers=args.workers, scheduler=args.scheduler, out=rows, progress=not args.quiet,
+              overrides=list(getattr(args, "overrides", None) or []))
+    if args.seeds:
+        kw["seeds"] = parse_seeds(args.seeds)
     if args.name == "push-map":
-        data = studies.push_map(args.robot or "biped12", **seeds, **kw)
-        n = len(data["seeds"])
-        print(f"push map on {data['robot']} ({data['runs']} runs, seeds {_seed_range(data['seeds'])}): largest impulse "
-              f"(N s) recovered on {n} of {n} seeds with every smaller one; then the next rungs as recovered-on-k-of-{n}")
-        print(f"  recovered: {data['recovered_when']}")
-        print(f"{'dir':>4} {'phase':>5} {'adapt':>6} {'fixed':>6} {'LIPM 0-step':>11} {'LIPM 1-step':>11}   "
-              "adapt k-of-n above / fixed k-of-n above")
-        for r in data["table"]:
-            print(f"{r['direction']:>4} {r['phase']:5.2f} {r['with_adaptation']:6.0f} {r['without_adaptation']:6.0f} "
-                  f"{r['lipm_zero_step']:11.1f} {r['lipm_one_step']:11.1f}   {_above(r, 'with_adaptation')} / "
-                  f"{_above(r, 'without_adaptation')}")
-    elif args.name == "mpc":
-        data = studies.mpc_comparison(**seeds, **kw)
-        print(f"DCM-MPC against the ZMP MPC baseline (flat: mean over seeds {_seed_range(data['seeds'])}; push map: "
-              f"mid right support, largest impulse recovered on every seed)")
-        print(f"  note: {data['note']}")
-        print(f"{'mpc':>4} {'flat max DCM err':>16} {'rms':>6} {'CoP centre-line':>15} {'CoP margin':>10} {'falls':>5} "
-              f"{'RTF':>5}   push map adapt / fixed (N s): +y -y +x -x")
-        for k in ("dcm", "zmp"):
-            f = data[k]["flat"]
-            pm = {r["direction"]: r for r in data[k]["push_map"]}
-            cells = "  ".join(f"{pm[d]['with_adaptation']:.0f}/{pm[d]['without_adaptation']:.0f}" for d in ("+y", "-y", "+x", "-x"))
-            print(f"{k:>4} {_cm(f['max_dcm_error']):>13} cm {_cm(f['rms_dcm_error']):>3} cm {_mm(f['cop_centerline_dev']):>12} mm "
-                  f"{_mm(f['min_cop_margin']):>7} mm {f['fell']:2d}/{f['runs']} {_num(f['real_time_factor']):>5}   {cells}")
-    elif args.name == "ekf":
-        data = studies.ekf_comparison(**seeds, **kw)
-        print(f"EKF on/off on {data['scenario']} (mean over seeds {_seed_range(data['seeds'])}); Fig. 11: the CoP's mean "
-              "distance from the stance sole's centre line in single support")
-        print(f"{'variant':>16} {'ekf':>5} {'adapt':>5} {'est. rmse':>9} {'max DCM err':>11} {'CoP centre-line':>15} "
-              f"{'CoP margin':>10} {'steps':>5} {'falls':>5}")
-        for k, v in data["variants"].items():
-            r = data[k]
-            print(f"{k:>16} {str(v['controller.ekf']):>5} {str(v['controller.step_adaptation']):>5} "
-                  f"{_cm(r['estimation_rmse']):>6} cm {_cm(r['max_dcm_error']):>8} cm {_mm(r['cop_centerline_dev']):>12} mm "
-                  f"{_mm(r['min_cop_margin']):>7} mm {_num(r['steps']):>5} {r['fell']:2d}/{r['runs']}")
+        data = studies.push_map(args.robot or "biped12", **kw)
     else:
-        data = studies.terrain_sweep(**seeds, **kw)
-        for r in data["rows"]:
-            dist = f"{r['distance']:.2f}" if r["distance"] is not None else "-"
-            dcm = f"{r['max_dcm_error']:.3f}" if r["max_dcm_error"] is not None else "-"
-            print(f"seed {r['seed']} adaptation {str(r['step_adaptation']):5s}: fell {r['fell']} steps {r['steps']} "
-                  f"distance {dist} m max DCM error {dcm} m" + (f"  ({r['error']})" if r["error"] else ""))
-        print(f"upright: with adaptation {data['upright']['with_adaptation']}, without {data['upright']['without_adaptation']}")
+        data = {"mpc": studies.mpc_comparison, "ekf": studies.ekf_comparison, "terrain": studies.terrain_sweep}[args.name](**kw)
+    print(studies.report(args.name, data))
     path = studies.write(out, args.name, data)
-    print(f"-> {path} (rows: {kw['out']})")
+    print(f"-> {path} (rows: {rows})")
     if data.get("reused_rows"):
-        print(f"note: {data['reused_rows']} runs were not run again: their rows were already in {kw['out']} "
+        print(f"note: {data['reused_rows']} runs were not run again: their rows were already in {rows} "
               "(give another --out after changing the code)", file=sys.stderr)
     return 0
-
-
-def _seed_range(seeds) -> str:
-    if len(seeds) > 1 and list(seeds) == list(range(seeds[0], seeds[-1] + 1)):
-        return f"{seeds[0]}-{seeds[-1]}"
-    return ",".join(map(str, seeds))
-
-
-def _num(v, scale: float = 1.0, fmt: str = ".1f") -> str:
-    return "-" if v is None else format(v * scale, fmt)
-
-
-def _cm(v) -> str:
-    return _num(v, 100.0)
-
-
-def _mm(v) -> str:
-    return _num(v, 1000.0)
-
-
-def _above(row: dict, name: str) -> str:
-    """The rungs above the all-seeds largest as ``J:k/n`` (the recovered-on-k-of-n of the ladder)."""
-    rec = row[f"{name}_recovered"]
-    cells = [f"{J}:{k}" for J, k in rec.items() if float(J) > row[name]]
-    return " ".join(cells) or "-"
 
 
 def _register_study(sub) -> None:

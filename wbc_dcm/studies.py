@@ -333,6 +333,77 @@ def terrain_sweep(seeds=TERRAIN_SEEDS, workers: int | None = None, scheduler: st
     return {"seeds": [int(s) for s in seeds], "reused_rows": reused, "upright": upright, "rows": table}
 
 
+def report(name: str, data: dict) -> str:
+    """The printed table of study ``name`` (``push-map``, ``mpc``, ``ekf``, ``terrain``) from its dict."""
+    out: list[str] = []
+    if name == "push-map":
+        n = len(data["seeds"])
+        out.append(f"push map on {data['robot']} ({data['runs']} runs, seeds {_seed_range(data['seeds'])}): largest impulse "
+                   f"(N s) recovered on {n} of {n} seeds with every smaller one; then the next rungs as recovered-on-k-of-{n}")
+        out.append(f"  recovered: {data['recovered_when']}")
+        out.append(f"{'dir':>4} {'phase':>5} {'adapt':>6} {'fixed':>6} {'LIPM 0-step':>11} {'LIPM 1-step':>11}   "
+                   "adapt k-of-n above / fixed k-of-n above")
+        for r in data["table"]:
+            out.append(f"{r['direction']:>4} {r['phase']:5.2f} {r['with_adaptation']:6.0f} {r['without_adaptation']:6.0f} "
+                       f"{r['lipm_zero_step']:11.1f} {r['lipm_one_step']:11.1f}   {_above(r, 'with_adaptation')} / "
+                       f"{_above(r, 'without_adaptation')}")
+    elif name == "mpc":
+        out.append(f"DCM-MPC against the ZMP MPC baseline (flat: mean over seeds {_seed_range(data['seeds'])}; push map: "
+                   f"mid right support, largest impulse recovered on every seed)")
+        out.append(f"  note: {data['note']}")
+        out.append(f"{'mpc':>4} {'flat max DCM err':>16} {'rms':>6} {'CoP centre-line':>15} {'CoP margin':>10} {'falls':>5} "
+                   f"{'RTF':>5}   push map adapt / fixed (N s): +y -y +x -x")
+        for k in ("dcm", "zmp"):
+            f = data[k]["flat"]
+            pm = {r["direction"]: r for r in data[k]["push_map"]}
+            cells = "  ".join(f"{pm[d]['with_adaptation']:.0f}/{pm[d]['without_adaptation']:.0f}" for d in ("+y", "-y", "+x", "-x"))
+            out.append(f"{k:>4} {_cm(f['max_dcm_error']):>13} cm {_cm(f['rms_dcm_error']):>3} cm {_mm(f['cop_centerline_dev']):>12} mm "
+                       f"{_mm(f['min_cop_margin']):>7} mm {f['fell']:2d}/{f['runs']} {_num(f['real_time_factor']):>5}   {cells}")
+    elif name == "ekf":
+        out.append(f"EKF on/off on {data['scenario']} (mean over seeds {_seed_range(data['seeds'])}); Fig. 11: the CoP's mean "
+                   "distance from the stance sole's centre line in single support")
+        out.append(f"{'variant':>16} {'ekf':>5} {'adapt':>5} {'est. rmse':>9} {'max DCM err':>11} {'CoP centre-line':>15} "
+                   f"{'CoP margin':>10} {'steps':>5} {'falls':>5}")
+        for k, v in data["variants"].items():
+            r = data[k]
+            out.append(f"{k:>16} {str(v['controller.ekf']):>5} {str(v['controller.step_adaptation']):>5} "
+                       f"{_cm(r['estimation_rmse']):>6} cm {_cm(r['max_dcm_error']):>8} cm {_mm(r['cop_centerline_dev']):>12} mm "
+                       f"{_mm(r['min_cop_margin']):>7} mm {_num(r['steps']):>5} {r['fell']:2d}/{r['runs']}")
+    else:
+        for r in data["rows"]:
+            dist = f"{r['distance']:.2f}" if r["distance"] is not None else "-"
+            dcm = f"{r['max_dcm_error']:.3f}" if r["max_dcm_error"] is not None else "-"
+            out.append(f"seed {r['seed']} adaptation {str(r['step_adaptation']):5s}: fell {r['fell']} steps {r['steps']} "
+                       f"distance {dist} m max DCM error {dcm} m" + (f"  ({r['error']})" if r["error"] else ""))
+        out.append(f"upright: with adaptation {data['upright']['with_adaptation']}, without {data['upright']['without_adaptation']}")
+    return "\n".join(out)
+
+
+def _seed_range(seeds) -> str:
+    if len(seeds) > 1 and list(seeds) == list(range(seeds[0], seeds[-1] + 1)):
+        return f"{seeds[0]}-{seeds[-1]}"
+    return ",".join(map(str, seeds))
+
+
+def _num(v, scale: float = 1.0, fmt: str = ".1f") -> str:
+    return "-" if v is None else format(v * scale, fmt)
+
+
+def _cm(v) -> str:
+    return _num(v, 100.0)
+
+
+def _mm(v) -> str:
+    return _num(v, 1000.0)
+
+
+def _above(row: dict, name: str) -> str:
+    """The rungs above the all-seeds largest as ``J:k/n`` (the recovered-on-k-of-n of the ladder)."""
+    rec = row[f"{name}_recovered"]
+    cells = [f"{J}:{k}" for J, k in rec.items() if float(J) > row[name]]
+    return " ".join(cells) or "-"
+
+
 def write(out: Path, name: str, data: dict) -> Path:
     """``out/NAME.json`` (the study's table), written whole: a temporary file renamed into place."""
     import os
