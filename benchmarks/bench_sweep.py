@@ -15,8 +15,10 @@ import tempfile
 import time
 
 
-def measure(workers: int, runs, out: str) -> float:
-    """Seconds for the sweep of ``runs`` on a LocalCluster of ``workers`` processes."""
+def measure(workers: int, runs, out: str) -> tuple[float, float]:
+    """Seconds for the sweep of ``runs`` on a LocalCluster of ``workers`` processes, and the mean
+    number of simulations in flight (their summed ``wall_time`` over the sweep's: near ``workers``
+    when the engine runs them side by side, however loaded the machine)."""
     from wbc_dcm import sweep
 
     t0 = time.perf_counter()
@@ -26,7 +28,7 @@ def measure(workers: int, runs, out: str) -> float:
     failed = sum(r["error"] is not None for r in rows)
     if failed:
         raise SystemExit(f"{failed} runs failed")
-    return wall
+    return wall, sum(r["wall_time"] for r in rows) / wall
 
 
 def main() -> None:
@@ -42,8 +44,9 @@ def main() -> None:
     walls = {}
     with tempfile.TemporaryDirectory() as d:
         for n in (1, 2):
-            walls[n] = measure(n, runs, os.path.join(d, f"w{n}"))
-            print(f"  {n} worker(s): {walls[n]:6.1f} s, {60 * len(runs) / walls[n]:5.1f} runs/min")
+            walls[n], in_flight = measure(n, runs, os.path.join(d, f"w{n}"))
+            print(f"  {n} worker(s): {walls[n]:6.1f} s, {60 * len(runs) / walls[n]:5.1f} runs/min, "
+                  f"{in_flight:.2f} simulations in flight on average (load average {os.getloadavg()[0]:.1f})")
     print(f"  throughput 2 workers / 1 worker: {walls[1] / walls[2]:.2f}x (load average now {os.getloadavg()[0]:.1f})")
 
 
