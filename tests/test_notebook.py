@@ -32,6 +32,8 @@ def test_walk_notebook_runs(tmp_path, monkeypatch):
     monkeypatch.delenv("MPLBACKEND", raising=False)  # the kernel's own default (inline), not the tests' Agg
     name = _kernel_here(tmp_path / "jupyter")
     nb = nbformat.read(EXAMPLE, as_version=4)
+    nb.cells.append(nbformat.v4.new_code_cell(  # the tests' own last cell: tqdm's widget form in a kernel
+        "from wbc_dcm import progress\nbar = progress.Progress(1.0)\nbar.update(0.5)\nbar.close()\nprogress.in_notebook()"))
     client = nbclient.NotebookClient(nb, timeout=300, kernel_name=name, resources={"metadata": {"path": str(tmp_path)}})
     try:
         client.km = client.create_kernel_manager()
@@ -44,7 +46,10 @@ def test_walk_notebook_runs(tmp_path, monkeypatch):
     client.execute()  # raises CellExecutionError with the cell's traceback if a cell fails
 
     outs = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "execute_result"]
-    summary, figure, replay, backend = (o["data"] for o in outs)
+    summary, figure, replay, backend, notebook = (o["data"] for o in outs)
+    assert notebook["text/plain"] == "True"
+    widgets = [o for o in nb.cells[-1].outputs if "application/vnd.jupyter.widget-view+json" in o.get("data", {})]
+    assert widgets, nb.cells[-1].outputs  # the bar is a widget, not hidden
     assert "'fell': False" in summary["text/plain"]
     png = base64.b64decode(figure["image/png"])
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 50_000  # a drawn 16 x 11 in figure, not a blank
@@ -92,3 +97,20 @@ def test_viewer_shows_in_a_cell_live_or_recorded(biped):
     with Viewer(biped, open_server=False) as v:
         html = v._repr_html_()
     assert html.startswith("<iframe srcdoc=") and "MeshCat.Viewer" in html
+
+
+def test_progress_follows_simulated_time_and_hides_when_nobody_sees_it(monkeypatch, capsys):
+    from wbc_dcm import progress
+
+    bar = progress.Progress(2.0, enabled=True)
+    assert not bar.enabled  # pytest's stderr is no terminal, and this is no notebook
+    bar.update(1.0)
+    bar.close()
+    monkeypatch.setattr(progress, "visible", lambda enabled=True: enabled)
+    bar = progress.Progress(2.0, enabled=True)
+    for i in range(401):  # the loop's 200 Hz ticks over 2 s
+        bar.update(i * 0.005, f"steps {i // 160}")
+    bar.close()
+    err = capsys.readouterr().err
+    assert "2.00/2.00 s" in err and "steps 2" in err
+    assert not progress.Progress(2.0, enabled=False).enabled

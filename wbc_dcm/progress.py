@@ -27,9 +27,9 @@ UPDATE_PERIOD = 0.1
 def in_notebook() -> bool:
     """True inside a Jupyter kernel whose front end can show tqdm's widget form."""
     import tqdm.auto
-    import tqdm.std
+    import tqdm.notebook
 
-    return tqdm.auto.tqdm is not tqdm.std.tqdm
+    return issubclass(tqdm.auto.tqdm, tqdm.notebook.tqdm)  # (tqdm.auto picks the notebook form in a kernel)
 
 
 def visible(enabled: bool = True) -> bool:
