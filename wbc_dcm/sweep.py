@@ -30,9 +30,10 @@ a crash, a lost worker) is a row too, its figures empty. A list or table value (
 as ``push.force``, the summary's ``push``) is stored as its JSON text, so columns stay scalar and
 can be grouped on.
 
-Dataset. ``DIR/part-NNNNNN-XXXXXXXX.parquet``, one file per batch of finished runs (``batch``
-runs, default one per worker slot, or whatever finished within :data:`FLUSH_SECONDS`), each
-written to a hidden temporary file and renamed into place, so a reader (``pandas.read_parquet``,
+Dataset. ``DIR/part-NNNNNN-XXXXXXXX.parquet``, one file per batch of finished runs (written when
+``batch`` runs have finished, default one per worker slot, or at the first run that finishes
+:data:`FLUSH_SECONDS` after the last part), each written to a hidden temporary file and renamed
+into place, so a reader (``pandas.read_parquet``,
 which skips hidden files) never sees half a file and a killed sweep loses at most the batch in
 flight. Rerun with the same ``DIR``, a sweep runs only the runs whose ``run_id`` has no row yet:
 it adds the missing rows and replaces none (a failed run keeps its row; delete the dataset's
@@ -69,7 +70,7 @@ from typing import Any, Callable, Iterable
 
 from .errors import ConfigError, WbcError
 
-FLUSH_SECONDS = 60.0  # s: finished rows wait at most this long for their batch (bounds a kill's loss)
+FLUSH_SECONDS = 60.0  # s: a run finishing this long after the last part writes the rows so far (bounds a kill's loss)
 PART_GLOB = "part-*.parquet"
 RESERVED = ("run_id", "scenario", "seed", "error")  # columns of every row, never a parameter's name
 EXTRA_HINT = "pip install 'wbc-dcm[sweep]'"
@@ -482,7 +483,8 @@ def execute(runs: list[Run], out, client, *, derive: Callable | None = None, bat
                 flushed = time.monotonic()
     finally:
         ds.append(buffer)  # also when interrupted: what finished is kept
-        client.cancel([f for f in futures if not f.done()])
+        with contextlib.suppress(Exception):  # (a lost scheduler must not hide why we stopped)
+            client.cancel([f for f in futures if not f.done()])
         if own_bar:
             bar.close()
     wanted = {r.run_id for r in runs}
