@@ -1,10 +1,11 @@
 """Sweep throughput with 1 and with 2 worker processes: prints runs per minute and their ratio.
 
-Run: ``python benchmarks/bench_sweep.py [--seeds 0-3] [--duration 0]``. The
+Run: ``python benchmarks/bench_sweep.py [--seeds 0-3] [--duration 0] [--repeat 2]``. The
 sweep is the issue's (``push``, ``push.force`` = +-15 N s) over the seeds, the full scenario unless
 ``--duration`` (s) is given. Each worker count runs the whole sweep into a fresh dataset, the
-cluster's start included (what a user waits for); the ratio is what a second core buys. Wall-clock
-on a shared machine: run it when the machine is otherwise idle; tests never assert on it.
+cluster's start included (what a user waits for), ``--repeat`` times, interleaved; the ratio of
+the fastest of each is what a second core buys. Wall-clock on a shared machine: run it when the
+machine is otherwise idle; tests never assert on it.
 """
 
 from __future__ import annotations
@@ -37,17 +38,21 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seeds", default="0-3", help="seeds (default 0-3: 8 runs)")
     ap.add_argument("--duration", type=float, default=0.0, help="simulated seconds of each run (0: the whole scenario)")
+    ap.add_argument("--repeat", type=int, default=2, help="sweeps per worker count, interleaved; the fastest counts")
     args = ap.parse_args()
     fixed = {"duration": args.duration} if args.duration > 0 else {}
     runs = sweep.plan("push", {"push.force": [[0, 1500, 0], [0, -1500, 0]]}, sweep.parse_seeds(args.seeds), fixed)
     print(f"{len(runs)} runs of push ({args.duration or 'whole scenario'} s), load average {os.getloadavg()[0]:.1f}")
-    walls = {}
+    walls: dict = {1: [], 2: []}
     with tempfile.TemporaryDirectory() as d:
-        for n in (1, 2):
-            walls[n], in_flight = measure(n, runs, os.path.join(d, f"w{n}"))
-            print(f"  {n} worker(s): {walls[n]:6.1f} s, {60 * len(runs) / walls[n]:5.1f} runs/min, "
-                  f"{in_flight:.2f} simulations in flight on average (load average {os.getloadavg()[0]:.1f})")
-    print(f"  throughput 2 workers / 1 worker: {walls[1] / walls[2]:.2f}x (load average now {os.getloadavg()[0]:.1f})")
+        for i in range(args.repeat):  # interleaved, so both see the same spells of load
+            for n in (1, 2):
+                wall, in_flight = measure(n, runs, os.path.join(d, f"w{n}-{i}"))
+                walls[n].append(wall)
+                print(f"  {n} worker(s): {wall:6.1f} s, {60 * len(runs) / wall:5.1f} runs/min, "
+                      f"{in_flight:.2f} simulations in flight on average (load average {os.getloadavg()[0]:.1f})")
+    best = {n: min(w) for n, w in walls.items()}
+    print(f"  throughput 2 workers / 1 worker, fastest of {args.repeat} each: {best[1] / best[2]:.2f}x")
 
 
 if __name__ == "__main__":
