@@ -506,12 +506,13 @@ def cmd_sweep(args) -> int:
     if len(grid) != len(args.grid):
         raise ConfigError("--grid: a key is given twice")
     fixed = dict(parse_assignment(s) for s in args.overrides)
-    runs = plan(args.scenario, grid, parse_seeds(args.seeds), fixed)
+    seeds = parse_seeds(args.seeds)
+    runs = plan(args.scenario, grid, seeds, fixed)
     ds = Dataset(args.out)
     _need("distributed")
     done = ds.run_ids() & {r.run_id for r in runs}
-    print(f"sweep {args.scenario}: {len(runs)} runs ({len(runs) // len(parse_seeds(args.seeds))} combinations x "
-          f"{len(parse_seeds(args.seeds))} seeds), {len(done)} already in {args.out}", file=sys.stderr)
+    print(f"sweep {args.scenario}: {len(runs)} runs ({len(runs) // len(seeds)} combinations x {len(seeds)} seeds), "
+          f"{len(done)} already in {args.out}", file=sys.stderr)
 
     def stop(signum, frame):  # SIGTERM ends like Ctrl-C: the finished rows are written first
         raise KeyboardInterrupt
