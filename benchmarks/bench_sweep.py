@@ -16,20 +16,22 @@ import tempfile
 import time
 
 
-def measure(workers: int, runs, out: str) -> tuple[float, float]:
-    """Seconds for the sweep of ``runs`` on a LocalCluster of ``workers`` processes, and the mean
-    number of simulations in flight (their summed ``wall_time`` over the sweep's: near ``workers``
-    when the engine runs them side by side, however loaded the machine)."""
+def measure(workers: int, runs, out: str) -> tuple[float, float, float]:
+    """For the sweep of ``runs`` on a LocalCluster of ``workers`` processes: the seconds the cluster
+    took to start, the seconds of :func:`~wbc_dcm.sweep.execute` (the workers' first imports
+    included), and the mean number of simulations in flight (their summed ``wall_time`` over the
+    execution's: near ``workers`` when the engine runs them side by side, however loaded the machine)."""
     from wbc_dcm import sweep
 
     t0 = time.perf_counter()
     with sweep.cluster(workers=workers) as client:
+        t1 = time.perf_counter()
         rows = sweep.execute(runs, out, client, progress=False)
-    wall = time.perf_counter() - t0
+        t2 = time.perf_counter()
     failed = sum(r["error"] is not None for r in rows)
     if failed:
         raise SystemExit(f"{failed} runs failed")
-    return wall, sum(r["wall_time"] for r in rows) / wall
+    return t1 - t0, t2 - t1, sum(r["wall_time"] for r in rows) / (t2 - t1)
 
 
 def main() -> None:
@@ -43,16 +45,19 @@ def main() -> None:
     fixed = {"duration": args.duration} if args.duration > 0 else {}
     runs = sweep.plan("push", {"push.force": [[0, 1500, 0], [0, -1500, 0]]}, sweep.parse_seeds(args.seeds), fixed)
     print(f"{len(runs)} runs of push ({args.duration or 'whole scenario'} s), load average {os.getloadavg()[0]:.1f}")
-    walls: dict = {1: [], 2: []}
+    runs_s: dict = {1: [], 2: []}
+    total_s: dict = {1: [], 2: []}
     with tempfile.TemporaryDirectory() as d:
         for i in range(args.repeat):  # interleaved, so both see the same spells of load
             for n in (1, 2):
-                wall, in_flight = measure(n, runs, os.path.join(d, f"w{n}-{i}"))
-                walls[n].append(wall)
-                print(f"  {n} worker(s): {wall:6.1f} s, {60 * len(runs) / wall:5.1f} runs/min, "
-                      f"{in_flight:.2f} simulations in flight on average (load average {os.getloadavg()[0]:.1f})")
-    best = {n: min(w) for n, w in walls.items()}
-    print(f"  throughput 2 workers / 1 worker, fastest of {args.repeat} each: {best[1] / best[2]:.2f}x")
+                start, wall, in_flight = measure(n, runs, os.path.join(d, f"w{n}-{i}"))
+                runs_s[n].append(wall)
+                total_s[n].append(start + wall)
+                print(f"  {n} worker(s): cluster start {start:5.1f} s, runs {wall:6.1f} s ({60 * len(runs) / wall:5.1f} "
+                      f"runs/min), {in_flight:.2f} simulations in flight on average (load average {os.getloadavg()[0]:.1f})")
+    r, t = ({n: min(v) for n, v in x.items()} for x in (runs_s, total_s))
+    print(f"  throughput 2 workers / 1 worker, fastest of {args.repeat} each: {r[1] / r[2]:.2f}x "
+          f"({t[1] / t[2]:.2f}x with the cluster's start)")
 
 
 if __name__ == "__main__":
