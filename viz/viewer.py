@@ -36,6 +36,10 @@ leaves its marker as it was: ``t`` (s), ``qpos`` (MuJoCo order ``[x y z qw qx qy
 yaw, t_start, t_end), ``footsteps_executed`` (n, 5: side, t, x, y, z), ``push_active``,
 ``push_force`` (3,), ``push_point`` (3,), ``sole_size`` (2,).
 
+In a notebook a ``Viewer`` as a cell's value shows itself (:meth:`Viewer.iframe_html`): the live
+server's page in an iframe, or, for a recording viewer without a server (e.g.
+:func:`wbc_dcm.viz.replay.build_replay` of a finished run's log), the self-contained replay page.
+
 Cost (the view must cost the loop little): only what changed is sent, every frame in ONE batched
 ZMQ message (see :mod:`wbc_dcm.viz.server`), and the reply is read at the next frame, so the loop
 pays the packing, not the round trip. ``update`` drops frames closer than ``min_period`` (1/60 s)
@@ -92,6 +96,7 @@ ARROW_LENGTH = 0.45  # m
 FOLLOW_TAU = 0.5  # s, smoothing of the view following the CoM
 VIEW_HEIGHT = 0.4  # m, height above the ground of the point the camera looks at
 _EXT_F32 = 0x17  # meshcat's msgpack extension code for Float32Array
+IFRAME_HEIGHT = 480  # px, a notebook cell's view (Viewer.iframe_html): the scene and its controls fit
 
 
 def marker_path(key: str) -> str:
@@ -563,6 +568,26 @@ class Viewer:
         with open(path, "w", encoding="utf-8") as f:
             f.write(self.static_html(title=title))
         return path
+
+    def iframe_html(self, height: int = IFRAME_HEIGHT) -> str:
+        """The view as an ``<iframe>`` for a notebook cell (or any HTML page): the live server's
+        page while a server runs (the browser showing the notebook must reach ``url``: the same
+        machine, or a tunnel), else the self-contained page of :meth:`static_html` inline
+        (``srcdoc``: the scene and, if recorded, its animation; no server, works offline)."""
+        import html
+
+        if self.server is not None and not self._closed and self.server.alive:
+            src = f'src="{html.escape(self.url)}"'
+        elif self.local is not None:
+            src = f'srcdoc="{html.escape(self.static_html())}"'
+        else:
+            return "<p>wbc-dcm viewer: closed (no server, nothing recorded)</p>"
+        return (f'<iframe {src} style="width: 100%; height: {int(height)}px; border: 0" '
+                'title="wbc-dcm viewer" allowfullscreen></iframe>')
+
+    def _repr_html_(self) -> str:
+        """A ``Viewer`` as a notebook cell's value shows itself: :meth:`iframe_html`."""
+        return self.iframe_html()
 
     def flush(self) -> None:
         """Wait until the server has taken every command sent so far."""

@@ -389,14 +389,13 @@ MAX_WORKERS = 64  # processes of a study: each runs one simulation on one core
 
 
 def cmd_study(args) -> int:
-    import json
-
     from . import studies
+    from .sweep import parse_seeds
 
     if args.workers is not None and not 1 <= args.workers <= MAX_WORKERS:
         raise ConfigError(f"--workers: must be in 1..{MAX_WORKERS}, got {args.workers}")
-    if args.name != "push-map" and (args.overrides or args.robot is not None):
-        raise ConfigError(f"study {args.name}: --set and --robot apply to push-map only (this study fixes its runs)")
+    if args.name != "push-map" and args.robot is not None:
+        raise ConfigError(f"study {args.name}: --robot applies to push-map only (this study fixes its runs)")
     if args.robot is not None:
         from .robot import load_robot
 
@@ -405,52 +404,45 @@ def cmd_study(args) -> int:
         from .config import load_scenario
 
         load_scenario("push", list(args.overrides))  # likewise each override
-    out = check_file_target(Path(args.out) / f"{args.name}.json", "--out")
+    out = Path(args.out)
+    rows = out / f"{args.name}.parquet"
+    kw = dict(workers=args.workers, scheduler=args.scheduler, out=rows, progress=not args.quiet,
+              overrides=list(getattr(args, "overrides", None) or []))
+    if args.seeds:
+        kw["seeds"] = parse_seeds(args.seeds)
     if args.name == "push-map":
-        data = studies.push_map(args.robot or "biped12", workers=args.workers, overrides=tuple(args.overrides))
-        print(f"push map on {data['robot']} ({data['runs']} runs): largest impulse (N s) recovered with every smaller one")
-        print(f"{'dir':>4} {'phase':>5} {'adapt':>6} {'fixed':>6} {'LIPM 0-step':>11} {'LIPM 1-step':>11}")
-        for r in data["table"]:
-            print(f"{r['direction']:>4} {r['phase']:5.2f} {r['with_adaptation']:6.0f} {r['without_adaptation']:6.0f} "
-                  f"{r['lipm_zero_step']:11.1f} {r['lipm_one_step']:11.1f}")
-    elif args.name == "mpc":
-        data = studies.mpc_comparison(workers=args.workers)
-        print(f"DCM-MPC against the ZMP MPC baseline (flat: mean over seeds {data['seeds']}; push map: mid right support)")
-        print(f"{'mpc':>4} {'flat max DCM err':>16} {'rms':>6} {'CoP centre-line':>15} {'falls':>5} {'RTF':>5}   "
-              "push map adapt / fixed (N s): +y -y +x -x")
-        for k in ("dcm", "zmp"):
-            f = data[k]["flat"]
-            pm = {r["direction"]: r for r in data[k]["push_map"]}
-            cells = "  ".join(f"{pm[d]['with_adaptation']:.0f}/{pm[d]['without_adaptation']:.0f}" for d in ("+y", "-y", "+x", "-x"))
-            print(f"{k:>4} {f['max_dcm_error'] * 100:13.1f} cm {f['rms_dcm_error'] * 100:3.1f} cm "
-                  f"{f['cop_centerline_dev'] * 1000:12.1f} mm {f['fell']:5d} {f['real_time_factor']:5.1f}   {cells}")
-    elif args.name == "ekf":
-        data = studies.ekf_comparison(workers=args.workers)
-        for k in ("ekf", "raw"):
-            print(k, json.dumps(data[k]))
+        data = studies.push_map(args.robot or "biped12", **kw)
     else:
-        data = studies.terrain_sweep(workers=args.workers)
-        for r in data["rows"]:
-            print(f"seed {r['seed']} adaptation {str(r['step_adaptation']):5s}: fell {r['fell']} steps {r['steps']} "
-                  f"distance {r['distance']:.2f} m max DCM error {r['max_dcm_error']:.3f} m")
-    write_json(out, data)
-    print(f"-> {out}")
+        data = {"mpc": studies.mpc_comparison, "ekf": studies.ekf_comparison, "terrain": studies.terrain_sweep}[args.name](**kw)
+    print(studies.report(args.name, data))
+    path = studies.write(out, args.name, data)
+    print(f"-> {path} (rows: {rows})")
+    if data.get("reused_rows"):
+        print(f"note: {data['reused_rows']} runs were not run again: their rows were already in {rows} "
+              "(give another --out after changing the code)", file=sys.stderr)
     return 0
 
 
 def _register_study(sub) -> None:
     p = _subcommand(
         sub, "study", cmd_study,
-        help="parameter studies: push-recovery map, EKF on/off, DCM- vs ZMP-MPC, terrain seeds (many runs, in parallel)",
-        description="Run a study of many closed-loop simulations and print / save its table.",
-        epilog="examples:\n  wbc-dcm study push-map\n  wbc-dcm study ekf\n  wbc-dcm study mpc\n  wbc-dcm study terrain",
+        help="parameter studies over seeds: push-recovery map, EKF on/off, DCM- vs ZMP-MPC, terrain seeds (on a Dask cluster)",
+        description="Run a study of many closed-loop simulations over seeds on the sweep engine (a LocalCluster of\n"
+        "--workers processes, or --scheduler ADDRESS); print its table, save it as OUT/NAME.json beside its rows\n"
+        "(OUT/NAME.parquet). Rerun with the same --out to finish an interrupted study.",
+        epilog="examples:\n  wbc-dcm study push-map\n  wbc-dcm study push-map --seeds 0-4 --workers 2\n  wbc-dcm study ekf\n"
+        "  wbc-dcm study mpc\n  wbc-dcm study terrain --seeds 1-16",
     )
     p.add_argument("name", choices=["push-map", "ekf", "mpc", "terrain"])
     p.add_argument("--robot", help="robot (push-map only; default biped12)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-                   help="override a dotted scenario key in every run (push-map only; repeatable)")
-    p.add_argument("--out", default="runs/studies", help="folder for the JSON result (default runs/studies)")
-    p.add_argument("--workers", type=int, help=f"parallel processes, 1..{MAX_WORKERS} (default: one per core)")
+                   help="override a dotted scenario key in every run (repeatable)")
+    p.add_argument("--seeds", metavar="A-B", help="seeds: A-B inclusive, N, or a comma list (default 0-2; terrain 1-3)")
+    p.add_argument("--out", default="runs/studies", help="folder for NAME.json and the rows NAME.parquet (default runs/studies)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--workers", type=int, help=f"processes of the local cluster, 1..{MAX_WORKERS} (default: one per core)")
+    g.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://127.0.0.1:8786")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
 
 
 def _register_replay(sub) -> None:
@@ -459,7 +451,13 @@ def _register_replay(sub) -> None:
     register_replay(sub)
 
 
-_EXTRA: list = [_register_bench, _register_replay, _register_study]  # subcommands defined next to their code
+def _register_sweep(sub) -> None:
+    from .sweep import register
+
+    register(sub)
+
+
+_EXTRA: list = [_register_bench, _register_replay, _register_study, _register_sweep]  # subcommands defined next to their code
 
 
 def main(argv: list[str] | None = None) -> int:
