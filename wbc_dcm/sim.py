@@ -23,7 +23,6 @@ CoP the controller measured), ``support`` (K, 8, 2) the support polygon (nan-pad
 from __future__ import annotations
 
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Callable, Protocol
@@ -36,6 +35,7 @@ from .errors import WbcError
 from .lipm import halfspaces, margin, support_polygon
 from .robot import RobotSpec, load_robot
 from .sensors import Measurement
+from .progress import Progress
 from .task_stack import PeakPoseErrors
 from .terrain import Terrain, make_terrain
 
@@ -109,29 +109,6 @@ class TickState:
         if self._truth is None:
             self._truth = {k: v[0] for k, v in self._plant.truth_series([self._row]).items()}
         return self._truth
-
-
-class Progress:
-    """A one-line progress bar on stderr, only on a TTY and when not quiet."""
-
-    def __init__(self, total: float, enabled: bool):
-        self.total = total
-        self.enabled = enabled and sys.stderr.isatty()
-        self.last = -1.0
-
-    def update(self, t: float, extra: str = "") -> None:
-        if not self.enabled or t - self.last < 0.25:
-            return
-        self.last = t
-        frac = min(t / self.total, 1.0) if self.total > 0 else 1.0
-        n = int(30 * frac)
-        sys.stderr.write(f"\r[{'#' * n}{'.' * (30 - n)}] {t:6.2f}/{self.total:.2f} s {extra}   ")
-        sys.stderr.flush()
-
-    def close(self) -> None:
-        if self.enabled:
-            sys.stderr.write("\n")
-            sys.stderr.flush()
 
 
 def _height_map(terrain: Terrain | None) -> Terrain | None:
@@ -208,7 +185,8 @@ def simulate(
             if reason:
                 fell, fall_time, fall_reason, stop_time = True, t, reason, t
                 break
-            bar.update(t, f"steps {len(report.touchdowns)}")
+            if bar.enabled:
+                bar.update(t, f"steps {len(report.touchdowns)}")
     except WbcError as e:
         error = f"t={plant.t:.3f} s: {e}"
         stop_time = plant.t
