@@ -94,6 +94,9 @@ class GaitConfig(_Checked):
     step_length: float = _f(0.10, -0.5, 0.5, doc="m, forward advance of each footstep")
     step_width: float = _f(0.14, 0.0, 0.6, lo_open=True, doc="m, lateral distance between the feet")
     swing_height: float = _f(0.025, 0.0, 0.3, doc="m, apex of the swing foot above its path")
+    cop_inset: float = _f(0.0, 0.0, 0.1, doc=(
+        "m, each single support's CoP reference lies this far inside the stance sole's centre, toward the "
+        "body's centre line (narrower DCM sway: more room on the sole's outer side for a push toward it)"))
     n_steps: int = _f(22, 1, 1000, doc="number of steps (swings); the last one closes the feet")
     first_swing: str = _choice("right", ("left", "right"), doc="foot that swings first")
     initial_double_support: float = _f(1.4, 0.2, 30.0, doc="s, standing double support before the first step")

@@ -105,7 +105,7 @@ class WalkingController:
         self.height_map = height_map if sc.terrain.known else None
         plan = plan_footsteps(sc.gait, sole_size=spec.sole_size,
                               height=None if self.height_map is None else self._ground_height)
-        self.gait = GaitState(plan, spec.sole_size, self.height_map)
+        self.gait = GaitState(plan, spec.sole_size, self.height_map, cop_inset=sc.gait.cop_inset)
         self.schedule = ContactSchedule(self.gait, rows=8, margin=cfg.mpc.margin)
         self.nominal = self.plan = plan_from_gait(plan, self.omega)
         self.robot = build_placo(spec)

@@ -97,6 +97,13 @@ class GaitPlan:
         return int(min(np.searchsorted(self.step_t1, t, side="right"), len(self.step_t1) - 1))
 
 
+def stance_cop(position, yaw: float, side: str, inset: float) -> np.ndarray:
+    """The CoP reference (2,) of a single support on the ``side`` foot at ``position`` (heading
+    ``yaw``): the sole centre moved ``inset`` (m) toward the body's centre line (``gait.cop_inset``)."""
+    lat = np.array([-math.sin(yaw), math.cos(yaw)])
+    return np.asarray(position, dtype=float)[:2] - (1.0 if side == "left" else -1.0) * inset * lat
+
+
 def plan_footsteps(
     gait: GaitConfig,
     start: tuple[float, float] = (0.0, 0.0),
@@ -143,7 +150,7 @@ def plan_footsteps(
     side = gait.first_swing
     for k in range(1, n + 1):
         stance = current[other[side]]
-        stance_cops.append(contacts[stance]["position"][:2].copy())
+        stance_cops.append(stance_cop(contacts[stance]["position"], gait.direction, other[side], gait.cop_inset))
         x_land = k * gait.step_length if k < n else (n - 1) * gait.step_length
         src = current[side]
         contacts[src]["t_end"] = float(lift[k - 1])

@@ -24,7 +24,7 @@ from typing import Protocol
 
 import numpy as np
 
-from .footsteps import GaitPlan
+from .footsteps import GaitPlan, stance_cop
 
 
 class Side(str, Enum):
@@ -105,8 +105,10 @@ class GaitState:
     ``touchdowns`` lists ``(t, side, landed position (3,))`` as the controller measured them.
     """
 
-    def __init__(self, plan: GaitPlan, sole_size: tuple[float, float], height_map: HeightMap | None = None):
+    def __init__(self, plan: GaitPlan, sole_size: tuple[float, float], height_map: HeightMap | None = None,
+                 cop_inset: float = 0.0):
         self.nominal = plan
+        self.cop_inset = cop_inset  # see footsteps.stance_cop
         self.sole_size = (float(sole_size[0]), float(sole_size[1]))
         self.height_map = height_map
         fs = plan.footsteps
@@ -143,11 +145,13 @@ class GaitState:
 
     def step_cops(self) -> np.ndarray:
         """CoP reference ``r_i`` of every step (M, 2): the initial stance between both feet, each
-        swing's stance sole centre, the final stance between both feet (see :mod:`footsteps`)."""
+        swing's stance sole centre (moved ``cop_inset`` inward: :func:`~wbc_dcm.footsteps.stance_cop`),
+        the final stance between both feet (see :mod:`footsteps`)."""
         last = {side: i for i, side in enumerate(self.sides)}
         first = 0.5 * (self.positions[0, :2] + self.positions[1, :2])
         end = 0.5 * (self.positions[last[Side.LEFT], :2] + self.positions[last[Side.RIGHT], :2])
-        stance = [self.positions[w.stance, :2] for w in self.swings]
+        stance = [stance_cop(self.positions[w.stance], float(self.yaws[w.stance]), w.side.other.value, self.cop_inset)
+                  for w in self.swings]
         return np.vstack([first, *stance, end])
 
     def steps_from(self, i: int, count: int) -> tuple[np.ndarray, np.ndarray, float]:
