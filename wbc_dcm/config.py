@@ -90,6 +90,43 @@ class StepConfig:
 
 
 @dataclass(frozen=True)
+class EstimatorConfig:
+    """State estimation (wbc_dcm.ekf, wbc_dcm.attitude, wbc_dcm.sensors): the EKF's pendulum model,
+    its noises and initial spread, the attitude filter's gains, the raw estimator's low-pass."""
+
+    pendulum: str = _choice("variable", ("variable", "fixed"), doc=(
+        "EKF pendulum: variable = omega^2 (g + c_z'') / (c_z - p_z) with the CoP's height and the measured "
+        "vertical acceleration; fixed = g / (c_z - z_ground) with the anchor sole's height"))
+    sigma_c_kin: float = _f(2.5e-3, 0.0, 1.0, lo_open=True, doc=(
+        "m, kinematic CoM noise (1e-3 rad encoders over ~0.8 m legs: 2-3 mm)"))
+    sigma_p_ft: float = _f(8e-3, 0.0, 1.0, lo_open=True, doc="m, CoP noise of the sole force-torque sensors")
+    sigma_acc: float = _f(0.3, 0.0, 100.0, lo_open=True, doc=(
+        "m/s^2, IMU acceleration noise as the EKF sees it (the trunk's jolts on stiff servos included): "
+        "0.1 let a start-up jolt blow the estimate up; 1.0 noticed pushes too late"))
+    sigma_acc_model: float = _f(0.5, 0.0, 100.0, lo_open=True, doc=(
+        "m/s^2, horizontal acceleration model error (arms, angular momentum, unmodelled forces), process noise"))
+    sigma_cop_walk: float = _f(0.2, 0.0, 10.0, lo_open=True, doc=(
+        "m/sqrt(s), CoP random walk: how fast the realised CoP may leave the command"))
+    tau_cop: float = _f(0.02, 0.0, 1.0, lo_open=True, doc="s, time constant of the realised CoP following the command")
+    init_std_com: float = _f(0.02, 0.0, 1.0, lo_open=True, doc="m, initial standard deviation of the CoM position")
+    init_std_vel: float = _f(0.2, 0.0, 10.0, lo_open=True, doc="m/s, initial standard deviation of the CoM velocity")
+    init_std_cop: float = _f(0.03, 0.0, 1.0, lo_open=True, doc="m, initial standard deviation of the CoP")
+    raw_tau_vel: float = _f(0.03, 0.0, 1.0, lo_open=True, doc=(
+        "s, low-pass of the raw estimator's finite-difference CoM velocity (controller.ekf = false)"))
+    cop_min_force: float = _f(30.0, 0.0, 1e4, lo_open=True, doc="N, total sole normal force below which no CoP is measured")
+    attitude_kp: float = _f(0.1, 0.0, 100.0, doc=(
+        "rad/s, attitude filter's gain on the gravity error (1 / kp: the time over which the accelerometer "
+        "corrects the gyro's integral)"))
+    attitude_ki: float = _f(0.03, 0.0, 100.0, doc="rad/s^2, attitude filter's integral gain (gyro bias)")
+    attitude_gate: float = _f(2.0, 0.0, 100.0, lo_open=True, doc=(
+        "m/s^2, the attitude filter ignores the accelerometer while | |f| - g | exceeds this (jolts, impacts)"))
+    attitude_start_age: float = _f(0.1, 0.0, 100.0, lo_open=True, doc=(
+        "s, the attitude filter starts as a running average of the level with gain 1 / (start_age + t): "
+        "0.1 s halved the tilt error of the standing start against 0 (one jolty reading set the level; "
+        "measured on flat and terrain recordings), 1 s left it 2-3x higher on terrain"))
+
+
+@dataclass(frozen=True)
 class ControllerConfig:
     """Closed-loop controller settings."""
 
@@ -102,6 +139,7 @@ class ControllerConfig:
     compliance_ff: float = _f(0.2, -1.0, 1.0, doc="feedforward k: CoM command + k (c_ref - p_ref) against servo sway")
     mpc: MpcConfig = field(default_factory=MpcConfig)
     step: StepConfig = field(default_factory=StepConfig)
+    estimator: EstimatorConfig = field(default_factory=EstimatorConfig)
 
     @property
     def tick(self) -> float:

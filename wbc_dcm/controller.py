@@ -110,7 +110,6 @@ class WalkingController:
     Swing ``k`` (0-based here) is step ``k + 1`` of the DCM plan.
     """
 
-    EKF_SIGMA_ACC = 0.3  # m/s^2: 0.1 let a start-up jolt blow the estimate up; 1.0 noticed pushes too late
     HORIZON_STEPS = 12  # steps kept in a replan (the truncation error is ~exp(-omega 10 T))
     EARLY_LIFTOFF = True  # lift the next swing foot early when the DCM runs ahead of / behind the support
     EARLY_TOUCHDOWN_SHIFT = False  # measured: pulling the gait forward to early contacts made pushes worse
@@ -157,7 +156,7 @@ class WalkingController:
         model = self.robot.model
         self.leg_idx_q = np.array([model.joints[model.getJointId(n)].idx_q for n in spec.leg_joints])
         self.q_stand = self.robot.state.q.copy()
-        self.proc = SensorProcessor(spec)
+        self.proc = SensorProcessor(spec, self.est_dt, sc.gait.direction, cfg.estimator)
         self.mass = self.proc.mass
         m = cfg.mpc
         # solved every control tick (faster than its stage period): warm start unshifted
@@ -168,9 +167,7 @@ class WalkingController:
         self._zmp_state = None  # (t0, s0 (3, 2), first jerk (2,)) of the last ZMP MPC solve
         if self.zmp is not None:
             self._tk_zmp = m.dt * np.arange(1, m.zmp_horizon + 1)
-        # the trunk IMU's acceleration is a poor proxy of the CoM's on stiff servos (joint-target
-        # jolts shake the trunk): a loose accelerometer noise keeps it from driving the estimate
-        self.est = DcmEkf(self.est_dt, sigma_acc=self.EKF_SIGMA_ACC) if cfg.ekf else RawEstimator(self.est_dt)
+        self.est = DcmEkf(self.est_dt, cfg.estimator) if cfg.ekf else RawEstimator(self.est_dt, cfg.estimator)
         self.tuner = WeightTuner.for_mpc(self.mpc) if cfg.weight_tuning else None
         self._tune_e0 = None
         self.kappa = cfg.cop_gain
@@ -400,8 +397,9 @@ class WalkingController:
         # --- 2. state estimate (the robot starts standing still)
         if self.tick == 0:
             self.est.reset(pr.com, com_vel0=np.zeros(3), cop0=pr.cop if pr.cop_valid else self.cop_cmd,
-                           z_ground=float(anchor[2, 3]))
-        e = self.est.step(pr.com, pr.cop, pr.cop_valid, pr.acc_world, self.cop_cmd, z_ground=float(anchor[2, 3]))
+                           z_ground=float(anchor[2, 3]), cop_z=pr.cop_z)
+        e = self.est.step(pr.com, pr.cop, pr.cop_valid, pr.acc_world, self.cop_cmd, z_ground=float(anchor[2, 3]),
+                          cop_z=pr.cop_z)
         xi = e.dcm
         self._xi_last = xi
         if not decide:

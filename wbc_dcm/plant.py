@@ -205,25 +205,16 @@ class MujocoPlant:
 
     # -- what the controller sees ----------------------------------------------------------
     def measure(self) -> Measurement:
-        # 36 standard normals a tick: 12 encoders, 3 orientation, 3 gyro, 3 accel, 2 x (3 force +
-        # 3 torque), 3 spare; drawn 256 ticks at a time (the same stream as one draw a tick). The
-        # additive ones are reordered once per block to match the reading vector below.
-        if self._noise_i >= len(self._noise):
-            block = self.rng.standard_normal((256, 36)) * self._noise_scale
-            self._noise = block[:, self._add_idx]
-            self._noise_rot = block[:, 12:15]
-            self._noise_i = 0
-        i = self._noise_i
-        self._noise_i += 1
-        # readings: 12 encoders, gyro, accelerometer, 2 x (sole force, torque); biases then noise
+        """The sensor readings now: encoders, gyro, accelerometer and the sole force-torque sensors,
+        each with its per-run bias (gyro, accelerometer) and white noise ([noise]); no orientation
+        (the controller estimates it from the gyro and the accelerometer)."""
         qpos, gyro, acc, ft = self._readings
         v = np.concatenate((qpos.take(self.qadr), gyro, acc, ft))
         v += self._bias
-        v += self._noise[i]
-        quat = _quat_mul(self._quat_view, _small_rotation(self._noise_rot[i]))
+        v += self.rng.standard_normal(len(v)) * self._noise_scale[self._add_idx]
         force = {"left_foot": v[18:21], "right_foot": v[24:27]}
         torque = {"left_foot": v[21:24], "right_foot": v[27:30]}
-        return Measurement(self.data.time, v[:12], quat, v[12:15], v[15:18], force, torque)
+        return Measurement(self.data.time, v[:12], v[12:15], v[15:18], force, torque)
 
     # -- the truth, for the runner ----------------------------------------------------------
     # Per control tick the runner keeps only :meth:`sample` (copies of the MuJoCo arrays the truth

@@ -1,0 +1,94 @@
+"""Trunk attitude from the IMU's gyro and accelerometer: a Mahony complementary filter on SO(3).
+
+Frames: ``R`` rotates trunk (IMU site) coordinates into the world (z up, x forward, y left); the
+gyro ``w`` (rad/s) and the accelerometer's specific force ``f`` (m/s^2, +g along world z at rest)
+are in the trunk frame. With the gyro bias estimate ``b`` and the world's up axis seen from the
+trunk ``v = R^T e_z``, one update over ``dt`` is (Mahony, Hamel, Pflimlin 2008, "Nonlinear
+complementary filters on the special orthogonal group", the explicit filter with bias):
+
+    e  = (f / |f|) x v              gravity's disagreement with the estimate (trunk frame)
+    b <- b - k_i e dt               gyro bias, integral action on e
+    R <- R exp((w - b + k_p e) dt)  integrate the corrected rate (Pinocchio's exp3 / quaternions)
+
+``e`` is perpendicular to ``v``, so gravity corrects roll and pitch only: the yaw is the gyro's
+integral and drifts with the unobserved part of its bias. Walking accelerations tilt ``f`` away
+from the vertical (about 0.6 m/s^2 of lateral sway, 3.5 degrees); a low ``k_p`` averages them out
+over the gait cycle and the correction is skipped when ``|f|`` is far from ``g`` (a jolt, an impact);
+at the start the gain is that of a running average (``start_age``).
+The filter starts level with ``R`` from the first accelerometer reading (roll and pitch) and the
+scenario's walking direction (yaw), and the bias at zero.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pinocchio as pin
+
+from .errors import StateError
+from .lipm import GRAVITY
+
+E_Z = np.array([0.0, 0.0, 1.0])
+
+
+def tilt_from_gravity(acc: np.ndarray, yaw: float) -> np.ndarray:
+    """The rotation (3, 3) with yaw ``yaw`` about world z whose trunk z axis points along the
+    measured specific force ``acc`` (trunk frame): the attitude of a trunk at rest."""
+    up = np.asarray(acc, dtype=float) / np.linalg.norm(acc)
+    tilt = pin.Quaternion.FromTwoVectors(up, E_Z).toRotationMatrix()  # trunk -> a level frame
+    rpy = pin.rpy.matrixToRpy(tilt)
+    return pin.rpy.rpyToMatrix(rpy[0], rpy[1], yaw)
+
+
+class AttitudeFilter:
+    """Mahony filter on gyro + accelerometer (see the module docstring).
+
+    Args:
+        dt: update period [s].
+        kp: proportional gain on the gravity error [rad/s]; 1 / kp is the time over which the
+            accelerometer corrects the gyro's integral.
+        ki: integral gain for the gyro bias [rad/s^2].
+        acc_gate: the correction is skipped when ``| |f| - g |`` exceeds this [m/s^2].
+        start_age: the start-up gain is 1 / (start_age + time since reset) while that exceeds kp
+            (a running average of the level, which a still robot would have), so that the first
+            readings, often a jolt, do not set the level alone [s].
+    """
+
+    def __init__(self, dt: float, kp: float, ki: float, acc_gate: float, start_age: float = 0.1) -> None:
+        self.dt, self.kp, self.ki, self.acc_gate = float(dt), float(kp), float(ki), float(acc_gate)
+        self.start_age = float(start_age)
+        self.quat = pin.Quaternion.Identity()
+        self.bias = np.zeros(3)
+        self.age = self.start_age  # start_age + time since reset [s]
+        self.initialised = False
+
+    def reset(self, acc: np.ndarray, yaw: float) -> None:
+        """Level the filter on the accelerometer reading ``acc`` at yaw ``yaw``; zero the bias."""
+        acc = np.asarray(acc, dtype=float)
+        if not (np.isfinite(acc).all() and np.linalg.norm(acc) > 0.5 * GRAVITY):
+            raise StateError(f"attitude: cannot level on the accelerometer reading {acc.tolist()}")
+        self.quat = pin.Quaternion(tilt_from_gravity(acc, yaw))
+        self.bias = np.zeros(3)
+        self.age = self.start_age
+        self.initialised = True
+
+    def update(self, gyro: np.ndarray, acc: np.ndarray) -> np.ndarray:
+        """One filter step; returns the new trunk rotation ``R`` (3, 3) (world from trunk)."""
+        gyro = np.asarray(gyro, dtype=float)
+        acc = np.asarray(acc, dtype=float)
+        self.age += self.dt
+        e = np.zeros(3)
+        norm = np.linalg.norm(acc)
+        if abs(norm - GRAVITY) < self.acc_gate:
+            e = np.cross(acc / norm, self.quat.inverse() * E_Z)
+            self.bias -= self.ki * e * self.dt
+        kp = max(self.kp, 1.0 / self.age)  # at the start: a running average of the readings
+        self.quat = self.quat * pin.Quaternion(pin.exp3((gyro - self.bias + kp * e) * self.dt))
+        self.quat.normalize()
+        if not np.isfinite(self.quat.coeffs()).all():
+            raise StateError("attitude: orientation became non-finite")
+        return self.R
+
+    @property
+    def R(self) -> np.ndarray:
+        """The trunk orientation (3, 3), world from trunk."""
+        return self.quat.toRotationMatrix()
