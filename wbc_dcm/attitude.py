@@ -13,7 +13,8 @@ complementary filters on the special orthogonal group", the explicit filter with
 ``e`` is perpendicular to ``v``, so gravity corrects roll and pitch only: the yaw is the gyro's
 integral and drifts with the unobserved part of its bias. Walking accelerations tilt ``f`` away
 from the vertical (about 0.6 m/s^2 of lateral sway, 3.5 degrees); a low ``k_p`` averages them out
-over the gait cycle and the correction is skipped when ``|f|`` is far from ``g`` (a jolt, an impact);
+over the gait cycle and the correction is skipped when ``|f|`` is far from ``g`` or its direction
+far from the estimate's (a jolt, an impact);
 at the start the gain is that of a running average (``start_age``).
 The filter starts level with ``R`` from the first accelerometer reading (roll and pitch) and the
 scenario's walking direction (yaw), and the bias at zero.
@@ -48,13 +49,17 @@ class AttitudeFilter:
             accelerometer corrects the gyro's integral.
         ki: integral gain for the gyro bias [rad/s^2].
         acc_gate: the correction is skipped when ``| |f| - g |`` exceeds this [m/s^2].
+        max_error: the correction is also skipped when the reading's direction and the estimate's
+            disagree by more than this angle [rad] (the start-up jolts read 15-20 degrees off).
         start_age: the start-up gain is 1 / (start_age + time since reset) while that exceeds kp
             (a running average of the level, which a still robot would have), so that the first
             readings, often a jolt, do not set the level alone [s].
     """
 
-    def __init__(self, dt: float, kp: float, ki: float, acc_gate: float, start_age: float = 0.1) -> None:
+    def __init__(self, dt: float, kp: float, ki: float, acc_gate: float, max_error: float = 0.1,
+                 start_age: float = 0.1) -> None:
         self.dt, self.kp, self.ki, self.acc_gate = float(dt), float(kp), float(ki), float(acc_gate)
+        self.max_sin_error = float(np.sin(max_error))
         self.start_age = float(start_age)
         self.quat = pin.Quaternion.Identity()
         self.bias = np.zeros(3)
@@ -80,6 +85,8 @@ class AttitudeFilter:
         norm = np.linalg.norm(acc)
         if abs(norm - GRAVITY) < self.acc_gate:
             e = np.cross(acc / norm, self.quat.inverse() * E_Z)
+            if np.linalg.norm(e) > self.max_sin_error:
+                e = np.zeros(3)
             self.bias -= self.ki * e * self.dt
         kp = max(self.kp, 1.0 / self.age)  # at the start: a running average of the readings
         self.quat = self.quat * pin.Quaternion(pin.exp3((gyro - self.bias + kp * e) * self.dt))

@@ -120,6 +120,9 @@ class EstimatorConfig:
     attitude_ki: float = _f(0.03, 0.0, 100.0, doc="rad/s^2, attitude filter's integral gain (gyro bias)")
     attitude_gate: float = _f(2.0, 0.0, 100.0, lo_open=True, doc=(
         "m/s^2, the attitude filter ignores the accelerometer while | |f| - g | exceeds this (jolts, impacts)"))
+    attitude_max_error: float = _f(0.1, 0.0, 3.2, lo_open=True, doc=(
+        "rad, the attitude filter ignores an accelerometer reading more than this off its estimate "
+        "(the start-up jolts read 15-20 degrees off and, averaged in, moved the kinematic CoM 4-6 mm a tick)"))
     attitude_start_age: float = _f(0.1, 0.0, 100.0, lo_open=True, doc=(
         "s, the attitude filter starts as a running average of the level with gain 1 / (start_age + t): "
         "0.1 s halved the tilt error of the standing start against 0 (one jolty reading set the level; "

@@ -122,7 +122,8 @@ class SensorProcessor:
         self.min_force = cfg.cop_min_force
         self.mass = float(pin.computeTotalMass(self.model))
         self.yaw0 = float(yaw0)
-        self.attitude = AttitudeFilter(dt, cfg.attitude_kp, cfg.attitude_ki, cfg.attitude_gate, cfg.attitude_start_age)
+        self.attitude = AttitudeFilter(dt, cfg.attitude_kp, cfg.attitude_ki, cfg.attitude_gate,
+                                       cfg.attitude_max_error, cfg.attitude_start_age)
 
     def orientation(self, m: Measurement) -> pin.Quaternion:
         """The trunk's attitude after this measurement: the first one levels the filter (at yaw
