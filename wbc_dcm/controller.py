@@ -48,7 +48,6 @@ from .step_adaptation import StepAdaptationPolicy
 from .swing import SwingFoot
 from .task_stack import TaskDef, TaskStack, read_tasks
 
-EKF_SIGMA_ACC = 0.3  # m/s^2: 0.1 let a start-up jolt blow the estimate up; 1.0 noticed pushes too late
 SWING_CLEARANCE_SAMPLES = 12  # points along a swing's straight path checked against known terrain
 LANDING_MOVED = 1e-3  # m: a settling landing that moved more than this moves its footstep at once
 SWING_CORRECTION_MAX = (0.3, 0.1)  # rad, m: a larger measured-to-model trunk discrepancy is a kinematics glitch
@@ -116,9 +115,9 @@ class WalkingController:
         # the servo targets: the actuated joints (the 12 leg joints, then a robot's free joints)
         self.joint_idx_q = np.array([model.joints[model.getJointId(n)].idx_q for n in spec.joints])
         self.q_stand = self.stack.converge() if self.extra_tasks else self.robot.state.q.copy()
-        self.sensing = SensorProcessor(spec)
+        self.sensing = SensorProcessor(spec, cfg.tick, sc.gait.direction, cfg.estimator)
         self.weight = self.sensing.mass * GRAVITY
-        self.estimator = DcmEkf(cfg.tick, sigma_acc=EKF_SIGMA_ACC, sigma_acc_model=float(__import__("os").environ.get("XSAM", 0.5))) if cfg.ekf else RawEstimator(cfg.tick)
+        self.estimator = DcmEkf(cfg.tick, cfg.estimator) if cfg.ekf else RawEstimator(cfg.tick, cfg.estimator)
         self.cop_cmd = self.plan.cops[0].copy()
         self.balance = make_balance(self.omega, cfg, self.cop_cmd)
         self.realisation = self._make_realisation()
@@ -224,9 +223,9 @@ class WalkingController:
         z_ground = float(self.gait.stance_pose(self.anchor)[2, 3])
         if self._estimate is None:  # the robot starts standing still
             self.estimator.reset(sensed.com, com_vel0=np.zeros(3), z_ground=z_ground,
-                                 cop0=sensed.cop if sensed.cop_valid else self.cop_cmd)
+                                 cop0=sensed.cop if sensed.cop_valid else self.cop_cmd, cop_z=sensed.cop_z)
         return self.estimator.step(sensed.com, sensed.cop, sensed.cop_valid, sensed.acc_world, self.cop_cmd,
-                                   z_ground=z_ground)
+                                   z_ground=z_ground, cop_z=sensed.cop_z)
 
     def _early_liftoff(self, t: float) -> None:
         """In double support after a swing: when the estimated DCM has left the support polygon

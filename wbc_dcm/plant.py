@@ -37,17 +37,6 @@ class Truth:
     non_foot_contacts: list
 
 
-def _noisy_quat(q: np.ndarray, rotation: np.ndarray) -> np.ndarray:
-    """The unit quaternion ``q`` (w x y z) turned by the small rotation vector ``rotation`` (rad)."""
-    angle = float(np.linalg.norm(rotation))
-    dq = np.array([1.0, 0.0, 0.0, 0.0])
-    if angle > 0.0:
-        mujoco.mju_axisAngle2Quat(dq, rotation / angle, angle)
-    out = np.empty(4)
-    mujoco.mju_mulQuat(out, q, dq)
-    return out
-
-
 def push_body_id(model: mujoco.MjModel, spec: RobotSpec, name: str) -> int:
     """The MuJoCo body a push names: a body of the robot, or ``<left|right>_<kind>`` (a leg joint
     kind, e.g. ``right_hip_roll``) for the body that joint moves, the same on every robot."""
@@ -107,13 +96,10 @@ class MujocoPlant:
         self._foot_or_world[0] = True
         self._foot_or_world[list(self.mj.all_foot_body_ids)] = True
         sa = self.mj.sensor_adr
-        self._noise_scale = np.repeat([noise.encoder, noise.orientation, noise.gyro, noise.accel,
-                                       noise.force, noise.torque, noise.force, noise.torque],
-                                      [12, 3, 3, 3, 3, 3, 3, 3])
-        self._noise = np.empty((0, 30))
-        self._add_idx = np.r_[0:12, 15:33]  # the additive noises of a 33-draw (see measure)
+        # per reading of measure(): 12 encoders, gyro, accelerometer, 2 x (sole force, torque)
+        self._noise_scale = np.repeat([noise.encoder, noise.gyro, noise.accel, noise.force, noise.torque,
+                                       noise.force, noise.torque], [12, 3, 3, 3, 3, 3, 3])
         self._bias = np.concatenate((np.zeros(12), self.gyro_bias, self.acc_bias, np.zeros(12)))
-        self._noise_i = 0
         self._trunk_body = self.mj.frame_body_ids["trunk"]
         self._zero3 = np.zeros(3)
         self._ft_adr = sa["left_foot_force"][0]  # the four sole sensors are one block of 12
@@ -227,25 +213,16 @@ class MujocoPlant:
 
     # -- what the controller sees ----------------------------------------------------------
     def measure(self) -> Measurement:
-        # 33 standard normals a tick: 12 encoders, 3 orientation, 3 gyro, 3 accel, 2 x (3 force +
-        # 3 torque); drawn 256 ticks at a time (the same stream as one draw a tick). The additive
-        # ones are reordered once per block to match the reading vector below.
-        if self._noise_i >= len(self._noise):
-            block = self.rng.standard_normal((256, 33)) * self._noise_scale
-            self._noise = block[:, self._add_idx]
-            self._noise_rot = block[:, 12:15]
-            self._noise_i = 0
-        i = self._noise_i
-        self._noise_i += 1
-        # readings: 12 encoders, gyro, accelerometer, 2 x (sole force, torque); biases then noise
+        """The sensor readings now: encoders, gyro, accelerometer and the sole force-torque sensors,
+        each with its per-run bias (gyro, accelerometer) and white noise ([noise]); no orientation
+        (the controller estimates it from the gyro and the accelerometer)."""
         qpos, gyro, acc, ft = self._readings
         v = np.concatenate((qpos.take(self.qadr), gyro, acc, ft))
         v += self._bias
-        v += self._noise[i]
-        quat = _noisy_quat(self._quat_view, self._noise_rot[i])
+        v += self.rng.standard_normal(len(v)) * self._noise_scale
         force = {"left_foot": v[18:21], "right_foot": v[24:27]}
         torque = {"left_foot": v[21:24], "right_foot": v[27:30]}
-        return Measurement(self.data.time, v[:12], quat, v[12:15], v[15:18], force, torque)
+        return Measurement(self.data.time, v[:12], v[12:15], v[15:18], force, torque)
 
     # -- the truth, for the runner ----------------------------------------------------------
     # Per control tick the runner keeps only :meth:`sample` (copies of the MuJoCo arrays the truth
