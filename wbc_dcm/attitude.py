@@ -11,7 +11,15 @@ complementary filters on the special orthogonal group", the explicit filter with
     R <- R exp((w - b + k_p e) dt)  integrate the corrected rate (Pinocchio's exp3 / quaternions)
 
 ``e`` is perpendicular to ``v``, so gravity corrects roll and pitch only: the yaw is the gyro's
-integral and drifts with the unobserved part of its bias. Walking accelerations tilt ``f`` away
+integral and drifts with the unobserved part of its bias.
+
+Legged robots also know their attitude from their feet: a sole standing on ground whose
+orientation the controller believes (its footstep's yaw, and on known terrain the map's tilt),
+seen through the leg's encoders, gives a full rotation ``R_kin`` of the trunk. With
+``kinematic > 0`` (rad/s) each update adds the rotation error ``e_k = vee(skew(R^T R_kin)) / 2``
+with that gain (and into the bias integral), which holds roll, pitch and yaw to the feet while a
+foot stands (Mahony et al. 2008's filter with a second, direct measurement); 0 leaves gyro and
+accelerometer alone. Walking accelerations tilt ``f`` away
 from the vertical (about 0.6 m/s^2 of lateral sway, 3.5 degrees); a low ``k_p`` averages them out
 over the gait cycle and the correction is skipped when ``|f|`` is far from ``g`` or its direction
 far from the estimate's (a jolt, an impact);
@@ -57,8 +65,9 @@ class AttitudeFilter:
     """
 
     def __init__(self, dt: float, kp: float, ki: float, acc_gate: float, max_error: float = 0.1,
-                 start_age: float = 0.1) -> None:
+                 start_age: float = 0.1, kinematic: float = 0.0) -> None:
         self.dt, self.kp, self.ki, self.acc_gate = float(dt), float(kp), float(ki), float(acc_gate)
+        self.kinematic = float(kinematic)
         self.max_sin_error = float(np.sin(max_error))
         self.start_age = float(start_age)
         self.quat = pin.Quaternion.Identity()
@@ -76,8 +85,9 @@ class AttitudeFilter:
         self.age = self.start_age
         self.initialised = True
 
-    def update(self, gyro: np.ndarray, acc: np.ndarray) -> np.ndarray:
-        """One filter step; returns the new trunk rotation ``R`` (3, 3) (world from trunk)."""
+    def update(self, gyro: np.ndarray, acc: np.ndarray, R_kin: np.ndarray | None = None) -> np.ndarray:
+        """One filter step; ``R_kin`` (3, 3): the trunk's rotation as a standing foot sees it, or
+        None. Returns the new trunk rotation ``R`` (3, 3) (world from trunk)."""
         gyro = np.asarray(gyro, dtype=float)
         acc = np.asarray(acc, dtype=float)
         self.age += self.dt
@@ -89,7 +99,13 @@ class AttitudeFilter:
                 e = np.zeros(3)
             self.bias -= self.ki * e * self.dt
         kp = max(self.kp, 1.0 / self.age)  # at the start: a running average of the readings
-        self.quat = self.quat * pin.Quaternion(pin.exp3((gyro - self.bias + kp * e) * self.dt))
+        e = kp * e
+        if R_kin is not None and self.kinematic > 0.0:
+            D = self.quat.toRotationMatrix().T @ np.asarray(R_kin, dtype=float)
+            e_k = 0.5 * np.array([D[2, 1] - D[1, 2], D[0, 2] - D[2, 0], D[1, 0] - D[0, 1]])
+            self.bias -= self.ki * e_k * self.dt
+            e = e + self.kinematic * e_k
+        self.quat = self.quat * pin.Quaternion(pin.exp3((gyro - self.bias + e) * self.dt))
         self.quat.normalize()
         if not np.isfinite(self.quat.coeffs()).all():
             raise StateError("attitude: orientation became non-finite")

@@ -177,9 +177,7 @@ class CopLoopConfig(_Checked):
     min_load: float = _f(0.05, 0.0, 1.0, doc="share of m g below which a sole's CoP is not tracked (its CoP is noise)")
 
 
-
-
-
+@dataclass(frozen=True)
 class EstimatorConfig(_Checked):
     """State estimation (wbc_dcm.ekf, wbc_dcm.attitude, wbc_dcm.sensors): the EKF's pendulum model,
     its noises and initial spread, the attitude filter's gains, the raw estimator's low-pass."""
@@ -210,6 +208,9 @@ class EstimatorConfig(_Checked):
         "rad/s, attitude filter's gain on the gravity error (1 / kp: the time over which the accelerometer "
         "corrects the gyro's integral)"))
     attitude_ki: float = _f(0.03, 0.0, 100.0, doc="rad/s^2, attitude filter's integral gain (gyro bias)")
+    attitude_kinematic: float = _f(1.0, 0.0, 100.0, doc=(
+        "rad/s, gain of the stance sole's orientation (its footstep's, seen through the encoders) on the attitude "
+        "filter; 0: gyro and accelerometer alone (yaw drifts with the gyro bias)"))
     attitude_gate: float = _f(2.0, 0.0, 100.0, lo_open=True, doc=(
         "m/s^2, the attitude filter ignores the accelerometer while | |f| - g | exceeds this (jolts, impacts)"))
     attitude_max_error: float = _f(0.1, 0.0, 3.2, lo_open=True, doc=(
@@ -222,7 +223,8 @@ class EstimatorConfig(_Checked):
 
 
 @dataclass(frozen=True)
-class ControllerConfig(_Checked):    """Closed-loop controller settings."""
+class ControllerConfig(_Checked):
+    """Closed-loop controller settings."""
 
     SECTION = 'controller.'
 

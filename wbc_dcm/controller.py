@@ -64,7 +64,7 @@ class ControlReport:
     commands: ``cop_cmd`` (2,) the balance part's CoP, ``com_cmd`` (3,) the task stack's CoM target;
     ``cop_meas`` (2,) the CoP from the sole sensors (nan when unloaded); ``support`` (V, 2) the
     support polygon now; ``swing_side`` ("left", "right", "" in double support); ``status`` and
-    ``active`` of the balance solve; the gait's ``footsteps`` (F, 7), ``touchdowns`` (n, 5) and
+    ``active`` of the balance solve; the gait's ``footsteps`` (F, 7), ``touchdowns`` (n, 8) and
     ``adaptations`` (n, 5) so far (:meth:`~wbc_dcm.gait.GaitState.table`,
     :meth:`~wbc_dcm.gait.GaitState.touchdown_table`, :meth:`~wbc_dcm.gait.GaitState.adaptation_table`);
     ``adaptation_failures``, the step-adaptation QPs that failed so far.
@@ -187,7 +187,8 @@ class WalkingController:
             self._early_liftoff(t)
         swing = self._swing_at(t)
         self._choose_anchor(swing, loads)
-        sensed = self.sensing.process(meas, self.anchor.frame, self.gait.stance_pose(self.anchor))
+        anchored = loads[self.anchor] > self.cfg.swing.contact_load * self.weight
+        sensed = self.sensing.process(meas, self.anchor.frame, self.gait.stance_pose(self.anchor), anchored)
         if self.settling is not None:
             self._follow_landing(t, sensed)
         est = self._estimate = self._estimate_state(sensed)

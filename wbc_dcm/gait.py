@@ -102,7 +102,8 @@ class GaitState:
     (list of :class:`Side`), contact interval ``t_start``/``t_end`` (F,) (``inf`` while a foot
     stays); ``swings`` (list of :class:`Swing`); ``bounds`` (M - 1,) step boundaries. ``current``
     maps each side to the footstep it stands on (or left from); ``k`` is the current or next swing.
-    ``touchdowns`` lists ``(t, side, landed position (3,))`` as the controller measured them.
+    ``touchdowns`` lists ``(t, side, landed position (3,), aimed position (3,))`` as the
+    controller measured them.
     """
 
     def __init__(self, plan: GaitPlan, sole_size: tuple[float, float], height_map: HeightMap | None = None,
@@ -183,9 +184,10 @@ class GaitState:
         return np.array(self.adaptations, dtype=float).reshape(-1, 5)
 
     def touchdown_table(self) -> np.ndarray:
-        """(n, 5) touchdowns as measured: side (0 left, 1 right), time, x, y, z."""
-        rows = [[s.index, t, *p] for t, s, p in self.touchdowns]
-        return np.array(rows, dtype=float).reshape(-1, 5)
+        """(n, 8) touchdowns: side (0 left, 1 right), time, where the foot was measured to land
+        (x, y, z) and where the controller aimed it (x, y, z: the footstep as it stood then)."""
+        rows = [[s.index, t, *p, *aimed] for t, s, p, aimed in self.touchdowns]
+        return np.array(rows, dtype=float).reshape(-1, 8)
 
     # -- changing --------------------------------------------------------------------------
     def _changed(self, timing: bool) -> None:
@@ -241,9 +243,10 @@ class GaitState:
     def touchdown(self, t: float, swing: Swing, landed_xy: np.ndarray) -> None:
         """``swing`` has ended at ``t``: its foot stands on footstep ``swing.dst`` where it was
         measured, and the rest of the plan continues from there (the error is not accumulated)."""
+        aimed = self.positions[swing.dst].copy()
         self.move_footsteps(swing.dst, np.asarray(landed_xy, dtype=float) - self.positions[swing.dst, :2])
         self.current[swing.side] = swing.dst
         self.t_start[swing.dst] = min(self.t_start[swing.dst], t)
-        self.touchdowns.append((t, swing.side, self.positions[swing.dst].copy()))
+        self.touchdowns.append((t, swing.side, self.positions[swing.dst].copy(), aimed))
         self.k += 1
         self._changed(timing=True)

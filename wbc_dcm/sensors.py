@@ -117,40 +117,39 @@ class SensorProcessor:
         self.mass = float(pin.computeTotalMass(self.model))
         self.yaw0 = float(yaw0)
         self.attitude = AttitudeFilter(dt, cfg.attitude_kp, cfg.attitude_ki, cfg.attitude_gate,
-                                       cfg.attitude_max_error, cfg.attitude_start_age)
+                                       cfg.attitude_max_error, cfg.attitude_start_age, cfg.attitude_kinematic)
 
-    def orientation(self, m: Measurement) -> pin.Quaternion:
-        """The trunk's attitude after this measurement: the first one levels the filter (at yaw
-        ``yaw0``), each later one is a filter step."""
+    def process(self, m: Measurement, stance: str, stance_pose: np.ndarray, stance_loaded: bool = False) -> Processed:
+        """``stance``: the frame (a sole, or ``"trunk"``) whose world pose ``stance_pose`` (4x4) is
+        taken as known: its position anchors the kinematic picture; with ``stance_loaded`` (a sole
+        carrying load) its orientation also corrects the attitude filter (:mod:`wbc_dcm.attitude`)."""
+        q = self.q
+        q[:7] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)  # the picture in the root's frame first
+        q[self.idx_q] = m.q
+        com_root = pin.centerOfMass(self.model, self.data, q)  # (runs the forward kinematics)
+        pin.updateFramePlacements(self.model, self.data)
+        root = {f: self.data.oMf[i].copy() for f, i in self.frame_ids.items()}
+        if stance not in root:
+            raise KeyError(stance)
+        R_kin = None
+        if stance_loaded and stance != "trunk":
+            R_kin = np.asarray(stance_pose, dtype=float)[:3, :3] @ root[stance].rotation.T
         if self.attitude.initialised:
-            self.attitude.update(m.gyro, m.acc)
+            self.attitude.update(m.gyro, m.acc, R_kin)
         else:
             self.attitude.reset(m.acc, self.yaw0)
-        return self.attitude.quat
-
-    def process(self, m: Measurement, stance: str, stance_pose: np.ndarray) -> Processed:
-        """``stance``: the frame (a sole, or ``"trunk"``) whose world pose ``stance_pose`` (4x4) is
-        taken as known; only its position is used (the orientation is the attitude filter's)."""
-        quat = self.orientation(m)
-        q = self.q
-        q[:3] = 0.0
-        q[3:7] = quat.coeffs()  # free flyer: position, quaternion (x y z w)
-        q[self.idx_q] = m.q
-        com = pin.centerOfMass(self.model, self.data, q)  # (runs the forward kinematics)
-        pin.updateFramePlacements(self.model, self.data)
-        oMf = {f: self.data.oMf[i].copy() for f, i in self.frame_ids.items()}
-        if stance not in oMf:
-            raise KeyError(stance)
-        # translate the kinematic picture so the stance frame lands on its known position
-        shift = np.asarray(stance_pose, dtype=float)[:3, 3] - oMf[stance].translation
-        for T in oMf.values():
-            T.translation = T.translation + shift
-        com = com + shift
+        R = self.attitude.R
+        # the world picture: turned by the attitude, translated so the stance frame lands on its
+        # known position
+        shift = np.asarray(stance_pose, dtype=float)[:3, 3] - R @ root[stance].translation
+        world = pin.SE3(R, shift)
+        oMf = {f: world * T for f, T in root.items()}
+        com = R @ com_root + shift
         if not np.isfinite(com).all():
             raise StateError(f"t={m.t:.3f} s: kinematic CoM is not finite")
         cop, fz = cop_from_wrenches({s: oMf[s] for s in SIDES}, m.force, m.torque, self.min_force)
         valid = bool(np.isfinite(cop).all())
-        acc_world = quat.toRotationMatrix() @ np.asarray(m.acc, dtype=float) - [0.0, 0.0, GRAVITY]
+        acc_world = R @ np.asarray(m.acc, dtype=float) - [0.0, 0.0, GRAVITY]
         return Processed(com=com, feet={s: oMf[s].homogeneous for s in SIDES}, trunk=oMf["trunk"].homogeneous,
                          fz=fz, cop=cop[:2], cop_valid=valid,
                          cop_z=float(cop[2]) if valid else float(oMf[stance].translation[2]), acc_world=acc_world)

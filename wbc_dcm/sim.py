@@ -201,7 +201,9 @@ def simulate(
     last = reports[-1] if reports else None
     log["footsteps_nominal"] = footstep_array(ctrl.gait.nominal)
     log["footsteps_planned"] = last.footsteps if last else ctrl.gait.table()
-    log["footsteps_executed"] = last.touchdowns if last else np.zeros((0, 5))
+    landings = last.touchdowns if last else np.zeros((0, 8))
+    log["footsteps_executed"] = landings[:, :5]  # side, t, x, y, z as the controller measured them
+    log.update(_landings(log, landings, sc.controller.swing.settle_time))
     log["adaptations"] = last.adaptations if last else np.zeros((0, 5))
     log["joint_names"] = np.array(plant.joint_names)
     log["omega"] = np.float64(ctrl.omega)
@@ -270,6 +272,18 @@ def _log(plant: Plant, samples: list, reports: list, pushes: list, ctrl: Walking
     return log
 
 
+def _landings(log: dict, touchdowns: np.ndarray, settle: float) -> dict:
+    """Each step's landing: ``landing_t`` (N,) the controller's touchdown times, ``landing_cmd``
+    (N, 3) where it aimed the foot, ``landing_exec`` (N, 3) where the true sole came to rest
+    (``settle`` s later, or at the end of the log)."""
+    t = log["t"]
+    k = np.minimum(np.searchsorted(t, touchdowns[:, 1] + settle), max(len(t) - 1, 0))
+    side = touchdowns[:, 0].astype(int)
+    exec_ = log["feet_pos"][k, side] if len(t) else np.zeros((0, 3))
+    return {"landing_t": touchdowns[:, 1].copy(), "landing_cmd": touchdowns[:, 5:8].copy(),
+            "landing_exec": np.asarray(exec_, dtype=float).reshape(-1, 3)}
+
+
 def touchdowns(log: dict, contact0) -> np.ndarray:
     """(N, 4): time and the true sole-centre x, y, z of each touchdown: a sole loaded over
     ``CONTACT_FORCE`` after at least ``LIFT_MIN`` below it; ``contact0`` (2,): loaded at t = 0."""
@@ -299,7 +313,7 @@ def _frame(plant: Plant, row, report: ControlReport, pushed: bool, sc, spec, w: 
         "push_active": pushed,  # a 10 ms push falls between 30 Hz frames: pushed at any tick since the last
         "joint_names": np.array(plant.joint_names),
         "footsteps_planned": report.footsteps,
-        "footsteps_executed": report.touchdowns,
+        "footsteps_executed": report.touchdowns[:, :5],
         "push_force": plant.push_force(tr["t"]) if pushed else np.zeros(3),
         "push_point": tr["push_point"],
         "sole_size": np.asarray(spec.sole_size, dtype=float),
@@ -347,6 +361,7 @@ def _summary(sc, spec, log, fell, fall_time, fall_reason, wall, plant: Plant, er
     dcm_ref, dcm_plan = err("dcm", "dcm_ref"), err("dcm", "dcm_plan")
     com_ref, com_plan = err("com", "com_ref"), err("com", "com_plan")
     margin_min, centre_dev = cop_metrics(log, spec.sole_size) if n else (float("nan"), float("nan"))
+    miss = np.linalg.norm(log["landing_exec"][:, :2] - log["landing_cmd"][:, :2], axis=1)
     pushes = [{"body": p.body_name, "time": p.config.time, "duration": p.config.duration,
                "force": list(map(float, p.config.force)),
                "impulse": float(np.linalg.norm(p.config.force) * p.config.duration)} for p in plant.pushes]
@@ -371,6 +386,8 @@ def _summary(sc, spec, log, fell, fall_time, fall_reason, wall, plant: Plant, er
         "rms_dcm_error_plan": _rms(dcm_plan),
         "rms_com_error": _rms(com_ref),
         "rms_com_error_plan": _rms(com_plan),
+        "landing_miss_mean": float(np.mean(miss)) if len(miss) else None,  # m, aimed vs true landing
+        "landing_miss_max": float(np.max(miss)) if len(miss) else None,
         "min_cop_margin": margin_min,
         "cop_centerline_dev": centre_dev,
         "estimation_rmse": _rms(np.linalg.norm(log["dcm_est"] - log["dcm"], axis=1)) if n else float("nan"),
