@@ -224,7 +224,6 @@ PROBES = [
     (["plan", "--scenario", "flat", "--set", "terrain.kind=\"random\"", "--set", "terrain.cell=0.005", "--set",
       "terrain.correlation=10"], "terrain.correlation", "costs"),
     (["study", "ekf", "--workers", "-1"], "--workers", "1..64"),
-    (["study", "ekf", "--set", "gait.n_steps=3"], "study ekf", "push-map only"),
     (["study", "push-map", "--set", "gait.n_stepz=3"], "gait.n_stepz", "unknown key"),
     (["bench", "--set", "gait.n_step=3"], "gait.n_step", "unknown key"),
     (["run", "flat", "--viz", "--host", "0.0.0.0"], "--host 0.0.0.0", "--allow-remote"),

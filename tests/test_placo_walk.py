@@ -38,12 +38,21 @@ def test_placo_reference_planned_once_matches_the_footsteps(biped):
 
 @pytest.mark.parametrize("sets, match", [
     (["terrain.kind=\"random\""], "flat ground"),
-    (["push.enabled=true"], "flat ground"),
     (["gait.first_swing=\"left\""], "right foot first"),
 ])
 def test_placo_reference_refuses_what_it_cannot_walk(biped, sets, match):
     with pytest.raises(ConfigError, match=match):
         walk(load_scenario("flat", sets), biped)
+
+
+def test_placo_reference_walks_under_the_scenarios_push(biped):
+    """The open-loop reference takes the scenario's pushes (its push map is measured beside ours):
+    a hard shove fells it, the same walk unpushed does not."""
+    base = ["gait.n_steps=8", "duration=8"]
+    calm = walk(load_scenario("push", base + ["push.enabled=false"]), biped)
+    shoved = walk(load_scenario("push", base + ["push.time=4.2", "push.force=[0, 8000, 0]"]), biped)
+    assert not calm["fell"] and calm["steps_after_push"] is None
+    assert shoved["fell"] and 4.2 < shoved["fall_time"] < 8
 
 
 def test_placo_reference_refuses_a_negative_replan_period(biped):

@@ -84,7 +84,7 @@ def frames_from_log(log, fps: float = 30.0, geometry=None):
     prev = -1
     for k in idx:
         f = {"t": float(t[k])}
-        for key in ("qpos", "com", "dcm", "dcm_est", "dcm_ref", "cop", "cop_ref", "com_ref", "support"):
+        for key in ("qpos", "com", "dcm", "dcm_est", "dcm_ref", "cop", "cop_ref", "com_ref", "com_cmd", "support"):
             if key in log:
                 f[key] = log[key][k]
         if names is not None:
@@ -136,8 +136,8 @@ LOG_SCHEMA = {
     "joint_names": ((None,), "US"),
     "robot": ((), "US"),
     "com": (("K", 3), "iuf"),
-    "com_ref": (("K", 3), "iuf"),
-    **{k: (("K", 2), "iuf") for k in ("dcm", "dcm_est", "dcm_ref", "cop", "cop_ref")},
+    "com_cmd": (("K", 3), "iuf"),
+    **{k: (("K", 2), "iuf") for k in ("dcm", "dcm_est", "dcm_ref", "cop", "cop_ref", "com_ref")},
     "support": (("K", None, 2), "iuf"),
     "footsteps_nominal": ("*7", "iuf"),
     "footsteps_planned": ("*7", "iuf"),
@@ -288,7 +288,7 @@ def fake_frame(spec, t: float, q0=None, joint_names=None) -> dict:
     return {
         "t": float(t), "qpos": qpos, "joint_names": names, "com": com, "dcm": dcm,
         "dcm_est": dcm + [0.01, -0.01], "dcm_ref": dcm + [-0.03, 0.02], "cop": np.array([fx, fy]),
-        "cop_ref": np.array([fx + 0.02, fy]), "com_ref": com + [0.01, 0, 0], "support": support,
+        "cop_ref": np.array([fx + 0.02, fy]), "com_ref": com[:2] + [0.01, 0], "com_cmd": com + [0.01, 0, 0], "support": support,
         "footsteps_planned": planned, "footsteps_executed": exe, "push_active": push,
         "push_force": np.array([0.0, 300.0, 0.0]), "push_point": com + [0, -0.12, 0.25],
         "sole_size": np.array(spec.sole_size),
@@ -304,7 +304,7 @@ def fake_log(spec, duration: float = 2.0, rate: float = 200.0, terrain: bool = F
     names = [n for n in geo.model.names[2:]]
     ts = np.arange(0.0, duration + 1e-9, 1.0 / rate)
     fr = [fake_frame(spec, t, q0, names) for t in ts]
-    log = {k: np.array([f[k] for f in fr]) for k in ("t", "qpos", "com", "dcm", "dcm_est", "dcm_ref", "cop", "cop_ref", "com_ref")}
+    log = {k: np.array([f[k] for f in fr]) for k in ("t", "qpos", "com", "dcm", "dcm_est", "dcm_ref", "cop", "cop_ref", "com_ref", "com_cmd")}
     log["cop_cmd"] = log["cop_meas"] = log["cop"]
     sup = np.full((len(ts), 8, 2), np.nan)
     for i, f in enumerate(fr):

@@ -32,7 +32,7 @@ What is drawn (Meshcat path ``/meshcat/...``; the name of each marker carries it
 Units SI, world z up. Frames (``update``) are plain dicts; every key is optional, a missing key
 leaves its marker as it was: ``t`` (s), ``qpos`` (MuJoCo order ``[x y z qw qx qy qz, joints]``) with
 ``joint_names`` (the joints of ``qpos[7:]``), ``com`` (3,), ``dcm``/``dcm_est``/``dcm_ref``/``cop``/
-``cop_ref`` (2,), ``com_ref`` (3,), ``support`` (V, 2), ``footsteps_planned`` (F, 7: side, x, y, z,
+``cop_ref``, ``com_ref`` (2,), ``com_cmd`` (3,), ``support`` (V, 2), ``footsteps_planned`` (F, 7: side, x, y, z,
 yaw, t_start, t_end), ``footsteps_executed`` (n, 5: side, t, x, y, z), ``push_active``,
 ``push_force`` (3,), ``push_point`` (3,), ``sole_size`` (2,).
 
