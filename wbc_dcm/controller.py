@@ -54,6 +54,11 @@ SWING_CORRECTION_MAX = (0.3, 0.1)  # rad, m: a larger measured-to-model trunk di
 LANDING_TAU = 0.02  # s, low-pass of a settling landing's measured position (encoder noise ~0.3 mm a tick)
 
 
+def _yaw(pose: np.ndarray) -> float:
+    """Heading (rad) of a pose (4x4): the angle of its x axis in the world's x-y plane."""
+    return float(np.arctan2(pose[1, 0], pose[0, 0]))
+
+
 @dataclass(frozen=True)
 class ControlReport:
     """What one tick measured and decided (world frame, SI). Arrays are fresh or read-only.
@@ -280,7 +285,8 @@ class WalkingController:
     def _touchdown(self, t: float, swing: Swing, sensed: Processed) -> None:
         """The swing has landed: the plan continues from the measured landing, which keeps being
         re-measured while the foot settles (``controller.swing.settle_time``)."""
-        self.gait.touchdown(t, swing, sensed.feet[swing.side.frame][:2, 3])
+        sole = sensed.feet[swing.side.frame]
+        self.gait.touchdown(t, swing, sole[:2, 3], _yaw(sole))
         self.swing_foot.active = False
         self._replan(t)
         self.settling = (t + self.cfg.swing.settle_time, swing.side, swing.dst)
@@ -298,6 +304,7 @@ class WalkingController:
             self.gait.move_footsteps(i, error)
             self._landing_moved = True
         if t >= until:
+            self.gait.set_yaw(i, _yaw(sensed.feet[side.frame]))  # the heading it came to rest at
             self.settling, self._landing = None, None
             if self._landing_moved:
                 self._replan(t)

@@ -240,10 +240,20 @@ class GaitState:
         self.move_footsteps(swing.dst, np.asarray(target_xy, dtype=float) - self.positions[swing.dst, :2])
         self.adaptations.append((t, self.k, swing.t_land, *self.positions[swing.dst, :2]))
 
-    def touchdown(self, t: float, swing: Swing, landed_xy: np.ndarray) -> None:
+    def set_yaw(self, i: int, yaw: float) -> None:
+        """Footstep ``i``'s heading as measured (rad): a foot lands, and settles, turned a little from
+        its plan; the later footsteps keep the planned headings, so the walk turns back."""
+        self.yaws[i] = yaw
+        self.fit_ground(i)
+        self._changed(timing=False)
+
+    def touchdown(self, t: float, swing: Swing, landed_xy: np.ndarray, landed_yaw: float | None = None) -> None:
         """``swing`` has ended at ``t``: its foot stands on footstep ``swing.dst`` where it was
-        measured, and the rest of the plan continues from there (the error is not accumulated)."""
+        measured (position, and heading ``landed_yaw`` if given), and the rest of the plan continues
+        from there (the error is not accumulated)."""
         aimed = self.positions[swing.dst].copy()
+        if landed_yaw is not None:
+            self.yaws[swing.dst] = landed_yaw
         self.move_footsteps(swing.dst, np.asarray(landed_xy, dtype=float) - self.positions[swing.dst, :2])
         self.current[swing.side] = swing.dst
         self.t_start[swing.dst] = min(self.t_start[swing.dst], t)
