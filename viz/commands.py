@@ -1,8 +1,9 @@
 """CLI hooks of the viewer, called from :mod:`wbc_dcm.cli` (which owns the parser and the run loop).
 
-- :func:`add_run_viz_args` adds ``--viz --realtime --port --host --allow-remote --record`` to
-  ``wbc-dcm run``; :func:`check_args` checks them before any work (a ``--host`` other than loopback
-  needs ``--allow-remote``; ``--record`` must be a writable ``.html`` file).
+- :func:`add_run_viz_args` adds ``--viz --realtime --paused --port --host --allow-remote --record``
+  to ``wbc-dcm run``; :func:`check_args` checks them before any work (a ``--host`` other than
+  loopback needs ``--allow-remote``; ``--record`` must be a writable ``.html`` file; ``--paused``
+  needs the page's controls: ``--viz`` on loopback).
 - :func:`frame_sink` turns those options into ``(on_frame, close)`` for :func:`wbc_dcm.sim.simulate`:
   ``--viz`` starts a :class:`~wbc_dcm.viz.viewer.Viewer` (server on ``--host``, default 127.0.0.1)
   and prints ``viewer: http://HOST:PORT/static/`` (the address it listens on) on one stdout line,
@@ -19,23 +20,39 @@
 
 from __future__ import annotations
 
+import argparse
 import atexit
+import math
+import shlex
 import signal
 import sys
 import time
 from pathlib import Path
 
+from .live import PAUSE_POLL, LiveControls, Pacer, describe, replay_override
+
 
 def add_run_viz_args(parser) -> None:
-    """``--viz``, ``--realtime``, ``--port P``, ``--host H``, ``--record FILE.html`` (for ``wbc-dcm run``)."""
+    """``--viz``, ``--realtime``, ``--paused``, ``--port P``, ``--host H``, ``--allow-remote``,
+    ``--record FILE.html`` (for ``wbc-dcm run``)."""
     g = parser.add_argument_group("viewer (Meshcat)")
     g.add_argument("--viz", action="store_true",
                    help="stream the run to a Meshcat page; prints its URL (server on --host, 127.0.0.1 by default)")
     g.add_argument("--realtime", action="store_true", help="pace the simulation to wall-clock time (with --viz)")
+    g.add_argument("--paused", action=_VizToo, nargs=0, default=False,
+                   help="--viz, waiting at the first frame until Resume is pressed on the page (loopback only)")
     g.add_argument("--port", type=int, default=None,
                    help="web port of the viewer (default: first free from 7000; a given port in use is an error)")
     _add_host_args(g)
     g.add_argument("--record", metavar="FILE.html", help="also write a self-contained HTML replay of the run")
+
+
+class _VizToo(argparse.Action):
+    """A flag that also sets ``--viz`` (``--paused`` is about the page)."""
+
+    def __call__(self, parser, namespace, values, option_string=None):
+        setattr(namespace, self.dest, True)
+        namespace.viz = True
 
 
 def _add_host_args(g) -> None:
@@ -65,9 +82,12 @@ def check_args(args) -> str:
             raise ConfigError(f"--record: expected a .html file name, got {rec!r}")
         check_file_target(rec, "--record")
     address = bind_address(getattr(args, "host", None))
-    if getattr(args, "viz", False) and not is_loopback(address) and not getattr(args, "allow_remote", False):
+    viz = getattr(args, "viz", False)
+    if viz and not is_loopback(address) and not getattr(args, "allow_remote", False):
         raise ConfigError(f"--host {address}: not a loopback address, so the viewer would be open to the network; "
                           "add --allow-remote if that is meant")
+    if getattr(args, "paused", False) and not (viz and is_loopback(address)):
+        raise ConfigError("--paused: needs the page's Resume button, which only --viz on a loopback --host has")
     return address
 
 
@@ -127,8 +147,12 @@ def frame_sink(args, spec, scenario, out=None):
 
     ``on_frame(frame: dict)`` draws/records one frame (see :mod:`wbc_dcm.viz.viewer`); with
     ``--realtime`` it sleeps so that ``frame["t"]`` tracks wall time since the first frame.
-    ``close()`` writes the HTML (``--record``), stops the server; returns the HTML path or None.
-    Without ``--viz`` and ``--record`` returns ``(None, close)`` and starts nothing.
+    With ``--viz`` on loopback the page has live controls (:mod:`wbc_dcm.viz.live`): ``on_frame``
+    applies them (the speed starts at 1x with ``--realtime``, else as fast as it runs; it waits
+    while paused) and returns the pushes the page asked for, which :func:`wbc_dcm.sim.simulate`
+    adds to the plant (each printed as it comes). ``close()`` writes the HTML (``--record``),
+    prints the ``--set`` that replays a run the page pushed, stops the server; returns the HTML
+    path or None. Without ``--viz`` and ``--record`` returns ``(None, close)`` and starts nothing.
     """
     address = check_args(args)
     viz, record = bool(getattr(args, "viz", False)), getattr(args, "record", None)
@@ -142,8 +166,8 @@ def frame_sink(args, spec, scenario, out=None):
 
     guard = _SignalGuard() if viz else None
     try:
-        viewer = Viewer(spec, host=address, port=getattr(args, "port", None),
-                        open_server=viz, terrain=_terrain(scenario), record=bool(record))
+        viewer = Viewer(spec, host=address, port=getattr(args, "port", None), open_server=viz,
+                        terrain=_terrain(scenario), record=bool(record), controls=viz)
     except BaseException:
         if guard:
             guard.restore()
@@ -151,13 +175,28 @@ def frame_sink(args, spec, scenario, out=None):
     if viz:
         print(f"viewer: {viewer.url}", file=out, flush=True)
         _warn_if_remote(address, viewer.url)
-    pace = _pacer() if realtime else None
+    live = None
+    if viewer.controls:
+        live = LiveControls(speed=1.0 if realtime else math.inf)
+        live.paused = bool(getattr(args, "paused", False))
+    pace = _pacer() if realtime and live is None else None
     state = {"closed": False}
 
-    def on_frame(frame: dict) -> None:
+    def on_frame(frame: dict) -> list:
+        if live is None:
+            viewer.update(frame)
+            if pace is not None:
+                pace(frame)
+            return []
+        t = float(frame["t"])
+        controls = viewer.exchange(live.status(t))  # the status goes with this frame's batch
         viewer.update(frame)
-        if pace is not None:
-            pace(frame)
+        pushes = _applied(live, controls, t, out)
+        while live.paused:  # the simulation waits here: pausing is pacing, it never knows
+            time.sleep(PAUSE_POLL)
+            pushes += _applied(live, viewer.exchange(live.status(t), wait=True), t, out)
+        live.pacer.pace(t)
+        return pushes
 
     def close():
         if state["closed"]:
@@ -168,6 +207,10 @@ def frame_sink(args, spec, scenario, out=None):
             if record:
                 path = _save_html(viewer, record)
                 print(f"replay -> {path}", file=out, flush=True)
+            if live is not None and live.pushes:
+                own = tuple(getattr(scenario, "pushes", ()) or ())
+                print(f"the page pushed {len(live.pushes)} time(s); to replay this run, run it again with "
+                      f"--set {shlex.quote(replay_override(own + tuple(live.pushes)))}", file=out, flush=True)
         finally:
             viewer.close()
             if guard:
@@ -178,21 +221,18 @@ def frame_sink(args, spec, scenario, out=None):
     return on_frame, close
 
 
+def _applied(live: LiveControls, controls: list, t: float, out) -> list:
+    """Apply the page's ``controls`` at simulated time ``t``; the pushes among them, each printed."""
+    pushes = live.apply_all(controls, t)
+    for p in pushes:
+        print(f"push from the page: {describe(p)}", file=out, flush=True)
+    return pushes
+
+
 def _pacer():
     """``pace(frame)``: sleep so that simulated time ``frame["t"]`` tracks wall time."""
-    start = {}
-
-    def pace(frame: dict) -> None:
-        t = float(frame["t"])
-        now = time.perf_counter()
-        if not start:
-            start["wall"], start["t"] = now, t
-            return
-        lag = (t - start["t"]) - (now - start["wall"])
-        if lag > 0:
-            time.sleep(min(lag, 1.0))
-
-    return pace
+    pacer = Pacer(1.0)
+    return lambda frame: pacer.pace(float(frame["t"]))
 
 
 # ---- wbc-dcm replay -----------------------------------------------------------------------------
@@ -207,7 +247,7 @@ def register_replay(subparsers) -> None:
                     "(robot, terrain, markers, time slider and play button) that opens offline; --viz streams "
                     "it to a Meshcat page at wall-clock speed. Default: --record RUN_DIR/replay.html.",
         epilog="examples:\n  wbc-dcm replay runs/push --record walk.html\n  wbc-dcm replay runs/push --viz",
-        formatter_class=__import__("argparse").RawDescriptionHelpFormatter,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("run_dir", metavar="RUN_DIR", help="a run directory with log.npz (or the log.npz itself)")
     p.add_argument("--viz", action="store_true", help="stream the replay to a Meshcat page (prints its URL)")

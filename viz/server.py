@@ -14,6 +14,12 @@ child process (``python -m wbc_dcm.viz.server``) with:
   use is a :class:`~wbc_dcm.errors.WbcError` that says so (never a hang: binding fails at once,
   and the parent waits for the child's ready line at most ``timeout`` s);
 - a ``batch`` command (one ZMQ message, one round trip, for many scene commands) next to Meshcat's own;
+- ``controls=True`` on a loopback host: the page's live controls (pause, resume, speed, push; see
+  :mod:`wbc_dcm.viz.live`): ``/static/`` serves Meshcat's page with ``controls.html`` added, a
+  WebSocket at ``/wbc/control`` on the same port takes the page's controls, and every reply to the
+  parent's ZMQ requests carries those queued since the last one; a ``wbc_status`` entry of a batch
+  goes to the pages. On any other host (or ``controls=False``) none of it exists: Meshcat's page as
+  it is, no control socket (view-only);
 - lifetime tied to the parent: the child exits when its stdin pipe closes (the parent called
   :meth:`MeshcatServer.close`, exited, or was killed, even by SIGKILL), and on SIGTERM. It ignores
   SIGINT, so a Ctrl-C in the terminal lets the parent shut it down in order.
@@ -36,6 +42,7 @@ PORT_TRIES = 100
 
 
 LOOPBACK = "127.0.0.1"
+STATUS = "wbc_status"  # a batch entry: the run's status (JSON) for the pages' controls
 
 
 def bind_address(host: str | None) -> str:
@@ -88,14 +95,18 @@ class MeshcatServer:
     """Child process serving the Meshcat page on ``host:port`` (see the module docstring).
 
     Attributes after start: ``web_url`` (``http://HOST:PORT/static/``), ``zmq_url``, ``port``,
-    ``host``, ``proc`` (the :class:`subprocess.Popen`), ``pid``.
+    ``host``, ``controls`` (the page has live controls: asked for and on loopback), ``proc`` (the
+    :class:`subprocess.Popen`), ``pid``.
     """
 
-    def __init__(self, host: str = "127.0.0.1", port: int | None = None, timeout: float = 15.0):
+    def __init__(self, host: str = "127.0.0.1", port: int | None = None, timeout: float = 15.0,
+                 controls: bool = False):
         host = bind_address(host)
         self.host = host
         self._log = tempfile.TemporaryFile()
         cmd = [sys.executable, "-u", "-m", "wbc_dcm.viz.server", "--host", host, "--port", str(port or 0)]
+        if controls and is_loopback(host):
+            cmd.append("--controls")
         self.proc = subprocess.Popen(cmd, stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=self._log,
                                      close_fds=True)
         self.pid = self.proc.pid
@@ -109,6 +120,7 @@ class MeshcatServer:
             raise _wbc_error(f"meshcat server: {line.removeprefix('error: ') or self._stderr_tail()}")
         fields = dict(kv.split("=", 1) for kv in line.split()[1:])
         self.zmq_url, self.web_url, self.port = fields["zmq_url"], fields["web_url"], int(fields["port"])
+        self.controls = fields.get("controls") == "1"
 
     def _ready_line(self, timeout: float) -> str:
         sel = selectors.DefaultSelector()
@@ -196,17 +208,89 @@ def decode_batch(buf: bytes):
 # ---- the child ----------------------------------------------------------------------------------
 
 
-def _make_bridge(host: str, port: int):
-    """A ZMQWebSocketBridge whose web app listens on ``host`` only and whose ZMQ socket is on loopback."""
+CONTROL_PATH = "/wbc/control"  # the page's control WebSocket, on the page's own port
+
+
+def page_html() -> str:
+    """Meshcat's ``index.html`` with the live controls (``viz/controls.html``) before ``</body>``."""
+    from meshcat.servers.zmqserver import VIEWER_HTML, VIEWER_ROOT
+
+    with open(os.path.join(VIEWER_ROOT, VIEWER_HTML), encoding="utf-8") as f:
+        page = f.read()
+    with open(os.path.join(os.path.dirname(__file__), "controls.html"), encoding="utf-8") as f:
+        controls = f.read()
+    head, sep, tail = page.rpartition("</body>")
+    if not sep:
+        raise ServerError(f"meshcat's {VIEWER_HTML} has no </body> to add the controls to")
+    return head + controls + sep + tail
+
+
+def _make_bridge(host: str, port: int, controls: bool = False):
+    """A ZMQWebSocketBridge whose web app listens on ``host`` only and whose ZMQ socket is on loopback;
+    with ``controls`` (loopback hosts only) the page's live controls (see the module docstring)."""
+    import json
+
     import tornado.ioloop
     import tornado.web
+    import tornado.websocket
     import zmq
     from meshcat.servers import zmqserver as zs
     from meshcat.servers.tree import SceneTree, find_node
 
+    from .live import MAX_MESSAGE, ControlError, encode_reply, parse_control
+
+    controls = controls and is_loopback(host)
+
+    class Page(tornado.web.RequestHandler):
+        def initialize(self, html: str):
+            self.html = html
+
+        def get(self):
+            self.set_header("Cache-Control", "no-store, no-cache, must-revalidate, max-age=0")
+            self.set_header("Content-Type", "text/html; charset=utf-8")
+            self.write(self.html)
+
+    class ControlSocket(tornado.websocket.WebSocketHandler):
+        """The page's controls in, the run's status out. Only this server's own page may connect:
+        its ``Host`` and ``Origin`` must name this loopback address and port."""
+
+        def initialize(self, bridge):
+            self.bridge = bridge
+
+        @property
+        def max_message_size(self) -> int:
+            return MAX_MESSAGE
+
+        def prepare(self):  # every client (a browser also sends an Origin: check_origin below)
+            if self.request.host not in self.bridge.own_hosts:
+                raise tornado.web.HTTPError(403)
+
+        def check_origin(self, origin: str) -> bool:
+            from urllib.parse import urlparse
+
+            return urlparse(origin).netloc in self.bridge.own_hosts
+
+        def open(self):
+            self.bridge.control_sockets.add(self)
+            if self.bridge.last_status is not None:
+                self.write_message(self.bridge.last_status)
+
+        def on_message(self, message):
+            try:
+                self.bridge.control_queue.append(parse_control(message))
+            except ControlError as e:
+                self.write_message(json.dumps({"error": str(e)}))
+
+        def on_close(self):
+            self.bridge.control_sockets.discard(self)
+
     class Bridge(zs.ZMQWebSocketBridge):
         def __init__(self):  # noqa: D401  (replaces the parent's: no port scan on all interfaces)
             self.host = host
+            self.controls = controls
+            self.control_queue: list[dict] = []  # from the pages, until the parent's next request
+            self.control_sockets: set = set()
+            self.last_status: str | None = None  # the run's last status, for a page that opens late
             self.websocket_pool = set()
             self.app = self.make_app()
             self.ioloop = tornado.ioloop.IOLoop.current()
@@ -214,7 +298,18 @@ def _make_bridge(host: str, port: int):
             self.zmq_url = self.zmq_socket.getsockopt_string(zmq.LAST_ENDPOINT)
             self.fileserver_port = self._listen(port)
             self.web_url = f"http://{url_host(host)}:{self.fileserver_port}/static/"  # where it listens
+            self.own_hosts = {f"{url_host(host)}:{self.fileserver_port}", f"localhost:{self.fileserver_port}"}
             self.tree = SceneTree()
+
+        def make_app(self):
+            routes = []
+            if self.controls:
+                routes += [(r"/static/(?:index\.html)?", Page, {"html": page_html()}),
+                           (CONTROL_PATH, ControlSocket, {"bridge": self})]
+            routes += [(r"/static/(.*)", zs.StaticFileHandlerNoCache,
+                        {"path": zs.VIEWER_ROOT, "default_filename": zs.VIEWER_HTML}),
+                       (r"/", zs.WebSocketHandler, {"bridge": self})]
+            return tornado.web.Application(routes)
 
         def _listen(self, port: int) -> int:
             if port:
@@ -232,6 +327,18 @@ def _make_bridge(host: str, port: int):
                     continue
             server = self.app.listen(0, address=host)
             return next(iter(server._sockets.values())).getsockname()[1]
+
+        def _reply(self) -> None:
+            """``ok``, with the controls the pages sent since the last reply."""
+            self.zmq_socket.send(encode_reply(self.control_queue))
+            self.control_queue = []
+
+        def _status(self, data: bytes) -> None:
+            if not self.controls:
+                return
+            self.last_status = data.decode("utf-8")
+            for ws in list(self.control_sockets):
+                ws.write_message(self.last_status)
 
         def _apply(self, cmd: str, path_b: bytes, data: bytes) -> None:
             path = [x for x in path_b.decode("utf-8").split("/") if x]
@@ -263,15 +370,17 @@ def _make_bridge(host: str, port: int):
                     for c, path_b, data in decode_batch(b"".join(bytes(f) for f in frames[1:])):
                         if c in zs.MESHCAT_COMMANDS:
                             self._apply(c, path_b, data)
+                        elif c == STATUS:
+                            self._status(data)
                 except ValueError as e:
                     self.zmq_socket.send(f"error: {e}".encode())
                     return
-                self.zmq_socket.send(b"ok")
+                self._reply()
             elif cmd in zs.MESHCAT_COMMANDS and len(frames) == 3:
                 self._apply(cmd, frames[1], frames[2])
-                self.zmq_socket.send(b"ok")
+                self._reply()
             elif cmd == "ping":
-                self.zmq_socket.send(b"ok")
+                self._reply()
             else:
                 super().handle_zmq(frames)
 
@@ -285,10 +394,11 @@ def _child_main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m wbc_dcm.viz.server")
     ap.add_argument("--host", default="127.0.0.1")
     ap.add_argument("--port", type=int, default=0)
+    ap.add_argument("--controls", action="store_true", help="the page's live controls (loopback hosts only)")
     a = ap.parse_args(argv)
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        bridge = _make_bridge(a.host, a.port)
+        bridge = _make_bridge(a.host, a.port, a.controls)
     except ServerError as e:
         print(f"error: {e}", flush=True)
         return 2
@@ -311,7 +421,8 @@ def _child_main(argv=None) -> int:
         loop.add_callback(loop.stop)
 
     threading.Thread(target=watch_stdin, daemon=True).start()
-    print(f"ready zmq_url={bridge.zmq_url} web_url={bridge.web_url} port={bridge.fileserver_port}", flush=True)
+    print(f"ready zmq_url={bridge.zmq_url} web_url={bridge.web_url} port={bridge.fileserver_port} "
+          f"controls={int(bridge.controls)}", flush=True)
     sys.stdout.close()  # nothing else goes to the parent's pipe
     try:
         loop.start()

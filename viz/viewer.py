@@ -49,6 +49,7 @@ animation for :meth:`Viewer.static_html` / :meth:`Viewer.save_html` (see :mod:`w
 
 from __future__ import annotations
 
+import json
 import math
 import os
 import struct
@@ -211,6 +212,7 @@ class _ServerWindow:
         self.sock.setsockopt(zmq.SNDTIMEO, timeout_ms)
         self.sock.connect(zmq_url)
         self.pending = False
+        self.inbox: list[dict] = []  # the page's controls, from the replies (see wbc_dcm.viz.live)
 
     def _drain(self) -> bytes | None:
         if not self.pending:
@@ -222,7 +224,15 @@ class _ServerWindow:
 
             raise WbcError("meshcat server does not answer (closed or stuck)") from None
         self.pending = False
+        from .live import decode_reply
+
+        self.inbox += decode_reply(r)
         return r
+
+    def take(self) -> list[dict]:
+        """The page's controls received so far (each once)."""
+        out, self.inbox = self.inbox, []
+        return out
 
     def send(self, cmds: list[tuple]) -> None:
         if not cmds:
@@ -445,14 +455,16 @@ class Viewer:
     ``Viewer(robot_spec, host="127.0.0.1", port=None, open_server=True, terrain=None, record=False)``:
     ``open_server`` starts :class:`~wbc_dcm.viz.server.MeshcatServer` (``port=None``: first free
     port from 7000; a given port in use is a WbcError); ``open_server=False`` keeps the scene in
-    this process only (headless: :meth:`static_html` still works). ``terrain`` is a
+    this process only (headless: :meth:`static_html` still works). ``controls=True``: the page has
+    the live controls (pause, resume, speed, push) if the server is on loopback (:attr:`controls`;
+    see :mod:`wbc_dcm.viz.live`, read them with :meth:`exchange`). ``terrain`` is a
     :class:`wbc_dcm.terrain.Terrain` (None: a floor at z = 0). ``record=True`` also records every
     update into a Meshcat animation (``fps`` frames per simulated second) for :meth:`save_html`.
     """
 
     def __init__(self, robot_spec, host: str = "127.0.0.1", port: int | None = None, open_server: bool = True,
                  terrain=None, record: bool = False, fps: float = 30.0, min_period: float = 1 / 60,
-                 sole_size=None, follow: bool = True):
+                 sole_size=None, follow: bool = True, controls: bool = False):
         self.spec = robot_spec
         self.server = None
         self.windows: list = []
@@ -477,12 +489,14 @@ class Viewer:
         self._anim_last: dict[str, tuple] = {}
         self._frame_i = -1
         self._closed = False
+        self._status = None  # the live controls' status, sent with the next batch (exchange)
         self.robot = RobotGeometry(robot_spec)
         if open_server:
             from .server import MeshcatServer
 
-            self.server = MeshcatServer(host=host, port=port)
-            self.windows.append(_ServerWindow(self.server.zmq_url))
+            self.server = MeshcatServer(host=host, port=port, controls=controls)
+            self._window = _ServerWindow(self.server.zmq_url)
+            self.windows.append(self._window)
         if record or not open_server:
             self.local = _LocalWindow()
             self.windows.append(self.local)
@@ -498,6 +512,27 @@ class Viewer:
     def url(self) -> str | None:
         """``http://127.0.0.1:PORT/static/`` (None without a server)."""
         return self.server.web_url if self.server is not None else None
+
+    @property
+    def controls(self) -> bool:
+        """The page has live controls (asked for, and the server is on loopback)."""
+        return self.server is not None and self.server.controls
+
+    def exchange(self, status: dict, wait: bool = False) -> list[dict]:
+        """Send the run's ``status`` (a JSON-able dict) to the page's controls and return the
+        controls the page sent since the last call (dicts of :func:`wbc_dcm.viz.live.parse_control`,
+        in order). The status goes with the next frame's batch and the controls come with the
+        replies, so the loop pays no round trip; ``wait``: both now, one round trip (while paused).
+        [] without controls."""
+        if not self.controls or self._closed:
+            return []
+        from .server import STATUS
+
+        self._status = _cmd(STATUS, "", json.dumps(status).encode("utf-8"))
+        if wait:
+            self._send([])
+            self._window.flush()
+        return self._window.take()
 
     def display(self, q=None, qpos=None, joint_names=None) -> None:
         """Show a configuration: Pinocchio ``q`` (``[x y z qx qy qz qw, joints]``, model order), or a
@@ -620,8 +655,11 @@ class Viewer:
     # -- building -------------------------------------------------------------------------------------
 
     def _send(self, cmds: list) -> None:
-        if cmds:
-            for w in self.windows:
+        status, self._status = self._status, None
+        for w in self.windows:
+            if status is not None and w is self._window:  # the live controls' status rides along
+                w.send(cmds + [status])
+            elif cmds:
                 w.send(cmds)
 
     def _build(self) -> None:

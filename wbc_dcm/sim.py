@@ -22,6 +22,7 @@ CoP the controller measured), ``support`` (K, 8, 2) the support polygon (nan-pad
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from dataclasses import dataclass, field
@@ -71,6 +72,9 @@ class Plant(Protocol):
 
     def fall_state(self, row) -> tuple[float, float, list[str]]:
         """Trunk tilt (rad), CoM height (m), names of the bodies other than the feet touching the ground."""
+
+    def add_push(self, push) -> object:
+        """Apply the :class:`~wbc_dcm.config.PushConfig` ``push`` too (listed in ``pushes``)."""
 
     def push_active(self, t: float) -> bool: ...
 
@@ -135,7 +139,9 @@ def simulate(
     """Run scenario ``sc`` on ``robot`` (a :class:`RobotSpec`, a robot name or ``robot.toml`` path;
     None: the scenario's own) over ``terrain`` (default: the scenario's), for ``duration`` s (default:
     the scenario's, or the whole plan and its settle). ``on_tick(state: TickState)`` is called every
-    control tick; ``on_frame(frame: dict)`` (the viewer) every ``frame_period`` of simulated time.
+    control tick; ``on_frame(frame: dict)`` (the viewer) every ``frame_period`` of simulated time; it
+    may return PushConfigs, each added to the plant then with its ``time`` set to that time (the
+    viewer's push button), logged and summarised like the scenario's pushes.
     ``tasks``: extra tasks of the task stack (see :class:`~wbc_dcm.controller.WalkingController`);
     the summary's ``task_errors`` gives each one's largest error on the plant over single support."""
     from .plant import MujocoPlant
@@ -179,7 +185,8 @@ def simulate(
             pushed_since_frame |= pushing
             if on_frame is not None and t >= next_frame:
                 next_frame += frame_period
-                on_frame(_frame(plant, row, report, pushed_since_frame, sc, spec, ctrl.omega))
+                for p in on_frame(_frame(plant, row, report, pushed_since_frame, sc, spec, ctrl.omega)) or ():
+                    plant.add_push(dataclasses.replace(p, time=t))  # the viewer's push button: from now
                 pushed_since_frame = False
             reason = fall_cause(plant, row, z0)
             if reason:
