@@ -1,12 +1,15 @@
 """The viewer in a real browser: headless Chromium (Debian's /usr/bin/chromium) driven by Playwright.
 
 Never downloads a browser (no ``playwright install``): skipped, with the reason, when
-/usr/bin/chromium or the ``playwright`` package is missing. Synthetic frames and a short fake log,
-so nothing here depends on the walking controller. Screenshots go to pytest's tmp dir.
+/usr/bin/chromium or the ``playwright`` package is missing. Synthetic frames and a short fake log
+for the scene, so those tests do not depend on the walking controller; the live controls' tests
+press pause, resume, speed and push in the page of a short ``wbc-dcm run flat --paused`` (the real
+loop), and check a viewer open to the network has none. Screenshots go to pytest's tmp dir.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import time
@@ -140,3 +143,167 @@ def test_recorded_html_plays_offline(browser, spec, tmp_path):
     assert page.evaluate("viewer.animator.time") > 0.3
     assert not remote, f"the replay fetched {remote}"
     page.close()
+
+
+# ---- the live view's controls (wbc-dcm run --viz), pressed in the page ------------------------------
+
+SMALL = {"width": 640, "height": 360}  # the live runs share 2 cores with the software renderer: a small canvas
+_STATE = "document.getElementById('wbc-state').textContent"
+_TIME = "Number(document.getElementById('wbc-time').dataset.t)"
+_COUNT_FRAMES = ("window.__frames = 0; "
+                 "viewer.connection.addEventListener('message', () => { window.__frames += 1; })")
+
+
+def _free_port() -> int:
+    import socket
+
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def _wait(page, expr: str, timeout: float = 60.0) -> None:
+    page.wait_for_function(expr, timeout=timeout * 1000, polling=100)  # (not per animation frame: slow here)
+
+
+def _live_run(tmp_path, *extra):
+    """``wbc-dcm run flat --paused ...`` (held at its first frame until the page's Resume): the process,
+    its page's URL and its output folder."""
+    import subprocess
+    import sys
+
+    out = tmp_path / "run"
+    p = subprocess.Popen([sys.executable, "-m", "wbc_dcm.cli", "run", "flat", "--paused", "--quiet", "--out", str(out),
+                          "--port", str(_free_port()), *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    line = p.stdout.readline()
+    if not line.startswith("viewer: "):
+        p.kill()
+        pytest.fail(f"no viewer line: {line!r} {p.communicate()[1][-2000:]}")
+    return p, line.split()[1], out
+
+
+def _finish(p, timeout: float = 180.0) -> str:
+    try:
+        stdout, stderr = p.communicate(timeout=timeout)
+    except BaseException:
+        p.kill()
+        p.communicate()
+        raise
+    assert p.returncode == 0, stderr[-2000:]
+    return stdout
+
+
+def test_live_pause_stops_simulated_time_and_resume_restarts_it(browser, tmp_path):
+    p, url, out = _live_run(tmp_path, "--realtime", "--duration", "2")
+    page = browser.new_page()
+    try:
+        page.set_viewport_size(SMALL)
+        page.goto(url)
+        _wait(page, f"{_STATE} === 'paused'")  # --paused: held at the first frame
+        page.evaluate(_COUNT_FRAMES)
+        t0 = page.evaluate(_TIME)
+        assert 0.0 < t0 < 0.05
+        time.sleep(1.0)
+        assert page.evaluate(_TIME) == t0 and page.evaluate("window.__frames") == 0
+        page.click("#wbc-pause")  # Resume
+        _wait(page, f"{_STATE} === 'running' && {_TIME} > {t0} + 0.2")
+        assert page.evaluate("window.__frames") > 0
+        page.click("#wbc-pause")  # Pause
+        _wait(page, f"{_STATE} === 'paused'")
+        time.sleep(0.3)  # (a frame sent before the pause may still be on its way: the scene has its own socket)
+        t1, n1, trunk1 = page.evaluate(_TIME), page.evaluate("window.__frames"), page.evaluate(_POS, "trunk_0")
+        assert t0 + 0.2 < t1 < 2.0
+        time.sleep(1.0)
+        assert page.evaluate(_TIME) == t1  # simulated time stands still
+        assert page.evaluate("window.__frames") == n1  # and no frame arrives
+        assert page.evaluate(_POS, "trunk_0") == trunk1
+        page.select_option("#wbc-speed", "max")
+        _wait(page, "document.getElementById('wbc-speed').value === 'max'")
+        page.click("#wbc-pause")  # Resume, as fast as it runs, to the end
+        _wait(page, f"{_STATE}.startsWith('ended')")
+        assert page.evaluate(_TIME) > t1
+        _finish(p)
+    finally:
+        page.close()
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["sim_time"] == pytest.approx(2.0, abs=0.01) and summary["pushes"] == []
+
+
+def test_live_push_button_lands_in_the_summary_and_the_log(browser, tmp_path):
+    p, url, out = _live_run(tmp_path, "--duration", "1.5")
+    page = browser.new_page()
+    try:
+        page.set_viewport_size(SMALL)
+        page.goto(url)
+        _wait(page, f"{_STATE} === 'paused'")
+        assert page.locator("#wbc-push-body option").count() == 6  # the bodies a push may name
+        t_page = float(page.get_attribute("#wbc-time", "data-t"))
+        page.select_option("#wbc-push-direction", "270")  # -y
+        page.fill("#wbc-push-impulse", "12")
+        page.select_option("#wbc-push-body", "right_hip_roll")
+        page.click("#wbc-push")
+        _wait(page, "document.querySelectorAll('#wbc-pushes li').length === 1")
+        assert page.inner_text("#wbc-pushes li") == f"12.0 N s towards 270 deg on right_hip_roll at t = {t_page:.3f} s"
+        page.select_option("#wbc-speed", "max")
+        _wait(page, "document.getElementById('wbc-speed').value === 'max'")
+        page.click("#wbc-pause")  # Resume
+        stdout = _finish(p)
+    finally:
+        page.close()
+        if p.poll() is None:
+            p.kill()
+            p.communicate()
+    (push,) = json.loads((out / "summary.json").read_text())["pushes"]
+    assert push["time"] == t_page  # the time the page showed (the same float: both print shortest round-trip)
+    assert push["body"] == "right_hip_roll_link" and push["duration"] == 0.01
+    assert push["force"] == [0.0, -1200.0, 0.0] and push["impulse"] == pytest.approx(12.0)
+    log = np.load(out / "log.npz")
+    assert np.array_equal(log["pushes"], [[t_page, 0.01, 0.0, -1200.0, 0.0, 0.0, 0.0, 0.0]])
+    t = log["t"]
+    assert log["push_active"][(t > t_page) & (t <= t_page + 0.01 + 1e-9)].all()
+    assert "push from the page: 12 N s towards 270 deg on right_hip_roll" in stdout
+    assert "--set 'push=[{body = \"right_hip_roll\"" in stdout  # how to replay it
+
+
+def test_viewer_open_to_the_network_shows_no_controls(browser, spec):
+    """``--viz --host 0.0.0.0 --allow-remote`` (bound for a moment, on a free port): view-only."""
+    import argparse
+    import io
+
+    from wbc_dcm.viz.commands import add_run_viz_args, frame_sink
+
+    ap = argparse.ArgumentParser()
+    add_run_viz_args(ap)
+    port = _free_port()
+    args = ap.parse_args(["--viz", "--host", "0.0.0.0", "--allow-remote", "--port", str(port)])
+
+    class Sc:
+        terrain = None
+        seed = 0
+        pushes = ()
+
+    geo = V.RobotGeometry(spec)
+    q0, names = geo.standing_q(spec), list(geo.model.names[2:])
+    on_frame, close = frame_sink(args, spec, Sc(), out=io.StringIO())
+    page = browser.new_page()
+    try:
+        assert on_frame(fake_frame(spec, 0.0, q0, names)) == []
+        page.set_viewport_size(SMALL)
+        page.goto(f"http://127.0.0.1:{port}/static/")
+        _wait(page, "typeof viewer !== 'undefined' && viewer.scene.getObjectByName('trunk_0') !== undefined")
+        assert page.evaluate("document.querySelector('[id^=\"wbc-\"]')") is None  # no control at all
+        opened = page.evaluate("""() => new Promise((done) => {
+            const ws = new WebSocket('ws://' + location.host + '/wbc/control');
+            ws.onopen = () => { ws.close(); done('open'); };
+            ws.onerror = () => done('refused');
+        })""")
+        assert opened == "refused"  # no control socket to send to
+        assert on_frame(fake_frame(spec, 1 / 30, q0, names)) == []
+    finally:
+        page.close()
+        close()
