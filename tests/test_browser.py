@@ -207,6 +207,8 @@ def test_live_pause_stops_simulated_time_and_resume_restarts_it(browser, tmp_pat
         assert 0.0 < t0 < 0.05
         time.sleep(1.0)
         assert page.evaluate(_TIME) == t0 and page.evaluate("window.__frames") == 0
+        page.select_option("#wbc-speed", "0.5")  # (half speed: time to press Pause well before the end)
+        _wait(page, "document.getElementById('wbc-speed').value === '0.5'")
         page.click("#wbc-pause")  # Resume
         _wait(page, f"{_STATE} === 'running' && {_TIME} > {t0} + 0.2")
         assert page.evaluate("window.__frames") > 0

@@ -8,7 +8,9 @@
   ``--viz`` starts a :class:`~wbc_dcm.viz.viewer.Viewer` (server on ``--host``, default 127.0.0.1)
   and prints ``viewer: http://HOST:PORT/static/`` (the address it listens on) on one stdout line,
   and, for a host other than loopback, a warning on stderr naming the interfaces it listens on; ``--realtime`` sleeps
-  in ``on_frame`` so simulated time tracks wall time; ``--record FILE.html`` records the frames and
+  in ``on_frame`` so simulated time tracks wall time; on loopback the page has live controls (pause,
+  resume, speed, push: :mod:`wbc_dcm.viz.live`), ``--paused`` holds the run at its first frame until
+  the page's Resume; ``--record FILE.html`` records the frames and
   ``close()`` writes the self-contained replay (whole or not at all). ``close()`` stops the server and
   its process; it is idempotent and also runs at exit, on SIGTERM (turned into ``SystemExit(143)``
   while a server runs, unless the caller handles SIGTERM itself, as ``wbc-dcm run`` does)

@@ -187,7 +187,6 @@ class LiveControls:
             "pushes": [{"time": p.time, "impulse": _impulse(p), "direction": _direction(p), "body": p.body}
                        for p in self.pushes],
             "bodies": list(PUSH_BODIES),
-            "speeds": [*SPEEDS, FASTEST],
         }
 
 

@@ -491,6 +491,7 @@ class Viewer:
         self._closed = False
         self._status = None  # the live controls' status, sent with the next batch (exchange)
         self.robot = RobotGeometry(robot_spec)
+        self._window: _ServerWindow | None = None
         if open_server:
             from .server import MeshcatServer
 
