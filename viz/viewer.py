@@ -57,6 +57,8 @@ from collections import deque
 
 import numpy as np
 
+from .live import decode_reply
+
 # ---- legend: one place -------------------------------------------------------------------------
 
 COLORS = {
@@ -224,8 +226,6 @@ class _ServerWindow:
 
             raise WbcError("meshcat server does not answer (closed or stuck)") from None
         self.pending = False
-        from .live import decode_reply
-
         self.inbox += decode_reply(r)
         return r
 
