@@ -94,9 +94,11 @@ class GaitConfig(_Checked):
     step_length: float = _f(0.10, -0.5, 0.5, doc="m, forward advance of each footstep")
     step_width: float = _f(0.14, 0.0, 0.6, lo_open=True, doc="m, lateral distance between the feet")
     swing_height: float = _f(0.025, 0.0, 0.3, doc="m, apex of the swing foot above its path")
-    cop_inset: float = _f(0.0, 0.0, 0.1, doc=(
+    cop_inset: float = _f(0.02, 0.0, 0.1, doc=(
         "m, each single support's CoP reference lies this far inside the stance sole's centre, toward the "
-        "body's centre line (narrower DCM sway: more room on the sole's outer side for a push toward it)"))
+        "body's centre line: a narrower DCM sway leaves room on the sole's outer side for a push toward it "
+        "(measured: -25 N s mid right support fell at 0 m with the CoP tracking loop, recovered at 0.02 m; "
+        "the paper's plan: 0)"))
     n_steps: int = _f(22, 1, 1000, doc="number of steps (swings); the last one closes the feet")
     first_swing: str = _choice("right", ("left", "right"), doc="foot that swings first")
     initial_double_support: float = _f(1.4, 0.2, 30.0, doc="s, standing double support before the first step")
@@ -171,9 +173,14 @@ class CopLoopConfig(_Checked):
     SECTION = 'controller.cop_loop.'
 
     bandwidth: float | str = _auto("auto", 0.0, 200.0, lo_open=True, doc=(
-        "rad/s, closed-loop bandwidth of each sole's CoP; auto: 3 omega, three times the pendulum's (omega^2 = g / h)"))
+        "rad/s, closed-loop bandwidth of each sole's CoP; auto: 8 omega (omega^2 = g / h; 28 rad/s on biped12: "
+        "measured on flat seeds, 20-40 rad/s gave the lowest single-support error, 50 oscillated)"))
     release: float = _f(0.05, 0.001, 5.0, doc="s, time constant of a lifted sole's ankle offsets returning to zero")
-    limit: float = _f(0.15, 0.0, 1.0, lo_open=True, doc="rad, largest ankle offset of the loop per axis")
+    limit: float | str = _auto("auto", 0.0, 1.0, lo_open=True, doc=(
+        "rad, largest ankle offset of the loop per axis; auto: the offset whose torque moves the CoP by three "
+        "quarters of the half sole length, 0.75 (L / 2) m g / kp_ankle (0.020 rad on biped12). The loop corrects "
+        "the realisation's errors; a push is the balance part's and the servos' to answer (measured: with 0.15 rad "
+        "the loop cancelled the servos' own push response and +40, -25 N s fell)"))
     min_load: float = _f(0.05, 0.0, 1.0, doc="share of m g below which a sole's CoP is not tracked (its CoP is noise)")
 
 

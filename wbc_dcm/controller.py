@@ -150,7 +150,7 @@ class WalkingController:
         """The CoP realisation ``controller.cop_mode`` names, its gains from the robot model."""
         cfg, spec = self.cfg, self.spec
         ankle_kp = spec.actuators[spec.leg_joints[KINDS.index("ankle_pitch")]].kp
-        self.gains = model_gains(cfg, self.sensing.mass, self.z_c, ankle_kp)
+        self.gains = model_gains(cfg, self.sensing.mass, self.z_c, ankle_kp, spec.sole_size[0])
         kappa, k_ff = self.gains["cop_gain"], self.gains["compliance_ff"]
         # the ankle (pitch, roll) servo targets the CoP loop offsets, per side
         self.ankle_idx = {side: [6 * side.index + KINDS.index(k) for k in ("ankle_pitch", "ankle_roll")] for side in Side}
@@ -159,7 +159,7 @@ class WalkingController:
         loop = cfg.cop_loop
         return CopTracking(kappa, k_ff, ankle_axes(spec, self.sensing.model), ankle_kp,
                            leg_stiffness(spec, self.sensing.model), self.gains["bandwidth"],
-                           loop.release, loop.limit, spec.sole_size, cfg.mpc.margin, loop.min_load * self.weight,
+                           loop.release, self.gains["limit"], spec.sole_size, cfg.mpc.margin, loop.min_load * self.weight,
                            cfg.dt)
 
     # -- interface for the runner ------------------------------------------------------------

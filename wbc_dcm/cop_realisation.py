@@ -118,7 +118,7 @@ def _joint_axis(joint) -> np.ndarray:
     raise ValueError(f"ankle joint of kind {kind} is not a revolute joint")
 
 
-def model_gains(cfg, mass: float, height: float, ankle_kp: float) -> dict:
+def model_gains(cfg, mass: float, height: float, ankle_kp: float, sole_length: float) -> dict:
     """The CoP realisation's gains for a robot: ``cop_gain`` (kappa), ``compliance_ff`` and the CoP
     loop's ``bandwidth`` (rad/s), each the configured number or, for ``"auto"``, the formula of the
     module docstring and of :class:`~wbc_dcm.config.CopLoopConfig`."""
@@ -129,7 +129,8 @@ def model_gains(cfg, mass: float, height: float, ankle_kp: float) -> dict:
         return float(auto) if value == "auto" else float(value)
 
     return {"cop_gain": pick(cfg.cop_gain, kappa), "compliance_ff": pick(cfg.compliance_ff, k_ff),
-            "bandwidth": pick(cfg.cop_loop.bandwidth, BANDWIDTH_PER_OMEGA * omega)}
+            "bandwidth": pick(cfg.cop_loop.bandwidth, BANDWIDTH_PER_OMEGA * omega),
+            "limit": pick(cfg.cop_loop.limit, LIMIT_SHARE * 0.5 * sole_length * mass * GRAVITY / ankle_kp)}
 
 
 RATE_FF = 0.0
@@ -149,10 +150,11 @@ def robot_gains(spec, cfg=None) -> dict:
         cfg = build(ControllerConfig, spec.controller, "controller.")
     model = pin_model(spec)
     kp = spec.actuators[spec.leg_joints[KINDS.index("ankle_pitch")]].kp
-    gains = model_gains(cfg, float(pin.computeTotalMass(model)), spec.com_height, kp)
+    gains = model_gains(cfg, float(pin.computeTotalMass(model)), spec.com_height, kp, spec.sole_size[0])
     return {"omega": float(np.sqrt(GRAVITY / spec.com_height)), **gains, "leg_stiffness": leg_stiffness(spec, model)}
 
 
+LIMIT_SHARE = 0.75  # the CoP loop's auto authority, in half sole lengths of CoP shift
 BANDWIDTH_PER_OMEGA = 8.0  # the CoP loop's auto bandwidth in units of the pendulum's omega (measured: 30 rad/s on biped12)
 
 
