@@ -45,12 +45,12 @@ def test_set_overrides_are_toml_parsed():
 def test_controller_settings_robot_under_scenario_under_set(tmp_path):
     """ControllerConfig defaults < robot.toml [controller] < scenario file < --set."""
     sc = load_scenario("flat", ['robot="talos"'])
-    assert sc.controller.compliance_ff == 0.35 and sc.controller.step.dead_band == (0.08, 0.06)
+    assert sc.controller.step.dead_band == (0.08, 0.06) and sc.controller.compliance_ff == "auto"
     assert sc.controller.step.max_length == 0.35  # not in either table: the default
     sc = load_scenario("terrain", ['robot="talos"'])  # the scenario's own dead band wins
-    assert sc.controller.compliance_ff == 0.35 and sc.controller.step.dead_band == (0.12, 0.08)
-    sc = load_scenario("flat", ['robot="talos"', "controller.compliance_ff=0.3"])
-    assert sc.controller.compliance_ff == 0.3 and sc.controller.step.dead_band == (0.08, 0.06)
+    assert sc.controller.step.dead_band == (0.12, 0.08)
+    sc = load_scenario("flat", ['robot="talos"', "controller.step.dead_band=[0.1, 0.07]"])
+    assert sc.controller.step.dead_band == (0.1, 0.07)
     # a scenario file of its own with a robot given by path
     from wbc_dcm.robot import load_robot
 
@@ -58,7 +58,7 @@ def test_controller_settings_robot_under_scenario_under_set(tmp_path):
     robot_dir.mkdir()
     src = load_robot("biped12").toml_path
     text = src.read_text().replace('urdf = "biped12.urdf"', f'urdf = "{src.parent / "biped12.urdf"}"')
-    (robot_dir / "robot.toml").write_text(text.replace("compliance_ff = 0.2", "compliance_ff = 0.25"))
+    (robot_dir / "robot.toml").write_text(text + "\n[controller]\ncompliance_ff = 0.25\n")
     scen = tmp_path / "s.toml"
     scen.write_text(f'robot = "{robot_dir}"\n[controller]\ncop_gain = 5.0\n')
     sc = load_scenario(str(scen))
@@ -101,7 +101,7 @@ def test_unknown_scenario_and_bad_file(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("[gait\nstep = ")
     code, _, err = run_cli("plan", "--scenario", str(bad))
-    assert code == 2 and "invalid TOML" in err
+    assert code == 2 and "not valid TOML" in err
     code, _, err = run_cli("plan", "--scenario", "flat", "--robot", "no_such_robot")
     assert code == 2 and "no_such_robot" in err
 

@@ -223,9 +223,9 @@ def test_estimator_faster_than_the_control_period():
 
 
 def test_talos_walks_a_short_flat_gait_with_its_robot_settings():
-    """Talos's robot.toml [controller] (compliance 0.35, 6 cm lateral dead band) under flat.toml."""
+    """Talos with the gains its model gives (no gain in its robot.toml) and its 6 cm lateral dead band."""
     sc = load_scenario("flat", ['robot="talos"', "gait.n_steps=6"])
-    assert sc.controller.compliance_ff == 0.35 and sc.controller.step_adaptation
+    assert sc.controller.compliance_ff == "auto" and sc.controller.step_adaptation
     s = simulate(sc, load_robot("talos")).summary
     assert not s["fell"], s["fall_reason"]
     assert s["steps"] >= 6 and 0.35 < s["distance"] < 0.7

@@ -157,9 +157,9 @@ GOOD = (BIPED_DIR / "robot.toml").read_text().replace('urdf = "biped12.urdf"', f
     ("kp = 3000.0", 'kp = "stiff"', "actuators.kp"),
     ("kp = 3000.0", "kp = 3000.0\n[actuators.kind.elbow]\nkp = 1.0", "actuators.kind.elbow"),
     ("[legs]", "[lgs]", "lgs"),
-    ("\n[controller]\n", '\n[mujoco]\ncone = "conic"\n\n[controller]\n', "mujoco.cone"),
-    ("\n[controller]\n", "\n[mujoco]\nimpratio = 0.5\n\n[controller]\n", "mujoco.impratio"),
-    ("\n[controller]\n", "\n[mujoco]\nnoslip = 3\n\n[controller]\n", "mujoco.noslip"),
+    ("\n[controller.step]\n", '\n[mujoco]\ncone = "conic"\n\n[controller.step]\n', "mujoco.cone"),
+    ("\n[controller.step]\n", "\n[mujoco]\nimpratio = 0.5\n\n[controller.step]\n", "mujoco.impratio"),
+    ("\n[controller.step]\n", "\n[mujoco]\nnoslip = 3\n\n[controller.step]\n", "mujoco.noslip"),
 ])
 def test_bad_robot_toml_names_the_key(tmp_path, old, new, key):
     assert old in GOOD
@@ -338,7 +338,7 @@ def test_romeo_is_facts_only():
 ])
 def test_bad_controller_table_names_the_key(tmp_path, table, key):
     p = tmp_path / "robot.toml"
-    body = GOOD.split("\n[controller]")[0]  # biped12's own [controller] table comes last
+    body = GOOD.split("\n[controller.step]")[0]  # biped12's own [controller.step] table comes last
     p.write_text(table + body if table.startswith("controller =") else body + "\n" + table)
     with pytest.raises(ConfigError) as e:
         load_robot(p)
@@ -346,13 +346,17 @@ def test_bad_controller_table_names_the_key(tmp_path, table, key):
     assert f"[{key}]" in msg and "\n" not in msg and str(p) in msg
 
 
-def test_shipped_robots_carry_their_controller_settings():
+def test_shipped_robots_hold_facts_and_measured_limits_only():
+    """No gains in a robot.toml (they come from the model); the step limits each carries have their
+    measured reason beside them in the file; Romeo, the third humanoid, carries no [controller] table."""
     b = load_robot("biped12")
-    assert b.controller == {"compliance_ff": 0.2, "step": {"max_width": 0.30}}
+    assert b.controller == {"step": {"max_width": 0.30}}
     assert (b.cone, b.impratio) == ("pyramidal", 1.0)
     t = load_robot("talos")
-    assert t.controller["compliance_ff"] == 0.35 and t.controller["step"]["dead_band"] == [0.08, 0.06]
+    assert t.controller == {"step": {"dead_band": [0.08, 0.06]}}
     assert (t.cone, t.impratio) == ("elliptic", 10.0)
+    assert load_robot("romeo").controller == {}
+    assert "[controller" not in load_robot("romeo").toml_path.read_text()
 
 
 def test_placo_missing_frame_warnings_are_dropped_and_nothing_else(capfd):

@@ -94,11 +94,11 @@ class GaitConfig(_Checked):
     step_length: float = _f(0.10, -0.5, 0.5, doc="m, forward advance of each footstep")
     step_width: float = _f(0.14, 0.0, 0.6, lo_open=True, doc="m, lateral distance between the feet")
     swing_height: float = _f(0.025, 0.0, 0.3, doc="m, apex of the swing foot above its path")
-    cop_inset: float = _f(0.02, 0.0, 0.1, doc=(
+    cop_inset: float = _f(0.0, 0.0, 0.1, doc=(
         "m, each single support's CoP reference lies this far inside the stance sole's centre, toward the "
         "body's centre line: a narrower DCM sway leaves room on the sole's outer side for a push toward it "
-        "(measured: -25 N s mid right support fell at 0 m with the CoP tracking loop, recovered at 0.02 m; "
-        "the paper's plan: 0)"))
+        "(measured with the CoP tracking loop: 0.02 m recovered -25 N s mid right support on seeds 0-3, 0 m "
+        "not, but the lateral CoP tracking doubled to 15 mm rms; 0 is the paper's plan)"))
     n_steps: int = _f(22, 1, 1000, doc="number of steps (swings); the last one closes the feet")
     first_swing: str = _choice("right", ("left", "right"), doc="foot that swings first")
     initial_double_support: float = _f(1.4, 0.2, 30.0, doc="s, standing double support before the first step")
@@ -531,6 +531,19 @@ def apply_overrides(data: dict, overrides: list[str] | dict) -> dict:
     return out
 
 
+def read_toml(path: Path, label: str) -> dict:
+    """The table of a TOML file; ConfigError starting with ``label`` (the file, as the message should
+    name it) if it cannot be read, is not UTF-8 or is not TOML."""
+    try:
+        return tomllib.loads(Path(path).read_text(encoding="utf-8"))
+    except UnicodeDecodeError as e:
+        raise ConfigError(f"{label}: not UTF-8 text (byte {e.start}); TOML files are UTF-8") from None
+    except OSError as e:
+        raise ConfigError(f"{label}: cannot read: {e.strerror}") from None
+    except (tomllib.TOMLDecodeError, RecursionError) as e:
+        raise ConfigError(f"{label}: not valid TOML: {e or 'nested too deeply'}") from None
+
+
 def find_scenario(name_or_path: str) -> Path:
     """A shipped scenario by name (``flat``, ``push``, ``terrain``) or a path to a TOML file."""
     p = Path(name_or_path)
@@ -563,14 +576,7 @@ def load_scenario(name_or_path: str, overrides: list[str] | dict | None = None) 
     """Load, override and validate a scenario (see module docstring). ``overrides``: ``--set``
     strings ``key=value`` or a nested dict, with the same validation (:func:`apply_overrides`)."""
     path = find_scenario(name_or_path)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except UnicodeDecodeError as e:
-        raise ConfigError(f"scenario file {path}: not UTF-8 text (byte {e.start}); TOML files are UTF-8") from None
-    except OSError as e:
-        raise ConfigError(f"scenario file {path}: cannot read: {e.strerror}") from None
-    except (tomllib.TOMLDecodeError, RecursionError) as e:
-        raise ConfigError(f"scenario file {path}: invalid TOML: {e or 'nested too deeply'}") from None
+    data = read_toml(path, f"scenario file {path}")
     data = apply_overrides(data, overrides or [])
     data.setdefault("name", path.stem)
     robot = data.get("robot", Scenario.robot)

@@ -54,11 +54,6 @@ SWING_CORRECTION_MAX = (0.3, 0.1)  # rad, m: a larger measured-to-model trunk di
 LANDING_TAU = 0.02  # s, low-pass of a settling landing's measured position (encoder noise ~0.3 mm a tick)
 
 
-def _yaw(pose: np.ndarray) -> float:
-    """Heading (rad) of a pose (4x4): the angle of its x axis in the world's x-y plane."""
-    return float(np.arctan2(pose[1, 0], pose[0, 0]))
-
-
 @dataclass(frozen=True)
 class ControlReport:
     """What one tick measured and decided (world frame, SI). Arrays are fresh or read-only.
@@ -109,11 +104,15 @@ class WalkingController:
         self.height_map = height_map if sc.terrain.known else None
         plan = plan_footsteps(sc.gait, sole_size=spec.sole_size,
                               height=None if self.height_map is None else self._ground_height)
-        self.gait = GaitState(plan, spec.sole_size, self.height_map, cop_inset=sc.gait.cop_inset)
+        # blind on uneven ground: footstep heights and tilts come from the landings, and a swing that
+        # finds no ground on time keeps descending, as on known terrain
+        self.blind = sc.terrain.kind != "flat" and not sc.terrain.known
+        self.gait = GaitState(plan, spec.sole_size, self.height_map, cop_inset=sc.gait.cop_inset,
+                              measured_ground=self.blind)
         self.schedule = ContactSchedule(self.gait, rows=8, margin=cfg.mpc.margin)
         self.nominal = self.plan = plan_from_gait(plan, self.omega)
         self.robot = build_placo(spec)
-        self.stack = TaskStack.from_toml("walking", self.robot, name=spec.name)
+        self.stack = TaskStack.from_toml("walking", self.robot, name=spec.name, dt=cfg.dt)  # velocity limits' period
         extra = read_tasks(tasks) if isinstance(tasks, (str, Path)) else list(tasks or [])
         self.extra_tasks = self.stack.add_tasks(extra)
         model = self.robot.model
@@ -135,7 +134,6 @@ class WalkingController:
         self.ticks_per_decision = max(1, round(cfg.dt / cfg.tick))
         self.anchor = Side(sc.gait.first_swing).other  # the sole the kinematics are anchored on
         self.settling: tuple[float, Side, int] | None = None  # (until, side, footstep) of a landing
-        self._landing_moved = False  # the settling landing has moved since its touchdown
         self._landing: np.ndarray | None = None  # its filtered measured position (2,)
         self.ground = 0.0  # low-passed support height (terrain)
         self.R_trunk = np.array([[np.cos(sc.gait.direction), -np.sin(sc.gait.direction), 0.0],
@@ -249,7 +247,7 @@ class WalkingController:
         band = self.cfg.step.dead_band
         outside = poly.A @ self._estimate.dcm - poly.b  # > 0: beyond that edge (m)
         sagittal = np.abs(poly.A @ fwd) > 0.9  # the edges facing forward or backward
-        lateral = poly.A @ outward > (9 if __import__("os").environ.get("XNOLAT") else 0.9)  # the edges facing the swing foot's side
+        lateral = poly.A @ outward > 0.9  # the edges facing the swing foot's side
         if np.any(outside[sagittal] > 0.5 * band[0]) or np.any(outside[lateral] > 0.5 * band[1]):
             self.gait.shift_events(sw.t_lift, t - sw.t_lift)
             self._replan(t)
@@ -267,7 +265,8 @@ class WalkingController:
         else:
             foot.advance(t, swing.t_land)
         contact = loads[swing.side] > self.cfg.swing.contact_load * self.weight
-        if foot.ended and self.height_map is not None and not contact and foot.can_descend():
+        uneven = self.height_map is not None or self.blind
+        if foot.ended and uneven and not contact and foot.can_descend():
             foot.descend()  # no ground yet on uneven ground: extend the single support
             gait.shift_events(swing.t_land, t + self.cfg.dt - swing.t_land)
             self._replan(t)
@@ -285,8 +284,7 @@ class WalkingController:
     def _touchdown(self, t: float, swing: Swing, sensed: Processed) -> None:
         """The swing has landed: the plan continues from the measured landing, which keeps being
         re-measured while the foot settles (``controller.swing.settle_time``)."""
-        sole = sensed.feet[swing.side.frame]
-        self.gait.touchdown(t, swing, sole[:2, 3], _yaw(sole))
+        self.gait.touchdown(t, swing, sensed.feet[swing.side.frame])
         self.swing_foot.active = False
         self._replan(t)
         self.settling = (t + self.cfg.swing.settle_time, swing.side, swing.dst)
@@ -294,21 +292,21 @@ class WalkingController:
     def _follow_landing(self, t: float, sensed: Processed) -> None:
         """While a landing settles: follow the landed sole's measured position, low-passed over
         ``LANDING_TAU`` against the encoders' noise; at the end of the window the footstep takes the
-        filtered measurement exactly and the plan continues from there."""
+        filtered measurement exactly (and its heading, and on unknown ground its height and tilt:
+        :meth:`~wbc_dcm.gait.GaitState.place`) and the plan continues from there."""
         until, side, i = self.settling
-        measured = sensed.feet[side.frame][:2, 3]
+        measured = sensed.feet[side.frame][:3, 3]
         self._landing = measured.copy() if self._landing is None else (
             self._landing + (measured - self._landing) * min(1.0, self.cfg.tick / LANDING_TAU))
-        error = self._landing - self.gait.positions[i, :2]
-        if t >= until or np.linalg.norm(error) > LANDING_MOVED:
+        error = self._landing[:2] - self.gait.positions[i, :2]
+        if np.linalg.norm(error) > LANDING_MOVED and t < until:
             self.gait.move_footsteps(i, error)
-            self._landing_moved = True
-        if t >= until:
-            self.gait.set_yaw(i, _yaw(sensed.feet[side.frame]))  # the heading it came to rest at
+        if t >= until:  # where, how turned (and on unknown ground how high, how tilted) it came to rest
+            rest = sensed.feet[side.frame].copy()
+            rest[:3, 3] = self._landing
+            self.gait.place(i, rest)
             self.settling, self._landing = None, None
-            if self._landing_moved:
-                self._replan(t)
-            self._landing_moved = False
+            self._replan(t)
 
     def _replan(self, t: float, xi: np.ndarray | None = None) -> None:
         """Rebuild the DCM reference from ``t`` with the current footsteps and timing, starting
@@ -351,8 +349,6 @@ class WalkingController:
         it: what carries a world target of the swing sole into the model. Updated only while the
         anchor sole carries load (else the kinematic trunk pose is unanchored) and bounded
         (``SWING_CORRECTION_MAX``)."""
-        if __import__("os").environ.get("XNOCORR"):
-            return self._correction
         if loads[self.anchor] > self.cfg.cop_loop.min_load * self.weight:
             C = self.robot.get_T_world_frame("trunk") @ np.linalg.inv(sensed.trunk)
             angle = float(np.arccos(np.clip(0.5 * (np.trace(C[:3, :3]) - 1.0), -1.0, 1.0)))

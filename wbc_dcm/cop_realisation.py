@@ -23,9 +23,15 @@ pitch and roll servo targets integrate its CoP error. Loop model: an ankle targe
 the servo torque ``kp d`` about the joint axis, which the ground balances by moving that sole's CoP
 by ``kp J d / f_z`` (``J``: the ankle axes in the sole frame, ``f_z`` the sole's normal load); an
 integral law ``d_dot = (omega_c f_z / kp) J^-1 e`` then closes the CoP loop at the bandwidth
-``omega_c`` (``controller.cop_loop.bandwidth``). An unloaded (swinging) sole's offsets return to
-zero with the time constant ``controller.cop_loop.release`` so that it lands flat. The DCM feedback
-stays in the balance part: this loop only makes the measured CoP follow its command.
+``omega_c`` (``controller.cop_loop.bandwidth``). Its authority is bounded
+(``controller.cop_loop.limit``): the loop corrects the realisation's errors, and a push is left to
+the balance part and to the servos' own response, which an unbounded loop cancels. In double
+support the load shares are controlled too (foot force difference control, Kajita et al. 2010):
+the soles' height targets move apart by ``dz``, ``dz_dot = omega_c (Delta f_wanted - Delta f) / k``
+with ``k`` the legs' vertical stiffness on their servos (:func:`leg_stiffness`). An unloaded
+(swinging) sole's offsets return to zero with the time constant ``controller.cop_loop.release``
+so that it lands flat. The DCM feedback stays in the balance part: this loop only makes the
+measured CoP follow its command.
 
 World frame x-y (m) unless said; sole frames x forward, z out of the ground.
 """
@@ -133,7 +139,6 @@ def model_gains(cfg, mass: float, height: float, ankle_kp: float, sole_length: f
             "limit": pick(cfg.cop_loop.limit, LIMIT_SHARE * 0.5 * sole_length * mass * GRAVITY / ankle_kp)}
 
 
-RATE_FF = 0.0
 LIFT_LIMIT = 0.01  # m, largest height difference of the soles' targets the load control may ask
 def robot_gains(spec, cfg=None) -> dict:
     """Every gain of the CoP realisation for a robot, from its model (the module docstring's
@@ -191,7 +196,7 @@ def sole_cop(pose: np.ndarray, force: np.ndarray, torque: np.ndarray) -> tuple[n
     return (o + np.cross(n, tau) / fn)[:2], fn
 
 
-def distribute(target: np.ndarray, centres: dict, weights_hint=None) -> tuple[dict, dict]:
+def distribute(target: np.ndarray, centres: dict) -> tuple[dict, dict]:
     """Split a desired CoP ``target`` (2,) between two loaded soles with centres ``centres`` (side ->
     (2,)): the load share ``alpha`` of the left sole from the target's projection on the segment
     between the centres (clamped to [0, 1]), and each sole's CoP target offset from its centre by
@@ -237,7 +242,6 @@ class CopTracking(ComOffset):
         self.half = np.array([0.5 * sole[0] - margin, 0.5 * sole[1] - margin])
         self.min_load, self.dt = min_load, dt
         self.offsets = {side: np.zeros(2) for side in Side}
-        self._targets: dict = {}  # each tracked sole's CoP target at the last tick (sole frame)
 
     def _inside(self, pose: np.ndarray, p: np.ndarray) -> np.ndarray:
         """``p`` (2,) clamped into the sole rectangle shrunk by the margin."""
@@ -246,6 +250,9 @@ class CopTracking(ComOffset):
         return c + R2 @ local
 
     def realise(self, com_ref, cop_cmd, cop_ref, feet) -> Realised:
+        """Distribute the command between the loaded soles (double support: their load shares
+        through the foot force difference control), then one integration step of each loaded sole's
+        ankle offsets toward its CoP target; a swinging sole's offsets decay."""
         loaded = [s for s in Side if feet[s].planned and feet[s].fz > self.min_load]
         if len(loaded) == 2:
             shares, targets = distribute(cop_cmd, {s: feet[s].pose[:2, 3] for s in Side})
@@ -262,22 +269,11 @@ class CopTracking(ComOffset):
         for side in Side:
             d = self.offsets[side]
             if side in targets and np.all(np.isfinite(feet[side].cop)):
-                R2, c = feet[side].pose[:2, :2], feet[side].pose[:2, 3]
-                target = R2.T @ (targets[side] - c)  # sole frame
-                error = target - R2.T @ (feet[side].cop - c)
-                moved = target - self._targets.get(side, target)  # the target's own motion: fed forward
-                self._targets[side] = target
-                scale = feet[side].fz / self.ankle_kp
-                import os
-                lim = float(os.environ.get("XFREEZE", "0"))
-                if lim > 0:
-                    error = np.where(np.abs(error) > lim, 0.0, error)
-                d = np.clip(d + scale * (self.J_inv[side] @ (self.dt * self.bandwidth * error + RATE_FF * moved)),
-                            -self.limit, self.limit)
+                error = feet[side].pose[:2, :2].T @ (targets[side] - feet[side].cop)  # sole frame
+                gain = self.bandwidth * feet[side].fz / self.ankle_kp
+                d = np.clip(d + self.dt * gain * (self.J_inv[side] @ error), -self.limit, self.limit)
             elif not feet[side].planned:  # swinging: back to zero, to land flat
                 d = d * np.exp(-self.dt / self.release)
-            if side not in targets:
-                self._targets.pop(side, None)
             self.offsets[side] = d
         lift = {Side.LEFT: 0.5 * self.dz, Side.RIGHT: -0.5 * self.dz}
         return Realised(self.com_target(com_ref, cop_cmd, cop_ref), dict(self.offsets), lift, targets)

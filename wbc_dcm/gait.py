@@ -83,12 +83,19 @@ def tilt_rotation(normal: np.ndarray) -> np.ndarray:
     return pin.Quaternion.FromTwoVectors(z, np.asarray(normal, dtype=float)).matrix()
 
 
+def rotation_z(yaw: float) -> np.ndarray:
+    """Rotation (3, 3) by ``yaw`` (rad) about world z."""
+    import pinocchio as pin
+
+    return pin.rpy.rpyToMatrix(0.0, 0.0, yaw)
+
+
 def pose(position: np.ndarray, yaw: float, tilt: np.ndarray | None = None) -> np.ndarray:
     """4x4 world pose of a sole at ``position`` with heading ``yaw``, on ground tilted by ``tilt``."""
     import pinocchio as pin
 
     T = np.eye(4)
-    T[:3, :3] = pin.rpy.rpyToMatrix(0.0, 0.0, yaw)
+    T[:3, :3] = rotation_z(yaw)
     if tilt is not None:
         T[:3, :3] = tilt @ T[:3, :3]
     T[:3, 3] = position
@@ -107,8 +114,9 @@ class GaitState:
     """
 
     def __init__(self, plan: GaitPlan, sole_size: tuple[float, float], height_map: HeightMap | None = None,
-                 cop_inset: float = 0.0):
+                 cop_inset: float = 0.0, measured_ground: bool = False):
         self.nominal = plan
+        self.measured_ground = measured_ground  # blind on uneven ground: heights and tilts from the landings
         self.cop_inset = cop_inset  # see footsteps.stance_cop
         self.sole_size = (float(sole_size[0]), float(sole_size[1]))
         self.height_map = height_map
@@ -240,21 +248,24 @@ class GaitState:
         self.move_footsteps(swing.dst, np.asarray(target_xy, dtype=float) - self.positions[swing.dst, :2])
         self.adaptations.append((t, self.k, swing.t_land, *self.positions[swing.dst, :2]))
 
-    def set_yaw(self, i: int, yaw: float) -> None:
-        """Footstep ``i``'s heading as measured (rad): a foot lands, and settles, turned a little from
-        its plan; the later footsteps keep the planned headings, so the walk turns back."""
-        self.yaws[i] = yaw
-        self.fit_ground(i)
-        self._changed(timing=False)
+    def place(self, i: int, pose: np.ndarray) -> None:
+        """Footstep ``i`` stands where its sole was measured (``pose``, 4x4 world): its x, y (every
+        later footstep moves with it) and heading (the later ones keep theirs: the walk turns back);
+        on ground the controller does not know (``measured_ground``) also its height (the later
+        footsteps follow: the plan continues from the measured ground) and its tilt."""
+        pose = np.asarray(pose, dtype=float)
+        self.yaws[i] = float(np.arctan2(pose[1, 0], pose[0, 0]))
+        if self.measured_ground:
+            self.positions[i:, 2] += pose[2, 3] - self.positions[i, 2]
+            self.tilts[i] = pose[:3, :3] @ rotation_z(self.yaws[i]).T
+        self.move_footsteps(i, pose[:2, 3] - self.positions[i, :2])
 
-    def touchdown(self, t: float, swing: Swing, landed_xy: np.ndarray, landed_yaw: float | None = None) -> None:
+    def touchdown(self, t: float, swing: Swing, landed: np.ndarray) -> None:
         """``swing`` has ended at ``t``: its foot stands on footstep ``swing.dst`` where it was
-        measured (position, and heading ``landed_yaw`` if given), and the rest of the plan continues
+        measured (``landed``, the sole's pose 4x4: :meth:`place`), and the rest of the plan continues
         from there (the error is not accumulated)."""
         aimed = self.positions[swing.dst].copy()
-        if landed_yaw is not None:
-            self.yaws[swing.dst] = landed_yaw
-        self.move_footsteps(swing.dst, np.asarray(landed_xy, dtype=float) - self.positions[swing.dst, :2])
+        self.place(swing.dst, landed)
         self.current[swing.side] = swing.dst
         self.t_start[swing.dst] = min(self.t_start[swing.dst], t)
         self.touchdowns.append((t, swing.side, self.positions[swing.dst].copy(), aimed))

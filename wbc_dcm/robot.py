@@ -168,15 +168,10 @@ def _only(toml, key, tab: dict, allowed) -> None:
 
 
 def _read_toml(toml: Path) -> dict:
-    """A robot.toml's table; ConfigError naming the file if it is unreadable, not UTF-8 or not TOML."""
-    try:
-        return tomllib.loads(toml.read_text(encoding="utf-8"))
-    except UnicodeDecodeError as e:
-        raise ConfigError(f"{toml}: not UTF-8 text (byte {e.start}); TOML files are UTF-8") from None
-    except OSError as e:
-        raise ConfigError(f"{toml}: cannot read: {e.strerror}") from None
-    except (tomllib.TOMLDecodeError, RecursionError) as e:
-        raise ConfigError(f"{toml}: not valid TOML: {e or 'nested too deeply'}") from None
+    """A robot.toml's table (:func:`wbc_dcm.config.read_toml`: the message names the file)."""
+    from .config import read_toml
+
+    return read_toml(toml, str(toml))
 
 
 def package_data_dir(package: str) -> Path:
@@ -491,25 +486,6 @@ def list_robots() -> list[str]:
 # ---- URDF text ----------------------------------------------------------------------------------
 
 
-def _rpy_to_R(rpy) -> np.ndarray:
-    r, p, y = rpy
-    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
-    return np.array([[cy * cp, cy * sp * sr - sy * cr, cy * sp * cr + sy * sr],
-                     [sy * cp, sy * sp * sr + cy * cr, sy * sp * cr - cy * sr],
-                     [-sp, cp * sr, cp * cr]])
-
-
-def _R_to_rpy(R) -> tuple[float, float, float]:
-    p = math.atan2(-R[2, 0], math.hypot(R[0, 0], R[1, 0]))
-    return math.atan2(R[2, 1], R[2, 2]), p, math.atan2(R[1, 0], R[0, 0])
-
-
-def _axis_angle(axis, a) -> np.ndarray:
-    k = np.asarray(axis, float) / np.linalg.norm(axis)
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + math.sin(a) * K + (1 - math.cos(a)) * K @ K
-
-
 def _fmt(v) -> str:
     return " ".join(repr(float(x)) for x in v)
 
@@ -523,6 +499,8 @@ def urdf_text(spec: RobotSpec, resolve_meshes: bool = False) -> str:
     ``<frame>_fixed``. With ``resolve_meshes``, ``package://`` and relative mesh file names become
     absolute paths (for loaders without a package path, e.g. MuJoCo).
     """
+    import pinocchio as pin
+
     root = _parse_urdf(spec.toml_path, spec.urdf_path)
     for j in root.findall("joint"):  # a URDF "world --floating--> pelvis" root: both models add their own
         if j.get("type") == "floating":
@@ -539,15 +517,15 @@ def urdf_text(spec: RobotSpec, resolve_meshes: bool = False) -> str:
         if o is None:
             o = ET.SubElement(j, "origin")
         xyz = np.array([float(x) for x in o.get("xyz", "0 0 0").split()])
-        R = _rpy_to_R([float(x) for x in o.get("rpy", "0 0 0").split()])
+        R = pin.rpy.rpyToMatrix(*[float(x) for x in o.get("rpy", "0 0 0").split()])
         ax = j.find("axis")
         axis = [float(x) for x in ax.get("xyz", "1 0 0").split()] if ax is not None else [1.0, 0.0, 0.0]
         if j.get("type") == "prismatic":
             xyz = xyz + R @ (np.asarray(axis) / np.linalg.norm(axis) * spec.locked[name])
         else:
-            R = R @ _axis_angle(axis, spec.locked[name])
+            R = R @ pin.AngleAxis(spec.locked[name], np.asarray(axis, float) / np.linalg.norm(axis)).toRotationMatrix()
         o.set("xyz", _fmt(xyz))
-        o.set("rpy", _fmt(_R_to_rpy(R)))
+        o.set("rpy", _fmt(pin.rpy.matrixToRpy(R)))
         j.set("type", "fixed")
         for tag in ("axis", "limit", "mimic", "dynamics", "safety_controller", "calibration"):
             for e in j.findall(tag):
@@ -707,13 +685,6 @@ def xyzw_to_wxyz(q) -> np.ndarray:
     return np.array([q[3], q[0], q[1], q[2]])
 
 
-def _quat_xyzw_to_R(q) -> np.ndarray:
-    x, y, z, w = np.asarray(q, float) / np.linalg.norm(q)
-    return np.array([[1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
-                     [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
-                     [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)]])
-
-
 @dataclass(frozen=True)
 class JointMap:
     """Maps a MuJoCo state (free joint first) to a Pinocchio one and back, joints by name.
@@ -757,16 +728,20 @@ class JointMap:
         return qpos
 
     def mj_qvel_to_pin_v(self, qpos, qvel) -> np.ndarray:
+        import pinocchio as pin
+
         qvel = np.asarray(qvel, float)
-        R = _quat_xyzw_to_R(wxyz_to_xyzw(np.asarray(qpos, float)[3:7]))
+        R = pin.Quaternion(wxyz_to_xyzw(np.asarray(qpos, float)[3:7])).normalized().toRotationMatrix()
         v = np.zeros(self.pin_nv)
         v[:3], v[3:6] = R.T @ qvel[:3], qvel[3:6]
         v[self.pin_v] = qvel[self.mj_v]
         return v
 
     def pin_v_to_mj_qvel(self, q, v) -> np.ndarray:
+        import pinocchio as pin
+
         v = np.asarray(v, float)
-        R = _quat_xyzw_to_R(np.asarray(q, float)[3:7])
+        R = pin.Quaternion(np.asarray(q, float)[3:7]).normalized().toRotationMatrix()
         qvel = np.zeros(self.mj_nv)
         qvel[:3], qvel[3:6] = R @ v[:3], v[3:6]
         qvel[self.mj_v] = v[self.pin_v]

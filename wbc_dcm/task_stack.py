@@ -602,7 +602,8 @@ class TaskStack:
     # ---- configuration files -----------------------------------------------------------------
 
     @classmethod
-    def from_toml(cls, path_or_name: str | Path, robot: placo.HumanoidRobot, name: str | None = None) -> "TaskStack":
+    def from_toml(cls, path_or_name: str | Path, robot: placo.HumanoidRobot, name: str | None = None,
+                  dt: float | None = None) -> "TaskStack":
         """Build from a task file: a path, or a name in ``data_dir("tasks")`` (``"walking"``).
 
         The fixed tables of ``walking.toml`` first, then any ``[tasks.NAME]`` tables in file order."""
@@ -626,7 +627,7 @@ class TaskStack:
                 raise ConfigError(f"{p}: [{table}].{key} must be {getattr(kind, '__name__', kind)}, got {v!r}")
             return float(v) if kind == "number" else v
 
-        s = cls(robot, name=name, dt=get("solver", "dt", 0.005, "number"),
+        s = cls(robot, name=name, dt=dt if dt is not None else get("solver", "dt", 0.005, "number"),
                 joint_limits=get("solver", "joint_limits", True, bool),
                 velocity_limits=get("solver", "velocity_limits", False, bool))
         try:
@@ -691,10 +692,9 @@ def tasks_path(path_or_name: str | Path) -> Path:
 
 
 def _read_toml(p: Path) -> dict:
-    try:
-        return tomllib.loads(p.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as e:
-        raise ConfigError(f"task file {p}: {e}") from None
+    from .config import read_toml
+
+    return read_toml(p, f"task file {p}")
 
 
 def _task_defs(p: Path, tables) -> list[TaskDef]:
