@@ -39,10 +39,9 @@ def _walk(spec, seed: int) -> dict:
     sc = load_scenario("flat", [f"seed={seed}"])
     ctrl = WalkingController(sc, spec)
     plant = MujocoPlant(spec, sc.noise, np.random.default_rng(sc.seed), dt=sc.sim.dt)
-    plant.reset(plant.mj.joint_map(ctrl.robot.model).pin_q_to_mj_qpos(ctrl.initial_q()))
-    plant.settle(SETTLE)
+    plant.start(ctrl.initial_q(), ctrl.robot.model, SETTLE)
     rec = {k: [] for k in ("t", "inputs", "com", "dcm", "att", "att_true", "com_true", "vel_true")}
-    est_step = ctrl.est.step
+    est_step = ctrl.estimator.step
 
     def step(*args, **kwargs):
         e = est_step(*args, **kwargs)
@@ -51,7 +50,7 @@ def _walk(spec, seed: int) -> dict:
         rec["dcm"].append(e.dcm)
         return e
 
-    ctrl.est.step = step
+    ctrl.estimator.step = step
     n_sub = round(sc.controller.tick / sc.sim.dt)
     row = plant._row
     while plant.t < DURATION:
@@ -61,10 +60,10 @@ def _walk(spec, seed: int) -> dict:
         rec["vel_true"].append(smp[row["com_vel"]])
         rec["att_true"].append(pin.Quaternion(*plant._quat_view).normalized().toRotationMatrix())  # (w, x, y, z)
         out = ctrl.step(plant.measure())
-        rec["att"].append(ctrl.proc.attitude.R)
+        rec["att"].append(ctrl.sensing.attitude.R)
         plant.step(out.ctrl, n_sub)
     out = {k: np.array(v) for k, v in rec.items() if k != "inputs"}
-    out.update(inputs=rec["inputs"], omega=ctrl.omega, dt=ctrl.est_dt, gyro_bias=plant.gyro_bias.copy(),
+    out.update(inputs=rec["inputs"], omega=ctrl.omega, dt=ctrl.estimator.dt, gyro_bias=plant.gyro_bias.copy(),
                config=sc.controller.estimator)
     out["dcm_true"] = out["com_true"][:, :2] + out["vel_true"][:, :2] / ctrl.omega
     return out
@@ -124,17 +123,17 @@ def test_pendulum_models_agree_on_flat_ground(walks):
 
 @pytest.mark.parametrize("seed", SEEDS)
 def test_attitude_filter_against_the_true_trunk_orientation(walks, seed):
-    """Roll/pitch from gravity: tilt error rms measured 0.32-0.72 deg over 0.5-6 s (the standing
-    start included). Yaw is the gyro's integral: its error is the unobserved vertical gyro bias
-    integrated, bias_z t (0.23-0.44 deg here), within the trunk's own yawing (measured 0.02-0.10
-    deg apart)."""
+    """Gyro + accelerometer + the standing sole (controller.estimator.attitude_kinematic): the tilt
+    error and the yaw error at the end of the 6 s walk, against the plant's true trunk orientation.
+    The yaw follows the feet, not the gyro's unobserved vertical bias (bias_z t, 0.23-0.44 deg on
+    these seeds, is what gyro and accelerometer alone drift by)."""
     w = walks[seed]
     m = w["t"] > SKIP
     z_err = np.arccos(np.clip(np.einsum("ki,ki->k", w["att"][:, 2], w["att_true"][:, 2]), -1, 1))  # R^T e_z
-    assert np.degrees(np.sqrt(np.mean(z_err[m] ** 2))) < 1.0
+    assert np.degrees(np.sqrt(np.mean(z_err[m] ** 2))) < 0.35  # measured 0.20-0.24 deg on seeds 0-2
     R_err = np.einsum("kji,kjl->kil", w["att_true"], w["att"])  # true^T estimate, trunk frame
     yaw_err = np.arctan2(R_err[-1, 1, 0], R_err[-1, 0, 0])
-    assert abs(yaw_err - w["gyro_bias"][2] * w["t"][-1]) < np.radians(0.15)
+    assert abs(yaw_err) < np.radians(0.3)  # measured 0.04-0.18 deg
 
 
 # ---------------------------------------------------------------------------- the model
