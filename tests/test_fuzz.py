@@ -92,7 +92,10 @@ def _scenario_keys() -> tuple[str, ...]:
             else:
                 yield prefix + f.name
 
-    return tuple(walk(Scenario, "")) + ("gait.no_such_key", "nosuch", "gait")
+    from wbc_dcm.config import PushConfig
+
+    push = tuple(f"push.{f.name}" for f in dataclasses.fields(PushConfig))  # the scenario's first push
+    return tuple(walk(Scenario, "")) + push + ("gait.no_such_key", "nosuch", "gait")
 
 
 # ---- scenario overrides through `wbc-dcm plan` ----------------------------------------------------

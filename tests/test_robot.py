@@ -355,8 +355,10 @@ def test_shipped_robots_hold_facts_and_measured_limits_only():
     t = load_robot("talos")
     assert t.controller == {"step": {"dead_band": [0.08, 0.06]}}
     assert (t.cone, t.impratio) == ("elliptic", 10.0)
+    import tomllib
+
     assert load_robot("romeo").controller == {}
-    assert "[controller" not in load_robot("romeo").toml_path.read_text()
+    assert "controller" not in tomllib.loads(load_robot("romeo").toml_path.read_text())
 
 
 def test_placo_missing_frame_warnings_are_dropped_and_nothing_else(capfd):

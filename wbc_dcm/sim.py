@@ -232,6 +232,8 @@ def simulate(
         log["terrain_cell"] = np.float64(terrain.cell)
         log["terrain_origin"] = np.asarray(terrain.origin, dtype=float)
     summary = _summary(sc, spec, log, fell, fall_time, fall_reason, wall, plant, error)
+    # a figure that cannot be computed (no single support, no sample) is None, never NaN (not JSON)
+    summary = {k: None if isinstance(v, float) and not math.isfinite(v) else v for k, v in summary.items()}
     summary["stop_time"] = stop_time
     summary["adaptations"] = len(log["adaptations"])
     if peak is not None:
