@@ -454,7 +454,7 @@ def _register_replay(sub) -> None:
 def _register_sweep(sub) -> None:
     from .sweep import register
 
-    register(sub)
+    register(sub, _subcommand)
 
 
 _EXTRA: list = [_register_bench, _register_replay, _register_study, _register_sweep]  # subcommands defined next to their code

@@ -536,11 +536,9 @@ def cmd_sweep(args) -> int:
     return 0
 
 
-def register(sub) -> None:
-    """The ``wbc-dcm sweep`` subcommand (registered by :mod:`wbc_dcm.cli`)."""
-    from .cli import _subcommand
-
-    p = _subcommand(
+def register(sub, subcommand) -> None:
+    """The ``wbc-dcm sweep`` subcommand, made by the CLI's ``subcommand(sub, name, func, ...)``."""
+    p = subcommand(
         sub, "sweep", cmd_sweep,
         help="run a scenario over a grid of values and seeds on a Dask cluster; rows into a Parquet dataset",
         description="Run SCENARIO for every combination of the --grid values and every seed on a Dask distributed\n"
