@@ -8,19 +8,7 @@ from wbc_dcm.config import load_scenario
 from wbc_dcm.cop_realisation import distribute, model_gains, pendulum_gains, robot_gains, sole_cop
 from wbc_dcm.gait import Side
 from wbc_dcm.robot import load_robot
-from wbc_dcm.sim import CONTACT_FORCE, simulate
-
-
-def single_support_error(log) -> tuple[np.ndarray, np.ndarray]:
-    """True CoP minus the MPC's first CoP in single support, 40 ms around contact changes left out:
-    (rms (2,), mean (2,)) in m."""
-    t, c = log["t"], log["fz"] > CONTACT_FORCE
-    change = np.zeros(len(t), bool)
-    for i in np.nonzero(np.any(np.diff(c.astype(int), axis=0) != 0, axis=1))[0] + 1:
-        change |= np.abs(t - t[i]) < 0.04
-    ss = (c.sum(1) == 1) & ~change & np.all(np.isfinite(log["cop"]), axis=1)
-    d = log["cop"][ss] - log["cop_cmd"][ss]
-    return np.sqrt(np.mean(d**2, axis=0)), np.mean(d, axis=0)
+from wbc_dcm.sim import CONTACT_FORCE, cop_tracking, simulate
 
 
 @pytest.fixture(scope="module")
@@ -33,10 +21,14 @@ def walks():
 def test_the_measured_cop_follows_the_command_in_single_support(walks):
     """Measured on this 8-step walk: tracking 3-4 mm rms in x and 3-5 mm in y, means under 3 mm;
     the open-loop mapping 20-25 mm rms with a 20+ mm forward bias (seeds 0-3 of the full walk)."""
-    rms, mean = single_support_error(walks["tracking"])
-    assert np.all(rms < [0.006, 0.008]) and np.all(np.abs(mean) < 0.004), (rms, mean)
-    rms_open, mean_open = single_support_error(walks["com_offset"])
-    assert rms_open[0] > 0.015 and mean_open[0] > 0.012, (rms_open, mean_open)
+    track = cop_tracking(walks["tracking"])
+    rms, mean = np.array(track["cop_error_ss_rms"]), np.array(track["cop_error_ss_mean"])
+    assert np.all(rms < [0.006, 0.008]) and np.all(np.abs(mean) < 0.004), track
+    # relative to the stance sole (odometry and heading drift left out) it is no worse
+    assert np.all(np.array(track["cop_error_ss_rms_sole"]) < rms + 0.001), track
+    assert track["cop_error_ds_rms"] < 0.025, track
+    open_loop = cop_tracking(walks["com_offset"])
+    assert open_loop["cop_error_ss_rms"][0] > 0.015 and open_loop["cop_error_ss_mean"][0] > 0.012, open_loop
 
 
 def test_the_true_cop_stays_inside_the_stance_sole(walks):
@@ -53,6 +45,8 @@ def test_the_true_cop_stays_inside_the_stance_sole(walks):
         local = R @ (log["cop"][k] - log["feet_pos"][k, i, :2])
         inside.append(min(L / 2 - abs(local[0]), W / 2 - abs(local[1])))
     assert np.percentile(inside, 1) > 0.025
+    # the summary's figure leaves out 40 ms around contact changes: it can only be larger
+    assert cop_tracking(log)["cop_inside_sole_p1"] >= np.percentile(inside, 1) - 1e-9
 
 
 def test_gains_from_the_model():

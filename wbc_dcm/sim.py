@@ -353,6 +353,48 @@ def cop_metrics(log: dict, sole_size) -> tuple[float, float]:
     return (m_min if math.isfinite(m_min) else float("nan")), (float(np.mean(dev)) if dev else float("nan"))
 
 
+CONTACT_CHANGE = 0.04  # s around each contact change left out of the CoP tracking figures (impacts)
+
+
+def cop_tracking(log: dict) -> dict:
+    """How the true CoP follows the balance part's first CoP (``cop_cmd``, the quantity eq. 22
+    constrains), from the sole forces' truth, with ``CONTACT_CHANGE`` around each contact change
+    left out: in single support the rms and mean (x, y) of true minus commanded, in the world
+    (``cop_error_ss_rms``, ``cop_error_ss_mean``) and relative to the stance sole, the true CoP to
+    the true sole and the command to the sole the controller believes, which leaves out its
+    odometry and heading drift (``cop_error_ss_rms_sole``, ``cop_error_ss_mean_sole``); the rms in
+    double support (``cop_error_ds_rms``); and the 1st percentile of how far the true CoP is inside
+    the stance sole in single support (``cop_inside_sole_p1``), all in m."""
+    t = log["t"]
+    contact = log["fz"] > CONTACT_FORCE
+    change = np.zeros(len(t), bool)
+    for i in np.nonzero(np.any(np.diff(contact.astype(int), axis=0) != 0, axis=1))[0] + 1:
+        change |= np.abs(t - t[i]) < CONTACT_CHANGE
+    ok = ~change & np.all(np.isfinite(log["cop"]), axis=1)
+    ss, ds = ok & (contact.sum(1) == 1), ok & (contact.sum(1) == 2)
+    err = log["cop"] - log["cop_cmd"]
+    out = {k: None for k in ("cop_error_ss_rms", "cop_error_ss_mean", "cop_error_ss_rms_sole", "cop_error_ss_mean_sole",
+                             "cop_error_ds_rms", "cop_inside_sole_p1")}
+    if ss.any():
+        side = np.where(contact[ss, 0], 0, 1)
+        true_sole = log["feet_pos"][ss, side, :2]
+        believed = np.nanmean(log["support"][ss], axis=1)  # a sole's polygon: its centre is the sole's
+        sole_err = (log["cop"][ss] - true_sole) - (log["cop_cmd"][ss] - believed)
+        yaw = log["feet_yaw"][ss, side]
+        local = log["cop"][ss] - true_sole
+        fwd = np.abs(np.cos(yaw) * local[:, 0] + np.sin(yaw) * local[:, 1])
+        lat = np.abs(-np.sin(yaw) * local[:, 0] + np.cos(yaw) * local[:, 1])
+        L, W = log["sole_size"]
+        out.update(cop_error_ss_rms=np.sqrt(np.mean(err[ss] ** 2, axis=0)).tolist(),
+                   cop_error_ss_mean=np.mean(err[ss], axis=0).tolist(),
+                   cop_error_ss_rms_sole=np.sqrt(np.mean(sole_err**2, axis=0)).tolist(),
+                   cop_error_ss_mean_sole=np.mean(sole_err, axis=0).tolist(),
+                   cop_inside_sole_p1=float(np.percentile(np.minimum(L / 2 - fwd, W / 2 - lat), 1)))
+    if ds.any():
+        out["cop_error_ds_rms"] = float(np.sqrt(np.mean(np.sum(err[ds] ** 2, axis=1))))
+    return out
+
+
 def _rms(x: np.ndarray) -> float:
     return float(np.sqrt(np.mean(x**2))) if len(x) else float("nan")
 
@@ -400,7 +442,8 @@ def _summary(sc, spec, log, fell, fall_time, fall_reason, wall, plant: Plant, er
         "min_cop_margin": margin_min,
         "cop_centerline_dev": centre_dev,
         "estimation_rmse": _rms(np.linalg.norm(log["dcm_est"] - log["dcm"], axis=1)) if n else float("nan"),
-        "mpc_active_ticks": int(np.count_nonzero(log["mpc_active"])) if n else 0,
+        "mpc_active_ticks": int(np.count_nonzero(log["mpc_active"])) if n else 0,  # ticks the CoP constraint bound
+        **(cop_tracking(log) if n else {}),
         "sim_time": sim_t,
         "wall_time": float(wall),
         "real_time_factor": float(sim_t / wall) if wall > 0 else None,
