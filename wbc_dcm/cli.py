@@ -457,7 +457,13 @@ def _register_sweep(sub) -> None:
     register(sub)
 
 
-_EXTRA: list = [_register_bench, _register_replay, _register_study, _register_sweep]  # subcommands defined next to their code
+def _register_reproduce(sub) -> None:
+    from .report import register
+
+    register(sub)
+
+
+_EXTRA: list = [_register_bench, _register_replay, _register_study, _register_sweep, _register_reproduce]  # subcommands defined next to their code
 
 
 def main(argv: list[str] | None = None) -> int:
