@@ -125,11 +125,11 @@ def test_quick_report_push_map_is_within_the_ladder_and_bounds_ordered(quick):
     out, _ = quick
     data = json.loads((out / "report.json").read_text())
     ours = data["push_map"]["dcm"]
-    assert len(ours["table"]) == 12  # 4 directions x 3 phases
+    assert len(ours["table"]) == 4 * len(R.QUICK.phases)  # directions x phases
     for row in ours["table"]:
         assert row["with_adaptation"] in (0.0, *map(float, R.QUICK.ladder))
         assert row["lipm_one_step"] >= row["lipm_zero_step"] >= 0.0
-    assert len(data["push_map"]["placo"]["table"]) == 12
+    assert len(data["push_map"]["placo"]["table"]) == 4 * len(R.QUICK.phases)
 
 
 @pytest.fixture(scope="module")

@@ -90,8 +90,10 @@ FIG_DPI = 90  # pixels per inch of the report's images (a 12 x 4 in figure: 1080
 class Profile:
     """How much a report runs: ``seeds`` of every multi-seed figure, the push maps' impulse
     ``ladder`` (N s) at the ``phases`` of the right single support (the ZMP baselines' maps: at
-    mid support only), ``terrain_seeds`` (section 6), ``mpc_terrain_seeds`` (the ZMP baselines on
-    terrain), and the benchmark's repeats and simulated seconds."""
+    mid support only, toward ``zmp_directions``), ``terrain_seeds`` (section 6), the ZMP baselines'
+    scenarios ``mpc_scenarios`` (their terrain runs on ``mpc_terrain_seeds``), the ``ekf_variants``
+    (keys of :data:`EKF_VARIANTS`), the ``cop_scenarios`` of both CoP realisations, and the
+    benchmark's repeats and simulated seconds."""
 
     name: str
     seeds: tuple
@@ -99,14 +101,25 @@ class Profile:
     phases: tuple
     terrain_seeds: tuple
     mpc_terrain_seeds: tuple
+    mpc_scenarios: tuple
+    zmp_directions: tuple
+    ekf_variants: tuple
+    cop_scenarios: tuple
     bench_repeat: int
     bench_duration: float
     bench_mpc_repeat: int
 
 
-FULL = Profile("full", seeds=studies.DEFAULT_SEEDS, ladder=studies.LADDER, phases=(0.25, 0.5, 0.75), terrain_seeds=tuple(range(1, 17)),
-               mpc_terrain_seeds=studies.TERRAIN_SEEDS, bench_repeat=3, bench_duration=6.0, bench_mpc_repeat=200)
-QUICK = Profile("quick", seeds=(0,), ladder=(20, 40), phases=(0.5,), terrain_seeds=(1, 2), mpc_terrain_seeds=(1,),
+FULL = Profile("full", seeds=studies.DEFAULT_SEEDS, ladder=studies.LADDER, phases=(0.25, 0.5, 0.75),
+               terrain_seeds=tuple(range(1, 17)), mpc_terrain_seeds=studies.TERRAIN_SEEDS,
+               mpc_scenarios=("flat", "push", "terrain"), zmp_directions=tuple(studies.DIRECTIONS),
+               ekf_variants=tuple(EKF_VARIANTS), cop_scenarios=("flat", "push"),
+               bench_repeat=3, bench_duration=6.0, bench_mpc_repeat=200)
+# --quick: a look at every section in a few minutes (CI runs it); each figure from seed 0 only, the push
+# maps at mid support on a two-rung ladder, the ZMP maps toward +-y (the paper's push is lateral)
+QUICK = Profile("quick", seeds=(0,), ladder=(20, 40), phases=(0.5,), terrain_seeds=(1,), mpc_terrain_seeds=(1,),
+                mpc_scenarios=("push", "terrain"), zmp_directions=("+y", "-y"),
+                ekf_variants=("ekf", "raw", "raw_fixed_steps"), cop_scenarios=("flat",),
                 bench_repeat=1, bench_duration=3.0, bench_mpc_repeat=50)
 
 
@@ -346,16 +359,17 @@ class Collect:
             z = ids["zmp"] = {}
             for kind in MPC_KINDS:
                 kp = {} if kind == "dcm" else {"controller.mpc.kind": kind}
-                z[("flat", kind)] = [add("flat", kp, s) for s in p.seeds]
-                z[("push", kind)] = [add("push", {**push, **kp}, s, log=s == p.seeds[0]) for s in p.seeds]
-                z[("terrain", kind)] = [add("terrain", kp, s, log=s == p.mpc_terrain_seeds[0]) for s in p.mpc_terrain_seeds]
+                for scn in p.mpc_scenarios:
+                    seeds = p.mpc_terrain_seeds if scn == "terrain" else p.seeds
+                    z[(scn, kind)] = [add(scn, {**(push if scn == "push" else {}), **kp}, s,
+                                          log=scn != "flat" and s == seeds[0]) for s in seeds]
         if self.want("ekf"):
             ids["ekf"] = {v: [add("flat", params, s, log=s == p.seeds[0]) for s in p.seeds]
-                          for v, (params, _) in EKF_VARIANTS.items()}
+                          for v, (params, _) in EKF_VARIANTS.items() if v in p.ekf_variants}
         if self.want("cop"):
             ids["cop"] = {(scn, m): [add(scn, {**(push if scn == "push" else {}), **({} if m == "tracking" else {"controller.cop_mode": m})},
                                          s, log=(s == p.seeds[0] and scn == "flat")) for s in p.seeds]
-                          for scn in ("flat", "push") for m in COP_MODES}
+                          for scn in p.cop_scenarios for m in COP_MODES}
         if self.want("terrain"):
             ids["terrain"] = {(s, a): add("terrain", {} if a else {"controller.step_adaptation": False}, s, log=a)
                               for s in p.terrain_seeds for a in (True, False)}
@@ -371,8 +385,9 @@ class Collect:
         if self.want("zmp"):
             for kind, adapt in (("zmp", True), ("zmp_fixed", False)):
                 ov = [f'controller.mpc.kind="{kind}"', f"controller.step_adaptation={str(adapt).lower()}"]
-                self._job(f"push map ({kind})", lambda ov=ov: studies.push_map(phases=(0.5,), seeds=p.seeds, ladder=p.ladder,
-                                                                               client=self.client, overrides=ov, progress=False))
+                self._job(f"push map ({kind})", lambda ov=ov: studies.push_map(
+                    phases=(0.5,), directions=p.zmp_directions, seeds=p.seeds, ladder=p.ladder, client=self.client,
+                    overrides=ov, progress=False))
         self.runner.start()
         self.say(f"{len(self.runner.runs)} single runs and {len(self.jobs)} push maps submitted to the cluster")
 
@@ -731,21 +746,22 @@ class Report:
         ours = {x["direction"]: x for x in self.d.job("push map (DCM-MPC)")["table"] if x["phase"] == 0.5} if ours else {}
         if maps:
             t2 = []
-            for d in studies.DIRECTIONS:
+            for d in p.zmp_directions:
                 cells = [d]
                 if ours:
                     cells.append(f"{ours[d]['with_adaptation']:g}")
                 cells += [f"{maps[k][d]['with_adaptation']:g}" for k in maps]
                 t2.append(cells)
-            sec.text(f"Push map at 50 % of the right single support: the largest impulse (N s) recovered on every seed "
-                     f"({_seed_text(p.seeds)}) with every smaller rung of the ladder {list(p.ladder)}.")
+            sec.text(f"Push map at 50 % of the right single support toward {', '.join(p.zmp_directions)}: the largest "
+                     f"impulse (N s) recovered on every seed ({_seed_text(p.seeds)}) with every smaller rung of the ladder "
+                     f"{list(p.ladder)}.")
             sec.table(["direction"] + (["dcm (adaptation)"] if ours else []) + [f"{k}" for k in maps], t2)
             for kind in maps:
                 adapt = "true" if kind == "zmp" else "false"
                 cmd = (f"wbc-dcm study push-map {self.seeds_opt()} --set 'controller.mpc.kind=\"{kind}\"' "
                        f"--set controller.step_adaptation={adapt}")
-                self.head("2", f"push map at 50 %, {kind} (+y -y +x -x, N s)",
-                          " / ".join(f"{maps[kind][d]['with_adaptation']:g}" for d in studies.DIRECTIONS), cmd)
+                self.head("2", f"push map at 50 %, {kind} ({' '.join(p.zmp_directions)}, N s)",
+                          " / ".join(f"{maps[kind][d]['with_adaptation']:g}" for d in p.zmp_directions), cmd)
         logs = {k: r.log(v[0]) for k, v in ids.items() if k[0] in ("push", "terrain")}
         summ = {k: rows[k][0] for k in logs}
         if all(v is not None for v in logs.values()):
@@ -802,10 +818,11 @@ class Report:
             self.head("3", f"flat, {v}: CoP from the sole centre line; est. RMSE; falls",
                       f"{_mean_sd(rows[v], 'cop_centerline_dev', mm)}; {_mean_sd(rows[v], 'estimation_rmse', mm)}; "
                       f"{_falls(rows[v])}", cmd)
-        wt = rows["ekf_weight_tuning"]
-        self.head("3", "flat, EKF with the paper's weight tuning: CoP from centre line; max DCM error; falls",
-                  f"{_mean_sd(wt, 'cop_centerline_dev', mm)}; {_mean_sd(wt, 'max_dcm_error', cm)}; {_falls(wt)}",
-                  f"wbc-dcm sweep flat --set controller.weight_tuning=true {self.seeds_opt()} --out runs/weight-tuning")
+        if "ekf_weight_tuning" in rows:
+            wt = rows["ekf_weight_tuning"]
+            self.head("3", "flat, EKF with the paper's weight tuning: CoP from centre line; max DCM error; falls",
+                      f"{_mean_sd(wt, 'cop_centerline_dev', mm)}; {_mean_sd(wt, 'max_dcm_error', cm)}; {_falls(wt)}",
+                      f"wbc-dcm sweep flat --set controller.weight_tuning=true {self.seeds_opt()} --out runs/weight-tuning")
         sec.text(f"Means over seeds {_seed_text(p.seeds)} of the flat walk; the study `{cmd}` runs the first three "
                  "variants (the same simulations).")
         logs = {v: r.log(ids[v][0]) for v in ("ekf", "raw", "raw_fixed_steps")}
