@@ -112,11 +112,11 @@ class Profile:
 
 FULL = Profile("full", seeds=studies.DEFAULT_SEEDS, ladder=studies.LADDER, phases=(0.25, 0.5, 0.75),
                terrain_seeds=tuple(range(1, 17)), mpc_terrain_seeds=studies.TERRAIN_SEEDS,
-               mpc_scenarios=("flat", "push", "terrain"), zmp_directions=tuple(studies.DIRECTIONS),
+               mpc_scenarios=("flat", "push", "terrain"), zmp_directions=("+y", "-y"),
                ekf_variants=tuple(EKF_VARIANTS), cop_scenarios=("flat", "push"),
                bench_repeat=3, bench_duration=6.0, bench_mpc_repeat=200)
 # --quick: a look at every section in a few minutes (CI runs it); each figure from seed 0 only, the push
-# maps at mid support on a two-rung ladder, the ZMP maps toward +-y (the paper's push is lateral)
+# maps at mid support on a two-rung ladder (the ZMP maps, in both profiles, toward +-y: the paper's push is lateral)
 QUICK = Profile("quick", seeds=(0,), ladder=(20, 40), phases=(0.5,), terrain_seeds=(1,), mpc_terrain_seeds=(1,),
                 mpc_scenarios=("push", "terrain"), zmp_directions=("+y", "-y"),
                 ekf_variants=("ekf", "raw", "raw_fixed_steps"), cop_scenarios=("flat",),
@@ -499,7 +499,7 @@ def ekf_figure(logs: dict, summaries: dict, window=FIG11_WINDOW):
         ax = axes[j]
         if ref is not None:
             w = _window(ref, window)
-            ax.plot(ref["t"][w], stance_centre(ref, axis)[w], color="0.5", lw=3, alpha=0.5,
+            ax.plot(ref["t"][w], stance_centre(ref, axis)[w], color="0.5", lw=5, alpha=0.5,
                     label="stance sole centre (MPC + EKF run)")
         for v in colors:
             log = logs.get(v)
