@@ -46,7 +46,6 @@ import os
 import platform
 import resource
 import sys
-import threading
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -301,18 +300,21 @@ def placo_push_map(client, robot_name: str, phases, ladder, settle: float = 4.0)
             rec[c][J] = studies.recovered(row)
             runs += 1
         alive = [c for c in alive if rec[c][J]]
-    table = [{"direction": d, "phase": ph, "largest": studies.largest_recovered(ladder, {J: int(v) for J, v in rec[(d, ph)].items()}, 1),
+    table = [{"direction": d, "phase": ph,
+              "largest": studies.largest_recovered(ladder, {J: int(v) for J, v in rec[(d, ph)].items()}, 1),
               "recovered": {f"{J:g}": v for J, v in rec[(d, ph)].items()}} for d, ph in configs]
     return {"table": table, "runs": runs}
 
 
+HEARTBEAT = 60.0  # s between two progress lines while the push maps climb their ladders
+
+
 @dataclass
 class Job:
-    """A long piece of work (a push map) run in a thread: its name, result and duration."""
+    """A long piece of work (a push map) run in a thread: its name, result and duration (s)."""
 
     name: str
     future: concurrent.futures.Future
-    started: float = field(default_factory=time.perf_counter)
     seconds: float | None = None
 
 
@@ -367,9 +369,11 @@ class Collect:
             ids["ekf"] = {v: [add("flat", params, s, log=s == p.seeds[0]) for s in p.seeds]
                           for v, (params, _) in EKF_VARIANTS.items() if v in p.ekf_variants}
         if self.want("cop"):
-            ids["cop"] = {(scn, m): [add(scn, {**(push if scn == "push" else {}), **({} if m == "tracking" else {"controller.cop_mode": m})},
-                                         s, log=(s == p.seeds[0] and scn == "flat")) for s in p.seeds]
-                          for scn in p.cop_scenarios for m in COP_MODES}
+            ids["cop"] = {}
+            for scn in p.cop_scenarios:
+                for m in COP_MODES:
+                    params = {**(push if scn == "push" else {}), **({} if m == "tracking" else {"controller.cop_mode": m})}
+                    ids["cop"][(scn, m)] = [add(scn, params, s, log=s == p.seeds[0] and scn == "flat") for s in p.seeds]
         if self.want("terrain"):
             ids["terrain"] = {(s, a): add("terrain", {} if a else {"controller.step_adaptation": False}, s, log=a)
                               for s in p.terrain_seeds for a in (True, False)}
@@ -379,8 +383,8 @@ class Collect:
         """Push maps first (their ladders are the long poles), then every single run."""
         p = self.p
         if self.want("push-map"):
-            self._job("push map (DCM-MPC)", lambda: studies.push_map(phases=p.phases, seeds=p.seeds, ladder=p.ladder, client=self.client,
-                                                                    progress=False))
+            self._job("push map (DCM-MPC)", lambda: studies.push_map(phases=p.phases, seeds=p.seeds, ladder=p.ladder,
+                                                                    client=self.client, progress=False))
             self._job("push map (PlaCo open loop)", lambda: placo_push_map(self.client, "biped12", p.phases, p.ladder))
         if self.want("zmp"):
             for kind, adapt in (("zmp", True), ("zmp_fixed", False)):
@@ -402,18 +406,24 @@ class Collect:
         self.jobs[name] = Job(name, self.pool.submit(run))
 
     def wait(self) -> None:
-        """Until every run is done, saying how far it is every minute."""
+        """Until every run is done, saying how far it is every :data:`HEARTBEAT` s."""
         import distributed
 
         futs = list(self.runner.futures.values())
         done, last = 0, time.perf_counter()
         for _ in distributed.as_completed(futs):
             done += 1
-            if time.perf_counter() - last > 60 or done == len(futs):
+            if time.perf_counter() - last > HEARTBEAT or done == len(futs):
                 last = time.perf_counter()
                 self.say(f"single runs: {done} of {len(futs)} done")
-        for job in self.jobs.values():
-            job.future.result()
+        pending = {j.future: j for j in self.jobs.values()}
+        while pending:
+            finished, _ = concurrent.futures.wait(pending, timeout=HEARTBEAT, return_when="FIRST_COMPLETED")
+            for f in finished:
+                pending.pop(f).future.result()  # (a job's error is raised here)
+            if pending and not finished:
+                busy = sum(len(v) for v in self.client.processing().values())
+                self.say(f"still climbing: {', '.join(j.name for j in pending.values())} ({busy} runs on the workers)")
         self.pool.shutdown()
 
     def job(self, name: str) -> dict:
@@ -507,7 +517,8 @@ def ekf_figure(logs: dict, summaries: dict, window=FIG11_WINDOW):
                 w = _window(log, window)
                 ax.plot(log["t"][w], log["cop"][w, axis], color=colors[v], lw=1.2 if v == "ekf" else 0.7,
                         label=EKF_VARIANTS[v][1])
-        ax.set_title(f"Fig. 11({'ab'[j]}). Real ZMP (CoP from the sole wrenches), {'coronal plane (y)' if axis else 'sagittal plane (x)'}")
+        plane = "coronal plane (y)" if axis else "sagittal plane (x)"
+        ax.set_title(f"Fig. 11({'ab'[j]}). Real ZMP (CoP from the sole wrenches), {plane}")
         ax.set_xlabel("t [s]")
         ax.set_ylabel(f"CoP {'y' if axis else 'x'} [m]")
         ax.legend(fontsize=7, ncol=2)
@@ -687,7 +698,8 @@ class Report:
                  "for the height, the task stack's CoM command.")
         table = []
         for k, row in rows.items():
-            table.append([k, f"`{cmds[k]}`", _outcome(row), str(row.get("steps", "-")), _f(row.get("distance"), fmt=".2f", unit=" m"),
+            table.append([k, f"`{cmds[k]}`", _outcome(row), str(row.get("steps", "-")),
+                          _f(row.get("distance"), fmt=".2f", unit=" m"),
                           cm(row.get("max_dcm_error")), cm(row.get("max_dcm_error_plan")), cm(row.get("rms_com_error_plan")),
                           mm(row.get("estimation_rmse")), mm(row.get("cop_centerline_dev"))])
             self.head("1", f"{k}: outcome, steps, distance", f"{_outcome(row)}, {row.get('steps')} steps, "
@@ -705,7 +717,7 @@ class Report:
             summ = {k: rows[k] for k in rows}
             for axis, n in ((1, 7), (0, 8), (2, 9)):
                 sec.image(f"fig{n}", com_figure(logs, summ, axis, n),
-                          f"Fig. {n}: the true CoM of the three simulations ({'coronal' if axis == 1 else 'sagittal' if axis == 0 else 'height'})")
+                          f"Fig. {n}: the true CoM of the three simulations ({('sagittal', 'coronal', 'height')[axis]})")
         self.data["sims"] = rows
         self.sections.append(sec)
 
@@ -730,7 +742,8 @@ class Report:
             cmd = (f"wbc-dcm sweep {scn} {grid} {'--set ' + push_s + ' ' if scn == 'push' else ''}"
                    f"--seeds {_seed_text(seeds)} --out runs/mpc-{scn}")
             self.head("2", f"{scn}, {kind}: falls; max DCM error (mean over seeds)",
-                      f"{_falls(rs)}; {_mean_sd(rs, 'max_dcm_error', cm)}" + (f"; recovered {rec}" if scn == "push" else ""), cmd)
+                      f"{_falls(rs)}; {_mean_sd(rs, 'max_dcm_error', cm)}" + (f"; recovered {rec}" if scn == "push" else ""),
+                      cmd)
         sec.table(["scenario", "mpc.kind", "seeds", "falls", "push recovered", "steps", "max DCM err", "rms DCM err",
                    "CoP from centre line", "min CoP margin"], table)
         sec.text(f"The push is {PAPER_PUSH_FORCE[1] / 100:g} N s toward +y at 9 s; recovered: upright to the end and at "
@@ -962,9 +975,11 @@ class Report:
             keys = [("loop_rtf", "closed loop, real-time factor", ".2f"), ("tick_us", "one 5 ms control tick, us", ".0f"),
                     ("controller_us", "controller step, us", ".0f"), ("mpc_us", "MPC solve in the loop, us", ".0f"),
                     ("ekf_us", "EKF step, us", ".0f"), ("wbc_us", "task stack solve, us", ".0f"),
-                    ("physics_us", "physics step (1 kHz), us", ".0f"), ("physics_rtf", "physics alone, real-time factor", ".1f"),
+                    ("physics_us", "physics step (1 kHz), us", ".0f"),
+                    ("physics_rtf", "physics alone, real-time factor", ".1f"),
                     ("mpc_bound_us", "MPC with binding constraints (30 stages), us", ".0f"),
-                    ("plan_us", "whole DCM plan, us", ".0f"), ("reference_rtf", "PlaCo's walker (replanned), real-time factor", ".2f"),
+                    ("plan_us", "whole DCM plan, us", ".0f"),
+                    ("reference_rtf", "PlaCo's walker (replanned), real-time factor", ".2f"),
                     ("loop_vs_reference", "closed loop / PlaCo's walker speed", ".2f"),
                     ("reference_steps", "PlaCo's walker on flat: touchdowns", "d"),
                     ("reference_distance", "PlaCo's walker on flat: distance, m", ".2f"),
@@ -989,7 +1004,7 @@ class Report:
     def html(self, stamp: str) -> str:
         out = [f"<!doctype html><html lang='en'><head><meta charset='utf-8'><title>{html.escape(self.title())}</title>",
                f"<style>{CSS}</style></head><body>", f"<h1>{html.escape(self.title())}</h1>",
-               f"<p class='meta'>{html.escape(stamp)}</p><nav><ul>"]
+               f"<p class='meta'>{_inline_html(stamp)}</p><nav><ul>"]
         out += [f"<li><a href='#{s.key}'>{html.escape(s.title)}</a></li>" for s in self.sections]
         out.append("</ul></nav>")
         for s in self.sections:
@@ -998,7 +1013,8 @@ class Report:
                 if b[0] == "p":
                     out.append(f"<p>{_inline_html(b[1])}</p>")
                 elif b[0] == "table":
-                    out.append("<table><thead><tr>" + "".join(f"<th>{html.escape(h)}</th>" for h in b[1]) + "</tr></thead><tbody>")
+                    head = "".join(f"<th>{html.escape(h)}</th>" for h in b[1])
+                    out.append(f"<table><thead><tr>{head}</tr></thead><tbody>")
                     out += ["<tr>" + "".join(f"<td>{_inline_html(str(c))}</td>" for c in row) + "</tr>" for row in b[2]]
                     out.append("</tbody></table>")
                 else:
@@ -1066,10 +1082,6 @@ def _cpu_self() -> float:
     return u.ru_utime + u.ru_stime
 
 
-def _cpu_of_process() -> float:  # (runs in a worker)
-    return _cpu_self()
-
-
 REPORT_FILES = frozenset({"report.html", "report.md", "report.json"})
 
 
@@ -1118,7 +1130,7 @@ def reproduce(out, profile: Profile = FULL, sections=SECTIONS, workers=None, sch
                 data.plan()
                 data.start()
                 data.wait()
-                worker_cpu = sum(client.run(_cpu_of_process).values())
+                worker_cpu = sum(client.run(_cpu_self).values())  # each worker process's own CPU time
                 note("every run done; drawing the figures")
                 rep = Report(data, profile, quick_flag)
                 for key, build in (("sims", rep.sims), ("zmp", rep.zmp), ("ekf", rep.ekf), ("cop", rep.cop),
@@ -1162,13 +1174,20 @@ def _json_default(v):
 
 
 def cmd_reproduce(args) -> int:
+    """``wbc-dcm reproduce``: exit 0 with the report in place; a signal (SIGTERM, SIGINT, SIGHUP)
+    leaves no report and exits 128 + its number."""
     from .cli import MAX_WORKERS
+    from .outputs import Interrupted
 
     if args.workers is not None and not 1 <= args.workers <= MAX_WORKERS:
         raise ConfigError(f"--workers: must be in 1..{MAX_WORKERS}, got {args.workers}")
     sections = tuple(s for s in SECTIONS if s in (args.only or SECTIONS))
-    reproduce(args.out, QUICK if args.quick else FULL, sections, workers=args.workers, scheduler=args.scheduler,
-              force=args.force, say=(lambda m: None) if args.quiet else print)
+    try:
+        reproduce(args.out, QUICK if args.quick else FULL, sections, workers=args.workers, scheduler=args.scheduler,
+                  force=args.force, say=(lambda m: None) if args.quiet else print)
+    except Interrupted as e:
+        print(f"wbc-dcm: {e}; no report written", file=sys.stderr)
+        return 128 + e.signum
     return 0
 
 
