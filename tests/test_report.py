@@ -1,7 +1,7 @@
 """``wbc-dcm reproduce``: the measures it adds, its output folder, and the quick report in a real browser.
 
-The quick report runs ONCE for the module (``reproduce --quick``: seed 0, a two-rung push ladder,
-two terrain seeds, every section); its page is opened in headless Chromium (Debian's
+The quick report runs ONCE for the module (``reproduce --quick``: seed 0, the push maps at mid
+support on a two-rung ladder, one terrain seed, every section); its page is opened in headless Chromium (Debian's
 /usr/bin/chromium through Playwright, never a downloaded browser; skipped with the reason when
 either is missing).
 """
@@ -75,6 +75,18 @@ def test_centre_line_offset_is_the_summary_measure():
     expect = (log["cop"][single] - log["feet_pos"][single, 0, :2]) @ lateral
     assert np.allclose(off[single], expect)
     assert np.nanmean(np.abs(off)) == pytest.approx(cop_metrics(log, (0.22, 0.12))[1])
+
+
+def test_differences_name_only_what_exceeds_the_seed_spread():
+    up = [{"fell": False, "max_dcm_error": e} for e in (0.030, 0.034, 0.032)]
+    down = [{"fell": True, "max_dcm_error": e} for e in (0.50, 0.61, 0.55)]
+    close = [{"fell": False, "max_dcm_error": e} for e in (0.031, 0.036, 0.033)]
+    text = R.Report._differences({("push", "dcm"): up, ("push", "zmp_fixed"): down, ("push", "zmp"): close})
+    assert "dcm against zmp_fixed: falls 0 against 1" in text and "max DCM error" in text
+    assert "against zmp:" not in text  # 3.1-3.6 cm against 3.0-3.4 cm: inside the spread
+    assert R.Report._differences({("flat", "dcm"): up, ("flat", "zmp"): close}).startswith("No case")
+    one = R.Report._differences({("flat", "dcm"): up[:1], ("flat", "zmp"): down[:1]})
+    assert "one seed" in one
 
 
 # ---- the command's checks, before any work -----------------------------------------------------------

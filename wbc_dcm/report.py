@@ -22,7 +22,8 @@ push maps climb their ladders on the same cluster (:func:`wbc_dcm.studies.push_m
 workers stay busy. The benchmark runs last, in this process, with the cluster closed.
 
 Profiles (:class:`Profile`): :data:`FULL` (seeds 0-2, the studies' ladder, terrain seeds 1-16)
-and :data:`QUICK` (``--quick``: seed 0, a two-rung ladder, two terrain seeds, the same sections).
+and :data:`QUICK` (``--quick``: seed 0, the push maps at mid support on a two-rung ladder, one terrain
+seed, fewer variants; the same sections).
 
 Output: ``DIR/report.html`` (images embedded as base64 PNG), ``DIR/report.md`` (the same text and
 tables, the images as PNG files beside it) and ``DIR/report.json`` (every figure as data), written
@@ -1207,8 +1208,8 @@ def register(sub) -> None:
     )
     p.add_argument("--out", "-o", default="runs/report", help="report folder (default runs/report); if it holds a report "
                    "already, the new one goes to OUT-1 ... unless --force")
-    p.add_argument("--quick", action="store_true", help="seed 0 only, a two-rung push ladder, two terrain seeds, the same "
-                   "sections (a few minutes)")
+    p.add_argument("--quick", action="store_true", help="seed 0 only, the push maps at mid support on a two-rung "
+                   "ladder, one terrain seed, the same sections (a few minutes)")
     p.add_argument("--only", action="append", choices=SECTIONS, help="only these sections (repeatable); the headline "
                    "table and the report's own timing are always there")
     p.add_argument("--force", action="store_true", help="replace the report in --out (once the new one is whole)")
