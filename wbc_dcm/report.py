@@ -345,6 +345,7 @@ class Collect:
         self.runner = Runner(client)
         self.jobs: dict[str, Job] = {}
         self.pool = concurrent.futures.ThreadPoolExecutor(max_workers=4, thread_name_prefix="report")
+        self.stopped = False  # set when the report is abandoned (a signal): the jobs' last rows are lost workers
         self.ids: dict = {}
 
     def want(self, *names) -> bool:
@@ -401,7 +402,8 @@ class Collect:
             t0 = time.perf_counter()
             out = fn()
             self.jobs[name].seconds = time.perf_counter() - t0
-            self.say(f"{name}: done ({out.get('runs', '?')} runs, {self.jobs[name].seconds / 60:.1f} min)")
+            if not self.stopped:
+                self.say(f"{name}: done ({out.get('runs', '?')} runs, {self.jobs[name].seconds / 60:.1f} min)")
             return out
 
         self.jobs[name] = Job(name, self.pool.submit(run))
@@ -1130,7 +1132,11 @@ def reproduce(out, profile: Profile = FULL, sections=SECTIONS, workers=None, sch
                 data = Collect(profile, sections, client, note)
                 data.plan()
                 data.start()
-                data.wait()
+                try:
+                    data.wait()
+                except BaseException:
+                    data.stopped = True  # (the cluster closes next: its runs' rows in the threads are errors)
+                    raise
                 worker_cpu = sum(client.run(_cpu_self).values())  # each worker process's own CPU time
                 note("every run done; drawing the figures")
                 rep = Report(data, profile, quick_flag)
