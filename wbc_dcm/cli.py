@@ -385,15 +385,11 @@ def _register_bench(sub) -> None:
                    help="runs of the loop and the reference; the fastest is reported (default 3: a shared machine's spread)")
 
 
-MAX_WORKERS = 64  # processes of a study: each runs one simulation on one core
-
-
 def cmd_study(args) -> int:
     from . import studies
-    from .sweep import parse_seeds
+    from .sweep import check_workers, parse_seeds
 
-    if args.workers is not None and not 1 <= args.workers <= MAX_WORKERS:
-        raise ConfigError(f"--workers: must be in 1..{MAX_WORKERS}, got {args.workers}")
+    check_workers(args.workers)
     if args.name != "push-map" and args.robot is not None:
         raise ConfigError(f"study {args.name}: --robot applies to push-map only (this study fixes its runs)")
     if args.robot is not None:
@@ -424,6 +420,8 @@ def cmd_study(args) -> int:
 
 
 def _register_study(sub) -> None:
+    from .sweep import MAX_WORKERS
+
     p = _subcommand(
         sub, "study", cmd_study,
         help="parameter studies over seeds: push-recovery map, EKF on/off, DCM- vs ZMP-MPC, terrain seeds (on a Dask cluster)",
@@ -457,7 +455,13 @@ def _register_sweep(sub) -> None:
     register(sub, _subcommand)
 
 
-_EXTRA: list = [_register_bench, _register_replay, _register_study, _register_sweep]  # subcommands defined next to their code
+def _register_reproduce(sub) -> None:
+    from .report import register
+
+    register(sub, _subcommand)
+
+
+_EXTRA: list = [_register_bench, _register_replay, _register_study, _register_sweep, _register_reproduce]  # subcommands defined next to their code
 
 
 def main(argv: list[str] | None = None) -> int:

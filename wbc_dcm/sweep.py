@@ -408,6 +408,15 @@ class Dataset:
 # ---- running ---------------------------------------------------------------------------------------
 
 
+MAX_WORKERS = 64  # processes of a local cluster: each runs one simulation on one core
+
+
+def check_workers(workers: int | None) -> None:
+    """A clear error for a ``--workers`` outside 1..MAX_WORKERS (None: the default, one per core)."""
+    if workers is not None and not 1 <= workers <= MAX_WORKERS:
+        raise ConfigError(f"--workers: must be in 1..{MAX_WORKERS}, got {workers}")
+
+
 @contextlib.contextmanager
 def cluster(workers: int | None = None, scheduler: str | None = None, timeout: float = 30.0):
     """A ``distributed.Client``: of a running ``scheduler`` (an address), else of a LocalCluster of
@@ -421,9 +430,8 @@ def cluster(workers: int | None = None, scheduler: str | None = None, timeout: f
         with client:
             yield client
         return
+    check_workers(workers)
     n = workers or os.cpu_count() or 1
-    if n < 1:
-        raise ConfigError(f"--workers: must be >= 1, got {n}")
     import logging
 
     with distributed.LocalCluster(n_workers=n, threads_per_worker=1, processes=True, host="127.0.0.1",
@@ -498,8 +506,7 @@ def execute(runs: list[Run], out, client, *, derive: Callable | None = None, bat
 def cmd_sweep(args) -> int:
     import signal
 
-    if args.workers is not None and args.workers < 1:
-        raise ConfigError(f"--workers: must be >= 1, got {args.workers}")
+    check_workers(args.workers)
     if args.batch is not None and args.batch < 1:
         raise ConfigError(f"--batch: must be >= 1, got {args.batch}")
     grid = dict(parse_grid(g) for g in args.grid)
@@ -560,7 +567,7 @@ def register(sub, subcommand) -> None:
                    help="fix a dotted scenario key for every run, a TOML value (repeatable)")
     p.add_argument("--out", "-o", required=True, help="the Parquet dataset (a folder); an existing sweep's is completed")
     g = p.add_mutually_exclusive_group()
-    g.add_argument("--workers", "-j", type=int, help="processes of the local cluster (default: one per core)")
+    g.add_argument("--workers", "-j", type=int, help=f"processes of the local cluster, 1..{MAX_WORKERS} (default: one per core)")
     g.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://127.0.0.1:8786")
     p.add_argument("--batch", type=int, help="finished runs per part file (default: one per worker)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
