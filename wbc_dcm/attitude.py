@@ -94,7 +94,7 @@ class AttitudeFilter:
         e = np.zeros(3)
         norm = np.linalg.norm(acc)
         if abs(norm - GRAVITY) < self.acc_gate:
-            e = np.cross(acc / norm, self.quat.inverse() * E_Z)
+            e = pin.skew(acc / norm) @ (self.quat.inverse() * E_Z)  # the cross product
             if np.linalg.norm(e) > self.max_sin_error:
                 e = np.zeros(3)
             self.bias -= self.ki * e * self.dt

@@ -42,6 +42,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+import pinocchio as pin
 
 from .gait import Side
 from .lipm import GRAVITY
@@ -193,7 +194,7 @@ def sole_cop(pose: np.ndarray, force: np.ndarray, torque: np.ndarray) -> tuple[n
     fn = float(n @ f)
     if fn <= 0.0:
         return np.full(2, np.nan), 0.0
-    return (o + np.cross(n, tau) / fn)[:2], fn
+    return (o + pin.skew(n) @ tau / fn)[:2], fn  # o + n x tau / f_n
 
 
 def distribute(target: np.ndarray, centres: dict) -> tuple[dict, dict]:
@@ -203,7 +204,7 @@ def distribute(target: np.ndarray, centres: dict) -> tuple[dict, dict]:
     the residual, so that ``alpha p_L + (1 - alpha) p_R = target``. Returns (shares, CoP targets)."""
     cl, cr = centres[Side.LEFT], centres[Side.RIGHT]
     d = cl - cr
-    alpha = float(np.clip((target - cr) @ d / (d @ d), 0.0, 1.0))
+    alpha = min(max(float((target - cr) @ d / (d @ d)), 0.0), 1.0)
     residual = target - (alpha * cl + (1 - alpha) * cr)
     return {Side.LEFT: alpha, Side.RIGHT: 1 - alpha}, {Side.LEFT: cl + residual, Side.RIGHT: cr + residual}
 

@@ -67,6 +67,7 @@ from .errors import ConfigError, StateError
 from .lipm import GRAVITY
 
 N_STATE = 8
+_I2, _I3, _I8 = np.eye(2), np.eye(3), np.eye(N_STATE)  # identities of the model's blocks, built once
 _MIN_HEIGHT = 0.05  # [m] c_z - z_s below this is not a walking state
 # The vertical specific force g + a_z the variable pendulum uses is clipped into this band [m/s^2]:
 # the trunk IMU reads jolts of the stiff servos far outside it (-0.2 to 17 m/s^2 in the first 50 ms
@@ -155,7 +156,7 @@ class DcmEkf:
 
     def omega2(self, c_z: float, a_z: float = 0.0) -> float:
         """The pendulum's omega^2 [1/s^2] at CoM height c_z and vertical acceleration a_z."""
-        force = np.clip(GRAVITY + a_z, *_SPECIFIC_FORCE_BAND) if self.variable else GRAVITY
+        force = min(max(GRAVITY + a_z, _SPECIFIC_FORCE_BAND[0]), _SPECIFIC_FORCE_BAND[1]) if self.variable else GRAVITY
         return float(force / self.height(c_z))
 
     def f(self, x: np.ndarray, p_cmd: np.ndarray, a_z: float) -> np.ndarray:
@@ -171,8 +172,8 @@ class DcmEkf:
         -omega^2 / (c_z - z_s) (c_xy - p) on c_z."""
         w2 = self.omega2(x[2], a_z)
         J = np.zeros((2, N_STATE))
-        J[:, 0:2] = w2 * np.eye(2)
-        J[:, 6:8] = -w2 * np.eye(2)
+        J[:, 0:2] = w2 * _I2
+        J[:, 6:8] = -w2 * _I2
         J[:, 2] = -w2 / self.height(x[2]) * (x[:2] - x[6:8])
         return J
 
@@ -180,8 +181,8 @@ class DcmEkf:
         """A = df/dx (8, 8) at x."""
         dt = self.dt
         J = self.acceleration_jacobian(x, a_z)
-        A = np.eye(N_STATE)
-        A[:3, 3:6] += dt * np.eye(3)
+        A = _I8.copy()
+        A[:3, 3:6] += dt * _I3
         A[:2] += 0.5 * dt * dt * J
         A[3:5] += dt * J
         A[6, 6] = A[7, 7] = 1.0 - self.alpha
@@ -194,8 +195,8 @@ class DcmEkf:
     def measurement_jacobian(self, x: np.ndarray, a_z: float = 0.0) -> np.ndarray:
         """H = dh/dx (7, 8) at x."""
         H = np.zeros((7, N_STATE))
-        H[0:3, 0:3] = np.eye(3)
-        H[3:5, 6:8] = np.eye(2)
+        H[0:3, 0:3] = _I3
+        H[3:5, 6:8] = _I2
         H[5:7] = self.acceleration_jacobian(x, a_z)
         return H
 
@@ -253,7 +254,7 @@ class DcmEkf:
         S = H @ P @ H.T + R
         K = np.linalg.solve(S, H @ P).T
         x = x + K @ y
-        I_KH = np.eye(N_STATE) - K @ H
+        I_KH = _I8 - K @ H
         P = I_KH @ P @ I_KH.T + K @ R @ K.T  # Joseph form
         if not (np.isfinite(x).all() and np.isfinite(P).all()):
             raise StateError("ekf: state or covariance became non-finite")
