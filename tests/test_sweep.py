@@ -140,7 +140,12 @@ def test_cli_sweep_writes_one_row_per_run_and_a_killed_sweep_resumes(tmp_path):
     assert {q: q.stat().st_mtime_ns for q in parts[1:]} == kept  # replaces none
     df = pd.read_parquet(out)
     assert len(df) == 4 and df["run_id"].nunique() == 4 and set(before["run_id"]) <= set(df["run_id"])
-    pd.testing.assert_frame_equal(df.set_index("run_id").loc[before["run_id"]], before.set_index("run_id"))
+    # (a column all null in the parts read before is read as objects; once a value arrives, as floats)
+    def na_as_none(d):
+        return d.astype(object).where(d.notna(), None)
+
+    pd.testing.assert_frame_equal(na_as_none(df.set_index("run_id").loc[before["run_id"]]),
+                                  na_as_none(before.set_index("run_id")))
     assert sorted(zip(df["push.force"], df["seed"])) == [("[0, -1500, 0]", 0), ("[0, -1500, 0]", 1),
                                                           ("[0, 1500, 0]", 0), ("[0, 1500, 0]", 1)]
     assert df["error"].isna().all()
