@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from wbc_dcm.config import load_scenario
-from wbc_dcm.cop_realisation import distribute, model_gains, pendulum_gains, robot_gains, sole_cop
+from wbc_dcm.cop_realisation import distribute, model_gains, pendulum_gains, sole_cop
+from wbc_dcm.robot import robot_gains
 from wbc_dcm.gait import Side
 from wbc_dcm.robot import load_robot
 from wbc_dcm.sim import CONTACT_FORCE, cop_tracking, simulate

@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from .errors import ConfigError
-from .resources import data_dir
+from .resources import data_dir, find_robot_toml
 
 
 # ---- limits that keep every run's memory and time bounded (checked before any work) ----------
@@ -581,13 +581,31 @@ def load_scenario(name_or_path: str, overrides: list[str] | dict | None = None) 
     data.setdefault("name", path.stem)
     robot = data.get("robot", Scenario.robot)
     if isinstance(robot, str):  # (a wrong type is reported by build below)
-        from .robot import robot_controller_defaults
-
         ctrl = data.get("controller", {})
         if isinstance(ctrl, dict):
-            data["controller"] = _merged(robot_controller_defaults(robot), ctrl)
+            toml = find_robot_toml(robot)
+            data["controller"] = _merged(robot_controller_table(toml, read_toml(toml, str(toml))), ctrl)
     pushes = _pushes(data.pop("push", None))
     return dataclasses.replace(build(Scenario, data), pushes=pushes, source=str(path))
+
+
+def robot_controller_table(toml: Path, raw: dict) -> dict:
+    """The ``[controller]`` table of a robot.toml (``raw``: the file's tables), checked like a
+    scenario's (same keys and ranges); errors name the file and the key.
+
+    Servo stiffness, mass and foot size make some controller settings robot-specific; a robot.toml
+    gives them here and :func:`load_scenario` puts them under the scenario's own values:
+    ``ControllerConfig`` defaults < robot.toml ``[controller]`` < scenario file < ``--set``.
+    """
+    tab = raw.get("controller", {})
+    if not isinstance(tab, dict):
+        raise ConfigError(f"{toml}: [controller] must be a table, got {type(tab).__name__}")
+    try:
+        build(ControllerConfig, tab, "controller.")
+    except ConfigError as e:  # "controller.<key>: why" -> this file's "[controller.<key>]: why"
+        key, _, why = str(e).partition(": ")
+        raise ConfigError(f"{toml}: [{key}] {why}") from None
+    return tab
 
 
 def _merged(under: dict, over: dict) -> dict:

@@ -35,14 +35,13 @@ import numpy as np
 from .balance import BalanceCommand, make_balance
 from .config import Scenario
 from .contacts import ContactSchedule
-from .cop_realisation import (ComOffset, CopTracking, FootState, Realised, ankle_axes, leg_stiffness, model_gains,
-                              sole_cop)
+from .cop_realisation import ComOffset, CopTracking, FootState, Realised, model_gains, sole_cop
 from .dcm_planner import plan_from_gait, replan
 from .ekf import DcmEkf, Estimate, RawEstimator
 from .footsteps import plan_footsteps
 from .gait import GaitState, HeightMap, Side, Swing
 from .lipm import GRAVITY, omega as lipm_omega
-from .robot import KINDS, RobotSpec, build_placo
+from .robot import KINDS, RobotSpec, ankle_axes, build_placo, leg_stiffness
 from .sensors import Measurement, Processed, SensorProcessor
 from .step_adaptation import StepAdaptationPolicy
 from .swing import SwingFoot

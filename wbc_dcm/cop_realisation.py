@@ -28,7 +28,7 @@ integral law ``d_dot = (omega_c f_z / kp) J^-1 e`` then closes the CoP loop at t
 the balance part and to the servos' own response, which an unbounded loop cancels. In double
 support the load shares are controlled too (foot force difference control, Kajita et al. 2010):
 the soles' height targets move apart by ``dz``, ``dz_dot = omega_c (Delta f_wanted - Delta f) / k``
-with ``k`` the legs' vertical stiffness on their servos (:func:`leg_stiffness`). An unloaded
+with ``k`` the legs' vertical stiffness on their servos (:func:`wbc_dcm.robot.leg_stiffness`). An unloaded
 (swinging) sole's offsets return to zero with the time constant ``controller.cop_loop.release``
 so that it lands flat. The DCM feedback stays in the balance part: this loop only makes the
 measured CoP follow its command.
@@ -89,42 +89,6 @@ def pendulum_gains(mass: float, height: float, ankle_kp: float) -> tuple[float, 
     return ws2 / w2 - 1.0, w2 / (ws2 - w2)
 
 
-def ankle_axes(spec, model) -> dict:
-    """Side -> ``J`` (2, 2): the CoP shift (sole frame x, y) per unit ankle (pitch, roll) torque over
-    the sole's load, from the ankle joint axes of the Pinocchio ``model`` in its sole frame at the
-    standing posture (``Delta p_x = a_y tau / f_z``, ``Delta p_y = -a_x tau / f_z`` for an axis ``a``)."""
-    import pinocchio as pin
-
-    from .robot import KINDS, standing_q
-
-    data = model.createData()
-    q = standing_q(spec, model)
-    pin.forwardKinematics(model, data, q)
-    pin.updateFramePlacements(model, data)
-    out = {}
-    for side in Side:
-        R_sole = data.oMf[model.getFrameId(side.frame)].rotation
-        cols = []
-        for kind in ("ankle_pitch", "ankle_roll"):
-            name = spec.leg_joints[6 * side.index + KINDS.index(kind)]
-            jid = model.getJointId(name)
-            axis = R_sole.T @ data.oMi[jid].rotation @ _joint_axis(model.joints[jid])
-            cols.append((axis[1], -axis[0]))
-        out[side] = np.array(cols).T
-    return out
-
-
-def _joint_axis(joint) -> np.ndarray:
-    """The rotation axis (3,) of a revolute Pinocchio joint model, in its own frame."""
-    kind = joint.shortname()
-    axes = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0), "JointModelRZ": (0.0, 0.0, 1.0)}
-    if kind in axes:
-        return np.array(axes[kind])
-    if kind == "JointModelRevoluteUnaligned":
-        return np.asarray(joint.extract().axis, dtype=float)
-    raise ValueError(f"ankle joint of kind {kind} is not a revolute joint")
-
-
 def model_gains(cfg, mass: float, height: float, ankle_kp: float, sole_length: float) -> dict:
     """The CoP realisation's gains for a robot: ``cop_gain`` (kappa), ``compliance_ff`` and the CoP
     loop's ``bandwidth`` (rad/s), each the configured number or, for ``"auto"``, the formula of the
@@ -141,47 +105,8 @@ def model_gains(cfg, mass: float, height: float, ankle_kp: float, sole_length: f
 
 
 LIFT_LIMIT = 0.01  # m, largest height difference of the soles' targets the load control may ask
-def robot_gains(spec, cfg=None) -> dict:
-    """Every gain of the CoP realisation for a robot, from its model (the module docstring's
-    formulas): ``omega`` (1/s), ``cop_gain`` (kappa), ``compliance_ff``, the CoP loop's
-    ``bandwidth`` (rad/s) and the legs' vertical ``leg_stiffness`` (N/m); ``cfg``: a
-    :class:`~wbc_dcm.config.ControllerConfig` whose numbers replace the ``"auto"`` ones (default:
-    the robot's own ``[controller]`` table over the defaults)."""
-    import pinocchio as pin
-
-    from .config import ControllerConfig, build
-    from .robot import KINDS, pin_model
-
-    if cfg is None:
-        cfg = build(ControllerConfig, spec.controller, "controller.")
-    model = pin_model(spec)
-    kp = spec.actuators[spec.leg_joints[KINDS.index("ankle_pitch")]].kp
-    gains = model_gains(cfg, float(pin.computeTotalMass(model)), spec.com_height, kp, spec.sole_size[0])
-    return {"omega": float(np.sqrt(GRAVITY / spec.com_height)), **gains, "leg_stiffness": leg_stiffness(spec, model)}
-
-
 LIMIT_SHARE = 0.75  # the CoP loop's auto authority, in half sole lengths of CoP shift
 BANDWIDTH_PER_OMEGA = 8.0  # the CoP loop's auto bandwidth in units of the pendulum's omega (measured: 30 rad/s on biped12)
-
-
-def leg_stiffness(spec, model) -> float:
-    """Vertical stiffness (N/m) of one leg on its servos at the standing posture: the sole's
-    vertical compliance ``e_z^T J K^-1 J^T e_z`` inverted (``J``: the sole position's Jacobian in
-    the leg joints, ``K``: their servo stiffnesses)."""
-    import pinocchio as pin
-
-    from .robot import standing_q
-
-    data = model.createData()
-    q = standing_q(spec, model)
-    pin.computeJointJacobians(model, data, q)
-    pin.updateFramePlacements(model, data)
-    J = pin.getFrameJacobian(model, data, model.getFrameId(Side.LEFT.frame), pin.LOCAL_WORLD_ALIGNED)[:3]
-    legs = spec.leg_joints[:6]
-    cols = [model.joints[model.getJointId(n)].idx_v for n in legs]
-    kp = np.array([spec.actuators[n].kp for n in legs])
-    compliance = J[:, cols] @ np.diag(1.0 / kp) @ J[:, cols].T
-    return float(1.0 / compliance[2, 2])
 
 
 def sole_cop(pose: np.ndarray, force: np.ndarray, torque: np.ndarray) -> tuple[np.ndarray, float]:

@@ -37,9 +37,12 @@ from pathlib import Path
 
 import numpy as np
 
-from .config import short_repr
+from .config import robot_controller_table, short_repr
+from .cop_realisation import model_gains
 from .errors import ConfigError
-from .resources import data_dir
+from .gait import Side
+from .lipm import GRAVITY
+from .resources import data_dir, find_robot_toml, list_robots  # (list_robots: re-exported)
 
 KINDS = ("hip_yaw", "hip_roll", "hip_pitch", "knee", "ankle_pitch", "ankle_roll")
 FRAME_KEYS = ("trunk", "left_foot", "right_foot")
@@ -114,7 +117,7 @@ class RobotSpec:
     actuators: dict[str, ActuatorSpec] = field(default_factory=dict)  # actuated (leg and free) joint -> servo
     limits: dict[str, JointLimits] = field(default_factory=dict)  # actuated joint -> URDF limits
     # this robot's controller settings (a scenario's [controller] keys), under the scenario's own:
-    # see robot_controller_defaults
+    # see wbc_dcm.config.robot_controller_table
     controller: dict = field(default_factory=dict)
     # MuJoCo contact options of the plant (robot.toml [mujoco]): friction cone and impratio
     cone: str = "pyramidal"
@@ -188,25 +191,6 @@ def package_data_dir(package: str) -> Path:
     raise ConfigError(f"package {package!r} has no share/{package} data folder")
 
 
-def _find_toml(name_or_path: str | Path) -> Path:
-    if not str(name_or_path).strip():
-        raise ConfigError(f"robot: empty name (known: {', '.join(list_robots())}, or a path to a robot.toml)")
-    p = Path(name_or_path)
-    shipped = data_dir("robots") / str(name_or_path) / "robot.toml"
-    bare_name = not isinstance(name_or_path, Path) and p.suffix != ".toml" and len(p.parts) == 1
-    if bare_name and shipped.is_file() and not (p / "robot.toml").is_file():
-        return shipped  # a shipped name wins over a folder of that name without a robot.toml
-    if not bare_name or p.exists():
-        p = p / "robot.toml" if p.is_dir() else p
-        if not p.is_file():
-            raise ConfigError(f"robot file {p} not found")
-        return p.resolve()
-    p = data_dir("robots") / str(name_or_path) / "robot.toml"
-    if not p.is_file():
-        raise ConfigError(f"unknown robot {str(name_or_path)!r} (known: {', '.join(list_robots())})")
-    return p
-
-
 def _parse_urdf(toml: Path, path: Path) -> ET.Element:
     try:
         return ET.parse(path).getroot()
@@ -258,7 +242,7 @@ def load_robot(name_or_path: str | Path) -> RobotSpec:
 
     Raises :class:`ConfigError` with one line naming the file and the key at fault.
     """
-    toml = _find_toml(name_or_path)
+    toml = find_robot_toml(name_or_path)
     raw = _read_toml(toml)
     unknown = set(raw) - _TOP_KEYS
     if unknown:
@@ -366,7 +350,7 @@ def load_robot(name_or_path: str | Path) -> RobotSpec:
 
     actuators = _actuators(toml, _table(toml, "actuators", raw.get("actuators", {})), leg_joints, list(free), limits)
     spec = RobotSpec(name, toml, urdf_path, mesh_dir, tuple(leg_joints), frames, (sole[0], sole[1]), 0.0,
-                     locked, standing, actuators, limits, _controller_table(toml, raw), *_mujoco_options(toml, raw),
+                     locked, standing, actuators, limits, robot_controller_table(toml, raw), *_mujoco_options(toml, raw),
                      free=free)
     return dataclasses.replace(spec, com_height=_checked_com_height(spec, com_height))
 
@@ -405,30 +389,6 @@ def _mujoco_options(toml: Path, raw: dict) -> tuple[str, float]:
     if not imp >= 1.0:
         raise _fail(toml, "mujoco.impratio", f"must be >= 1, got {imp}")
     return cone, imp
-
-
-def _controller_table(toml: Path, raw: dict) -> dict:
-    """The ``[controller]`` table of a robot.toml, checked like a scenario's (same keys and ranges)."""
-    from .config import ControllerConfig, build
-
-    tab = _table(toml, "controller", raw.get("controller", {}))
-    try:
-        build(ControllerConfig, tab, "controller.")
-    except ConfigError as e:  # "controller.<key>: why" -> this file's "[controller.<key>]: why"
-        key, _, why = str(e).partition(": ")
-        raise _fail(toml, key, why) from None
-    return tab
-
-
-def robot_controller_defaults(name_or_path: str | Path) -> dict:
-    """A robot's ``[controller]`` table (raw, validated), without loading its URDF.
-
-    Servo stiffness, mass and foot size make some controller settings robot-specific (the
-    compliance feedforward, the adaptation dead band); a robot.toml gives them here and
-    :func:`wbc_dcm.config.load_scenario` puts them under the scenario's own values:
-    ``ControllerConfig`` defaults < robot.toml ``[controller]`` < scenario file < ``--set``.
-    """
-    return _controller_table(_find_toml(name_or_path), _read_toml(_find_toml(name_or_path)))
 
 
 def _gain(toml, where: str, key: str, value) -> float:
@@ -476,11 +436,6 @@ def _actuators(toml, tab, leg_joints, free_joints, limits) -> dict[str, Actuator
                                         limits[n].effort)
         out[n] = ActuatorSpec(**vals)
     return out
-
-
-def list_robots() -> list[str]:
-    """Names of the shipped robots (folders of ``data_dir("robots")`` with a ``robot.toml``)."""
-    return sorted(p.parent.name for p in data_dir("robots").glob("*/robot.toml"))
 
 
 # ---- URDF text ----------------------------------------------------------------------------------
@@ -643,17 +598,88 @@ def standing_com_height(spec: RobotSpec, model=None) -> float:
     return float(c[2] - z)
 
 
+# ---- what the model derives: the CoP realisation's gains (formulas in wbc_dcm.cop_realisation) ----------
+
+
+def ankle_axes(spec, model) -> dict:
+    """Side -> ``J`` (2, 2): the CoP shift (sole frame x, y) per unit ankle (pitch, roll) torque over
+    the sole's load, from the ankle joint axes of the Pinocchio ``model`` in its sole frame at the
+    standing posture (``Delta p_x = a_y tau / f_z``, ``Delta p_y = -a_x tau / f_z`` for an axis ``a``)."""
+    import pinocchio as pin
+
+    data = model.createData()
+    q = standing_q(spec, model)
+    pin.forwardKinematics(model, data, q)
+    pin.updateFramePlacements(model, data)
+    out = {}
+    for side in Side:
+        R_sole = data.oMf[model.getFrameId(side.frame)].rotation
+        cols = []
+        for kind in ("ankle_pitch", "ankle_roll"):
+            name = spec.leg_joints[6 * side.index + KINDS.index(kind)]
+            jid = model.getJointId(name)
+            axis = R_sole.T @ data.oMi[jid].rotation @ _joint_axis(model.joints[jid])
+            cols.append((axis[1], -axis[0]))
+        out[side] = np.array(cols).T
+    return out
+
+
+def _joint_axis(joint) -> np.ndarray:
+    """The rotation axis (3,) of a revolute Pinocchio joint model, in its own frame."""
+    kind = joint.shortname()
+    axes = {"JointModelRX": (1.0, 0.0, 0.0), "JointModelRY": (0.0, 1.0, 0.0), "JointModelRZ": (0.0, 0.0, 1.0)}
+    if kind in axes:
+        return np.array(axes[kind])
+    if kind == "JointModelRevoluteUnaligned":
+        return np.asarray(joint.extract().axis, dtype=float)
+    raise ValueError(f"ankle joint of kind {kind} is not a revolute joint")
+
+
+def robot_gains(spec, cfg=None) -> dict:
+    """Every gain of the CoP realisation for a robot, from its model (the module docstring's
+    formulas): ``omega`` (1/s), ``cop_gain`` (kappa), ``compliance_ff``, the CoP loop's
+    ``bandwidth`` (rad/s) and the legs' vertical ``leg_stiffness`` (N/m); ``cfg``: a
+    :class:`~wbc_dcm.config.ControllerConfig` whose numbers replace the ``"auto"`` ones (default:
+    the robot's own ``[controller]`` table over the defaults)."""
+    import pinocchio as pin
+
+    from .config import ControllerConfig, build
+
+    if cfg is None:
+        cfg = build(ControllerConfig, spec.controller, "controller.")
+    model = pin_model(spec)
+    kp = spec.actuators[spec.leg_joints[KINDS.index("ankle_pitch")]].kp
+    gains = model_gains(cfg, float(pin.computeTotalMass(model)), spec.com_height, kp, spec.sole_size[0])
+    return {"omega": float(np.sqrt(GRAVITY / spec.com_height)), **gains, "leg_stiffness": leg_stiffness(spec, model)}
+
+
+def leg_stiffness(spec, model) -> float:
+    """Vertical stiffness (N/m) of one leg on its servos at the standing posture: the sole's
+    vertical compliance ``e_z^T J K^-1 J^T e_z`` inverted (``J``: the sole position's Jacobian in
+    the leg joints, ``K``: their servo stiffnesses)."""
+    import pinocchio as pin
+
+    data = model.createData()
+    q = standing_q(spec, model)
+    pin.computeJointJacobians(model, data, q)
+    pin.updateFramePlacements(model, data)
+    J = pin.getFrameJacobian(model, data, model.getFrameId(Side.LEFT.frame), pin.LOCAL_WORLD_ALIGNED)[:3]
+    legs = spec.leg_joints[:6]
+    cols = [model.joints[model.getJointId(n)].idx_v for n in legs]
+    kp = np.array([spec.actuators[n].kp for n in legs])
+    compliance = J[:, cols] @ np.diag(1.0 / kp) @ J[:, cols].T
+    return float(1.0 / compliance[2, 2])
+
+
 def robots_report(robots: list | None = None) -> str:
     """Table of the shipped robots (or of ``robots``: names or paths): name, DoF, mass, thigh and
     shank, the nominal and standing CoM heights, the CoP realisation's gains as the robot runs them
     (each derived from the model unless its ``[controller]`` table sets it: see
-    :func:`wbc_dcm.cop_realisation.robot_gains`) and the plant's friction cone / impratio.
+    :func:`robot_gains`) and the plant's friction cone / impratio.
 
     Loads and validates every ``robot.toml`` (raises ConfigError on a bad one).
     """
     import pinocchio as pin
-
-    from .cop_realisation import robot_gains
 
     rows = [("robot", "DoF", "mass kg", "thigh m", "shank m", "com_height m", "standing CoM m", "cop_gain",
              "compliance_ff", "CoP loop rad/s", "leg kN/m", "contact")]
