@@ -270,10 +270,11 @@ class Runner:
         return self.result(rid).get("log")
 
 
-def placo_push_map(client, robot_name: str, phases, ladder, settle: float = 4.0) -> dict:
+def placo_push_map(client, robot_name: str, phases, ladder, settle: float = 4.0, on_rung=None) -> dict:
     """PlaCo's open-loop walker under the push map's pushes (the directions and phases of
     :func:`wbc_dcm.studies.push_map`), the ladder climbed while it recovers (the same rule,
     :func:`wbc_dcm.studies.recovered`). It reads no sensor, so a seed changes nothing: one run a rung.
+    ``on_rung(impulse, cells, runs)`` as in :func:`wbc_dcm.studies.push_map`.
     Returns ``{"table": [{direction, phase, largest, recovered: {J: bool}}], "runs": n}``."""
     from .config import load_scenario
     from .robot import load_robot
@@ -287,6 +288,8 @@ def placo_push_map(client, robot_name: str, phases, ladder, settle: float = 4.0)
     for J in ladder:
         if not alive:
             break
+        if on_rung is not None:
+            on_rung(J, len(alive), len(alive))
         futs = {}
         for c in alive:
             d, t = studies.DIRECTIONS[c[0]], times[c]
@@ -315,8 +318,12 @@ class Job:
     """A long piece of work (a push map) run in a thread: its name, result and duration (s)."""
 
     name: str
-    future: concurrent.futures.Future
+    future: concurrent.futures.Future | None = None
     seconds: float | None = None
+    rung: str = "starting"  # where its ladder is, for the progress lines
+
+    def climbing(self, impulse: float, cells: int, runs: int) -> None:
+        self.rung = f"{impulse:g} N s, {cells} cells climbing ({runs} runs)"
 
 
 def _seed_text(seeds) -> str:
@@ -385,28 +392,32 @@ class Collect:
         """Push maps first (their ladders are the long poles), then every single run."""
         p = self.p
         if self.want("push-map"):
-            self._job("push map (DCM-MPC)", lambda: studies.push_map(phases=p.phases, seeds=p.seeds, ladder=p.ladder,
-                                                                    client=self.client, progress=False))
-            self._job("push map (PlaCo open loop)", lambda: placo_push_map(self.client, "biped12", p.phases, p.ladder))
+            self._job("push map (DCM-MPC)", lambda job: studies.push_map(
+                phases=p.phases, seeds=p.seeds, ladder=p.ladder, client=self.client, progress=False, on_rung=job.climbing))
+            self._job("push map (PlaCo open loop)", lambda job: placo_push_map(self.client, "biped12", p.phases, p.ladder,
+                                                                               on_rung=job.climbing))
         if self.want("zmp"):
             for kind, adapt in (("zmp", True), ("zmp_fixed", False)):
                 ov = [f'controller.mpc.kind="{kind}"', f"controller.step_adaptation={str(adapt).lower()}"]
-                self._job(f"push map ({kind})", lambda ov=ov: studies.push_map(
+                self._job(f"push map ({kind})", lambda job, ov=ov: studies.push_map(
                     phases=(0.5,), directions=p.zmp_directions, seeds=p.seeds, ladder=p.ladder, client=self.client,
-                    overrides=ov, progress=False))
+                    overrides=ov, progress=False, on_rung=job.climbing))
         self.runner.start()
         self.say(f"{len(self.runner.runs)} single runs and {len(self.jobs)} push maps submitted to the cluster")
 
     def _job(self, name: str, fn) -> None:
+        """Run ``fn(job)`` in a thread; ``job.climbing`` is its ladder's progress callback."""
+        job = self.jobs[name] = Job(name)
+
         def run():
             t0 = time.perf_counter()
-            out = fn()
+            out = fn(job)
             self.jobs[name].seconds = time.perf_counter() - t0
             if not self.stopped:
                 self.say(f"{name}: done ({out.get('runs', '?')} runs, {self.jobs[name].seconds / 60:.1f} min)")
             return out
 
-        self.jobs[name] = Job(name, self.pool.submit(run))
+        job.future = self.pool.submit(run)
 
     def wait(self) -> None:
         """Until every run is done, saying how far it is every :data:`HEARTBEAT` s."""
@@ -426,7 +437,8 @@ class Collect:
                 pending.pop(f).future.result()  # (a job's error is raised here)
             if pending and not finished:
                 busy = sum(len(v) for v in self.client.processing().values())
-                self.say(f"still climbing: {', '.join(j.name for j in pending.values())} ({busy} runs on the workers)")
+                self.say(f"still climbing ({busy} runs on the workers): "
+                         + "; ".join(f"{j.name} at {j.rung}" for j in pending.values()))
         self.pool.shutdown()
 
     def job(self, name: str) -> dict:

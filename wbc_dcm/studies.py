@@ -31,6 +31,7 @@ import json
 import math
 import tempfile
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -199,9 +200,11 @@ def capturability(robot, direction: tuple, phase: float, sc=None) -> dict:
 def push_map(robot_name: str = "biped12", phases=(0.25, 0.5, 0.75), directions=None, ladder=LADDER,
              settle: float = 4.0, seeds=DEFAULT_SEEDS, overrides=(), workers: int | None = None,
              scheduler: str | None = None, client=None, out=None, progress: bool = True,
-             engine: Engine | None = None) -> dict:
+             engine: Engine | None = None, on_rung: Callable[[float, int, int], None] | None = None) -> dict:
     """The push map of the module docstring over ``seeds``; ``overrides``: extra ``key=value``
-    settings of every run; ``settle``: simulated seconds after the push (the scenario's end)."""
+    settings of every run; ``settle``: simulated seconds after the push (the scenario's end);
+    ``on_rung(impulse, cells, runs)``: called as each rung of the ladder starts, with the cells
+    (direction, phase, adaptation) still climbing and the runs that rung submits."""
     from .config import load_scenario
     from .plan_export import make_plan
     from .robot import load_robot
@@ -232,6 +235,8 @@ def push_map(robot_name: str = "biped12", phases=(0.25, 0.5, 0.75), directions=N
                 params = {"push.time": t, "push.force": [F * d[0], F * d[1], 0.0], "duration": t + settle,
                           "controller.step_adaptation": adapt, **fixed}
                 level += [(c, Run(scenario, params, s)) for s in seeds]
+            if on_rung is not None:
+                on_rung(J, len(alive), len(level))
             rows = eng.run([r for _, r in level], derive=push_outcome)
             runs += len(rows)
             for (c, _), row in zip(level, rows):
