@@ -29,6 +29,7 @@ sync_api = pytest.importorskip("playwright.sync_api", reason="playwright is not 
 
 from wbc_dcm.viz import viewer as V  # noqa: E402
 from wbc_dcm.viz.replay import fake_frame, fake_log, write_replay  # noqa: E402
+from conftest import free_port  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -154,14 +155,6 @@ _COUNT_FRAMES = ("window.__frames = 0; "
                  "viewer.connection.addEventListener('message', () => { window.__frames += 1; })")
 
 
-def _free_port() -> int:
-    import socket
-
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def _wait(page, expr: str, timeout: float = 60.0) -> None:
@@ -176,7 +169,7 @@ def _live_run(tmp_path, *extra):
 
     out = tmp_path / "run"
     p = subprocess.Popen([sys.executable, "-m", "wbc_dcm.cli", "run", "flat", "--paused", "--quiet", "--out", str(out),
-                          "--port", str(_free_port()), *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                          "--port", str(free_port()), *extra], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     line = p.stdout.readline()
     if not line.startswith("viewer: "):
         p.kill()
@@ -281,7 +274,7 @@ def test_viewer_open_to_the_network_shows_no_controls(browser, spec):
 
     ap = argparse.ArgumentParser()
     add_run_viz_args(ap)
-    port = _free_port()
+    port = free_port()
     args = ap.parse_args(["--viz", "--host", "0.0.0.0", "--allow-remote", "--port", str(port)])
 
     class Sc:

@@ -12,7 +12,6 @@ import asyncio
 import io
 import json
 import math
-import socket
 import urllib.request
 
 import numpy as np
@@ -25,6 +24,7 @@ from wbc_dcm.errors import ConfigError  # noqa: E402
 from wbc_dcm.viz import live as L  # noqa: E402
 from wbc_dcm.viz.replay import fake_frame  # noqa: E402
 from wbc_dcm.viz.viewer import RobotGeometry, Viewer  # noqa: E402
+from conftest import free_port  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -34,12 +34,6 @@ def spec():
     return load_robot("biped12")
 
 
-def free_port() -> int:
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 # ---- messages -----------------------------------------------------------------------------------

@@ -7,7 +7,6 @@ from __future__ import annotations
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -17,7 +16,7 @@ import pytest
 pd = pytest.importorskip("pandas")
 pytest.importorskip("distributed")
 
-from conftest import run_cli  # noqa: E402
+from conftest import free_port, run_cli  # noqa: E402
 
 from wbc_dcm import studies, sweep  # noqa: E402
 from wbc_dcm.errors import ConfigError  # noqa: E402
@@ -193,10 +192,6 @@ def test_push_outcome_counts_the_touchdowns_after_the_push(client, tmp_path):
 # ---- on a cluster of separate processes ---------------------------------------------------------------
 
 
-def _free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 def _stop(procs) -> None:
@@ -215,7 +210,7 @@ def test_sweep_on_a_scheduler_and_two_workers(tmp_path):
     """``dask scheduler`` and two ``dask worker --nthreads 1`` processes on loopback, as a cluster
     would start them; the sweep connects with --scheduler and each worker runs one of the two runs."""
     dask_cli = [sys.executable, "-m", "distributed.cli.dask_scheduler"]
-    port = _free_port()
+    port = free_port()
     addr = f"tcp://127.0.0.1:{port}"
     kw = dict(stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, start_new_session=True, cwd=tmp_path)
     procs = [subprocess.Popen([*dask_cli, "--host", "127.0.0.1", "--port", str(port), "--no-dashboard"], **kw)]

@@ -25,6 +25,7 @@ pytest.importorskip("meshcat")
 from wbc_dcm.errors import WbcError  # noqa: E402
 from wbc_dcm.viz import viewer as V  # noqa: E402
 from wbc_dcm.viz.replay import fake_frame, fake_log, frames_from_log, load_log, write_replay  # noqa: E402
+from conftest import free_port  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 linux = pytest.mark.skipif(not Path("/proc/net/tcp").exists(), reason="needs Linux /proc to list sockets")
@@ -72,13 +73,6 @@ def listening_of(pid: int) -> list[tuple[str, int]]:
     return sorted(a for i in inodes for a in table.get(i, []))
 
 
-def free_port() -> int:
-    """A port nobody listens on now (ephemeral range: other test runs on this machine use 7000+)."""
-    s = socket.socket()
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def port_listening(port: int) -> bool:
