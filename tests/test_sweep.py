@@ -251,22 +251,24 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
     assert not (tmp_path / "e").exists()
 
 
-def test_study_ekf_runs_its_three_variants_on_the_engine(client, tmp_path):
-    """study ekf: EKF on, raw with and without step adaptation, each over the seeds; the rows (one
-    per run, in OUT) carry the settings the summary reports."""
+def test_study_ekf_runs_its_four_variants_on_the_engine(client, tmp_path):
+    """study ekf: EKF on (variable and fixed pendulum omega), raw with and without step adaptation,
+    each over the seeds; the rows (one per run, in OUT) carry the settings the summary reports."""
     data = studies.ekf_comparison(seeds=(0, 1), client=client, out=tmp_path / "ekf.parquet", progress=False,
                                   overrides=["duration=1.0"])
-    assert list(data["variants"]) == ["ekf", "raw", "raw_fixed_steps"]
+    assert list(data["variants"]) == ["ekf", "ekf_fixed_omega", "raw", "raw_fixed_steps"]
     assert all(data[k]["runs"] == 2 and data[k]["fell"] == 0 for k in data["variants"])
     df = pd.read_parquet(tmp_path / "ekf.parquet")
-    assert len(df) == 6
+    assert len(df) == 8
     assert sorted(zip(df["controller.ekf"], df["controller.step_adaptation"], df["ekf"], df["step_adaptation"])) == \
-        sorted([(False, False, False, False)] * 2 + [(False, True, False, True)] * 2 + [(True, True, True, True)] * 2)
-    ekf = df[df["controller.ekf"]]
+        sorted([(False, False, False, False)] * 2 + [(False, True, False, True)] * 2 + [(True, True, True, True)] * 4)
+    assert sorted(df["controller.estimator.pendulum"].dropna()) == ["fixed", "fixed"]
+    ekf = df[df["controller.ekf"] & df["controller.estimator.pendulum"].isna()]
     assert data["ekf"]["cop_centerline_dev"] == pytest.approx(ekf["cop_centerline_dev"].mean())
     assert data["reused_rows"] == 0
     table = studies.report("ekf", data).splitlines()
-    assert len(table) == 5 and table[-1].split()[:3] == ["raw_fixed_steps", "False", "False"]
+    assert len(table) == 6 and table[-1].split()[:4] == ["raw_fixed_steps", "False", "False", "-"]
+    assert table[3].split()[:4] == ["ekf_fixed_omega", "True", "True", "fixed"]
     again = studies.ekf_comparison(seeds=(0, 1), client=client, out=tmp_path / "ekf.parquet", progress=False,
                                    overrides=["duration=1.0"])
-    assert again["reused_rows"] == 6 and again["raw"] == data["raw"]  # nothing run again
+    assert again["reused_rows"] == 8 and again["raw"] == data["raw"]  # nothing run again

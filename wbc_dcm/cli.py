@@ -392,6 +392,8 @@ def cmd_study(args) -> int:
     check_workers(args.workers)
     if args.name != "push-map" and args.robot is not None:
         raise ConfigError(f"study {args.name}: --robot applies to push-map only (this study fixes its runs)")
+    if args.name != "ekf" and args.scenario is not None:
+        raise ConfigError(f"study {args.name}: --scenario applies to ekf only (this study fixes its scenarios)")
     if args.robot is not None:
         from .robot import load_robot
 
@@ -406,6 +408,11 @@ def cmd_study(args) -> int:
               overrides=list(getattr(args, "overrides", None) or []))
     if args.seeds:
         kw["seeds"] = parse_seeds(args.seeds)
+    if args.scenario is not None:
+        from .config import find_scenario
+
+        find_scenario(args.scenario)  # a bad name before the runs start
+        kw["scenario"] = args.scenario
     if args.name == "push-map":
         data = studies.push_map(args.robot or "biped12", **kw)
     else:
@@ -429,10 +436,11 @@ def _register_study(sub) -> None:
         "--workers processes, or --scheduler ADDRESS); print its table, save it as OUT/NAME.json beside its rows\n"
         "(OUT/NAME.parquet). Rerun with the same --out to finish an interrupted study.",
         epilog="examples:\n  wbc-dcm study push-map\n  wbc-dcm study push-map --seeds 0-4 --workers 2\n  wbc-dcm study ekf\n"
-        "  wbc-dcm study mpc\n  wbc-dcm study terrain --seeds 1-16",
+        "  wbc-dcm study ekf --scenario terrain --seeds 1-4\n  wbc-dcm study mpc\n  wbc-dcm study terrain --seeds 1-16",
     )
     p.add_argument("name", choices=["push-map", "ekf", "mpc", "terrain"])
     p.add_argument("--robot", help="robot (push-map only; default biped12)")
+    p.add_argument("--scenario", help="scenario of the ekf study (default flat; e.g. terrain, with --seeds 1-4)")
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="override a dotted scenario key in every run (repeatable)")
     p.add_argument("--seeds", metavar="A-B", help="seeds: A-B inclusive, N, or a comma list (default 0-2; terrain 1-3)")

@@ -298,8 +298,10 @@ def mpc_comparison(seeds=DEFAULT_SEEDS, workers: int | None = None, scheduler: s
     return result
 
 
-EKF_VARIANTS = {  # name -> parameters: the paper's Fig. 11 pair, and the raw estimate without step adaptation
+EKF_VARIANTS = {  # name -> parameters: the paper's Fig. 11 pair, the raw estimate without step adaptation, and
+    # the EKF with the fixed pendulum omega^2 = g / (c_z - z_ground) in place of the variable one (uneven ground)
     "ekf": {"controller.ekf": True, "controller.step_adaptation": True},
+    "ekf_fixed_omega": {"controller.ekf": True, "controller.step_adaptation": True, "controller.estimator.pendulum": "fixed"},
     "raw": {"controller.ekf": False, "controller.step_adaptation": True},
     "raw_fixed_steps": {"controller.ekf": False, "controller.step_adaptation": False},
 }
@@ -307,9 +309,10 @@ EKF_VARIANTS = {  # name -> parameters: the paper's Fig. 11 pair, and the raw es
 
 def ekf_comparison(scenario: str = "flat", seeds=DEFAULT_SEEDS, workers: int | None = None,
                    scheduler: str | None = None, client=None, out=None, progress: bool = True, overrides=()) -> dict:
-    """EKF on against off (raw measurements), the latter with and without step adaptation: DCM
-    estimation error, tracking, and the paper's measure (Fig. 11), the CoP's mean distance from the
-    stance sole's centre line in single support (``cop_centerline_dev``), with the CoP margin."""
+    """EKF on against off (raw measurements), the latter with and without step adaptation, and the
+    EKF with a fixed pendulum omega (:data:`EKF_VARIANTS`) on ``scenario``: DCM estimation error,
+    tracking, and the paper's measure (Fig. 11), the CoP's mean distance from the stance sole's
+    centre line in single support (``cop_centerline_dev``), with the CoP margin."""
     pairs = _runs(scenario, EKF_VARIANTS, seeds, _fixed(overrides))
     with Engine(out=out, client=client, workers=workers, scheduler=scheduler, progress=progress, desc="study ekf") as eng:
         by = _by_variant(pairs, eng.run([r for _, r in pairs]))
@@ -367,11 +370,12 @@ def report(name: str, data: dict) -> str:
     elif name == "ekf":
         out.append(f"EKF on/off on {data['scenario']} (mean over seeds {_seed_range(data['seeds'])}); Fig. 11: the CoP's mean "
                    "distance from the stance sole's centre line in single support")
-        out.append(f"{'variant':>16} {'ekf':>5} {'adapt':>5} {'est. rmse':>9} {'max DCM err':>11} {'CoP centre-line':>15} "
-                   f"{'CoP margin':>10} {'steps':>5} {'falls':>5}")
+        out.append(f"{'variant':>16} {'ekf':>5} {'adapt':>5} {'omega':>8} {'est. rmse':>9} {'max DCM err':>11} "
+                   f"{'CoP centre-line':>15} {'CoP margin':>10} {'steps':>5} {'falls':>5}")
         for k, v in data["variants"].items():
             r = data[k]
-            out.append(f"{k:>16} {str(v['controller.ekf']):>5} {str(v['controller.step_adaptation']):>5} "
+            omega = v.get("controller.estimator.pendulum", "variable") if v["controller.ekf"] else "-"
+            out.append(f"{k:>16} {str(v['controller.ekf']):>5} {str(v['controller.step_adaptation']):>5} {omega:>8} "
                        f"{_cm(r['estimation_rmse']):>6} cm {_cm(r['max_dcm_error']):>8} cm {_mm(r['cop_centerline_dev']):>12} mm "
                        f"{_mm(r['min_cop_margin']):>7} mm {_num(r['steps']):>5} {r['fell']:2d}/{r['runs']}")
     else:
