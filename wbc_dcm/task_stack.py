@@ -262,29 +262,19 @@ class Task:
     trajectory: Callable[[float], object] | None = None  # t (s) -> target, see TaskStack.update_targets
 
 
+# the PlaCo attribute that holds each kind's target (``joints`` is set through ``set_joints``)
+_PLACO_TARGET = {"frame": "T_world_frame", "position": "target_world", "com": "target_world",
+                 "orientation": "R_world_frame", "relative_frame": "T_a_b", "relative_position": "target",
+                 "relative_orientation": "R_a_b", "axis_align": "targetAxis_world", "distance": "distance",
+                 "centroidal_momentum": "L_world"}
+
+
 def _placo_target(task: Task, v) -> None:
     """Hand a checked target to the PlaCo task."""
-    k, t = task.kind, task.placo
-    if k == "frame":
-        t.T_world_frame = v
-    elif k in ("position", "com"):
-        t.target_world = v
-    elif k == "orientation":
-        t.R_world_frame = v
-    elif k == "relative_frame":
-        t.T_a_b = v
-    elif k == "relative_position":
-        t.target = v
-    elif k == "relative_orientation":
-        t.R_a_b = v
-    elif k == "axis_align":
-        t.targetAxis_world = v
-    elif k == "distance":
-        t.distance = v
-    elif k == "centroidal_momentum":
-        t.L_world = v
-    elif k == "joints":
-        t.set_joints(v)
+    if task.kind == "joints":
+        task.placo.set_joints(v)
+    elif task.kind in _PLACO_TARGET:
+        setattr(task.placo, _PLACO_TARGET[task.kind], v)
 
 
 class TaskStack:
