@@ -140,3 +140,34 @@ def test_bad_terrain_keys_name_the_key(override, key):
     with pytest.raises(ConfigError) as e:
         load_scenario("terrain", [override])
     assert str(e.value).startswith(key) and "\n" not in str(e.value)
+
+
+def test_step_edges_are_risers_not_slopes():
+    """edge_under finds the risers of the steps kind (a rise over 31 degrees across one cell) and
+    nothing on the random grids, even the steepest (correlation 0.2 m)."""
+    steps = _terrain("seed=21", scenario="steps")
+    x_riser = steps.origin[0] + steps.cell * (np.nonzero(np.abs(np.diff(steps.heights[steps.heights.shape[0] // 2])) >
+                                                          0.6 * steps.cell)[0][0] + 0.5)
+    assert steps.edge_under(x_riser, 0.07, 0.0, 0.22, 0.12)  # a sole centred on the riser
+    assert not steps.edge_under(x_riser - 0.13, 0.07, 0.0, 0.22, 0.12)  # its heel 2 cm short of it
+    for seed in (1, 2, 3, 21):
+        rough = _terrain(f"seed={seed}", "terrain.correlation=0.2")
+        xs = np.linspace(0.0, 2.2, 45)
+        assert not any(rough.edge_under(x, y, 0.0, 0.22, 0.12) for x in xs for y in (-0.07, 0.07))
+
+
+def test_known_steps_plan_keeps_every_sole_off_the_risers():
+    """On the steps kind the planned landings move (along the walk, nearest first) so that no sole
+    stands across a riser; the same plan without the map has soles across them."""
+    from wbc_dcm.footsteps import plan_footsteps
+
+    sc = load_scenario("steps", ["seed=21"])
+    ter = make_terrain(sc.terrain, sc.seed)
+    free = lambda x, y, yaw: not ter.edge_under(x, y, yaw, 0.22, 0.12)  # noqa: E731
+    plain = plan_footsteps(sc.gait, sole_size=(0.22, 0.12))
+    placed = plan_footsteps(sc.gait, sole_size=(0.22, 0.12), foothold=free)
+    across = [f for f in plain.footsteps if not free(f.position[0], f.position[1], f.yaw)]
+    assert len(across) >= 3
+    assert all(free(f.position[0], f.position[1], f.yaw) for f in placed.footsteps)
+    moved = [abs(a.position[0] - b.position[0]) for a, b in zip(plain.footsteps, placed.footsteps)]
+    assert 0.0 < max(moved) <= 0.12 + 1e-9 and sum(m > 0 for m in moved) == len(across)

@@ -102,7 +102,8 @@ class WalkingController:
         self.omega = lipm_omega(self.z_c)
         self.height_map = height_map if sc.terrain.known else None
         plan = plan_footsteps(sc.gait, sole_size=spec.sole_size,
-                              height=None if self.height_map is None else self._ground_height)
+                              height=None if self.height_map is None else self._ground_height,
+                              foothold=None if self.height_map is None else self._foothold)
         # blind on uneven ground: footstep heights and tilts come from the landings, and a swing that
         # finds no ground on time keeps descending, as on known terrain
         self.blind = sc.terrain.kind != "flat" and not sc.terrain.known
@@ -388,6 +389,10 @@ class WalkingController:
 
     def _ground_height(self, x: float, y: float) -> float:
         return float(self.height_map.height_at(x, y))
+
+    def _foothold(self, x: float, y: float, yaw: float) -> bool:
+        """A sole may stand at ``x, y`` (known terrain) unless a step edge lies under it."""
+        return not self.height_map.edge_under(x, y, yaw, *self.spec.sole_size)
 
     # -- reports ------------------------------------------------------------------------------
     def _gait_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

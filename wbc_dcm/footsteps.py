@@ -104,16 +104,25 @@ def stance_cop(position, yaw: float, side: str, inset: float) -> np.ndarray:
     return np.asarray(position, dtype=float)[:2] - (1.0 if side == "left" else -1.0) * inset * lat
 
 
+FOOTHOLD_SEARCH = 0.12  # m: how far a landing may move along the walk to keep its sole off a step edge
+# the shifts tried, nearest first, forward before backward (0.01 m apart)
+FOOTHOLD_SHIFTS = sorted((0.01 * i for i in range(-12, 13)), key=lambda d: (abs(d), -d))
+
+
 def plan_footsteps(
     gait: GaitConfig,
     start: tuple[float, float] = (0.0, 0.0),
     sole_size: tuple[float, float] = (0.22, 0.12),
     height: Callable[[float, float], float] | None = None,
     t_start: float = 0.0,
+    foothold: Callable[[float, float, float], bool] | None = None,
 ) -> GaitPlan:
     """Plan ``gait.n_steps`` straight steps along ``gait.direction`` from a stance centred at ``start``.
 
     ``height(x, y)``, if given, sets each footstep's z (known terrain); otherwise z = 0.
+    ``foothold(x, y, yaw)``, if given, says whether a sole may stand there (known terrain: not
+    across a step edge); a landing where it may not moves along the walking direction to the
+    nearest place where it may, within ``FOOTHOLD_SEARCH`` (nearest first, forward on a tie).
     """
     n = gait.n_steps
     if n < 1:
@@ -132,6 +141,14 @@ def plan_footsteps(
     def pos(x_fwd: float, sign: float) -> np.ndarray:
         xy = start + x_fwd * fwd + sign * hw * lat
         return np.array([xy[0], xy[1], float(z(xy[0], xy[1]))])
+
+    def landing(x_fwd: float, sign: float) -> np.ndarray:
+        if foothold is not None:
+            for d in FOOTHOLD_SHIFTS:
+                xy = start + (x_fwd + d) * fwd + sign * hw * lat
+                if foothold(xy[0], xy[1], gait.direction):
+                    return pos(x_fwd + d, sign)
+        return pos(x_fwd, sign)
 
     sign = {"left": 1.0, "right": -1.0}
     other = {"left": "right", "right": "left"}
@@ -155,7 +172,7 @@ def plan_footsteps(
         src = current[side]
         contacts[src]["t_end"] = float(lift[k - 1])
         contacts.append(
-            dict(side=side, position=pos(x_land, sign[side]), yaw=gait.direction, t_start=float(land[k - 1]), t_end=math.inf)
+            dict(side=side, position=landing(x_land, sign[side]), yaw=gait.direction, t_start=float(land[k - 1]), t_end=math.inf)
         )
         dst = len(contacts) - 1
         swings.append(Swing(k, side, src, dst, stance, float(lift[k - 1]), float(land[k - 1])))

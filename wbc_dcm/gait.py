@@ -61,6 +61,9 @@ class HeightMap(Protocol):
     def plane_under(self, x: float, y: float, yaw: float, length: float, width: float) -> tuple[float, np.ndarray]:
         """Height at the sole centre and the unit normal of the plane under a sole rectangle."""
 
+    def edge_under(self, x: float, y: float, yaw: float, length: float, width: float) -> bool:
+        """Whether a step edge (a riser) lies under a sole rectangle."""
+
 
 @dataclass
 class Swing:

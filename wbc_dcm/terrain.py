@@ -23,7 +23,7 @@ can be varied separately. numpy only.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -47,6 +47,10 @@ START_TOLERANCE = 0.005
 # few cm within a step's time (measured 4-9 cm in the push tests), and the plant has no ground
 # beyond the grid.
 COVER_MARGIN = 0.10
+# A step edge (a riser of the steps kind): neighbouring grid points whose height differs by more
+# than this times the cell, a slope of 31 degrees. The random grids stay under 22 degrees (their
+# steepest at 0.2 m correlation), so only risers of more than 1.2 cm (at a 2 cm cell) are edges.
+EDGE_SLOPE = 0.6
 
 
 # the sole-plane fit's samples: a 5 x 5 grid over the unit rectangle, centred (see Terrain.plane_under)
@@ -58,6 +62,7 @@ class Terrain:
     heights: np.ndarray  # (ny, nx), m
     cell: float  # m
     origin: tuple[float, float]  # world x, y of heights[0, 0]
+    _edges: np.ndarray | None = field(default=None, init=False, repr=False, compare=False)  # (see edge_under)
 
     @property
     def extent(self) -> tuple[float, float, float, float]:
@@ -78,6 +83,27 @@ class Terrain:
         z_lo = h00 + fu * (h01 - h00) + fv * (h11 - h01)
         z_up = h00 + fv * (h10 - h00) + fu * (h11 - h10)
         return np.where(lower, z_lo, z_up)
+
+    def edge_under(self, x: float, y: float, yaw: float, length: float, width: float) -> bool:
+        """Whether a step edge (a riser: two neighbouring grid points whose height differs by more
+        than ``EDGE_SLOPE`` times the cell) lies under a sole rectangle centred at ``x, y`` and
+        turned by ``yaw`` (m, rad). A sole across an edge rests on its rim, not on a plane."""
+        if self._edges is None:
+            h, s = self.heights, EDGE_SLOPE * self.cell
+            steep = np.zeros(h.shape, bool)
+            dx, dy = np.abs(np.diff(h, axis=1)) > s, np.abs(np.diff(h, axis=0)) > s
+            steep[:, 1:] |= dx
+            steep[:, :-1] |= dx
+            steep[1:, :] |= dy
+            steep[:-1, :] |= dy
+            iy, ix = np.nonzero(steep)
+            self._edges = np.column_stack([self.origin[0] + ix * self.cell, self.origin[1] + iy * self.cell])
+        if not len(self._edges):
+            return False
+        c, s = math.cos(yaw), math.sin(yaw)
+        d = self._edges - (x, y)
+        a, b = c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1]  # in the sole's axes
+        return bool(np.any((np.abs(a) <= 0.5 * length) & (np.abs(b) <= 0.5 * width)))
 
     def plane_under(self, x: float, y: float, yaw: float, length: float, width: float):
         """Least-squares plane under a sole rectangle: (z at centre, unit normal (3,)).
