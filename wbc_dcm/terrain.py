@@ -48,8 +48,8 @@ START_TOLERANCE = 0.005
 # beyond the grid.
 COVER_MARGIN = 0.10
 # A step edge (a riser of the steps kind): neighbouring grid points whose height differs by more
-# than this times the cell, a slope of 31 degrees. The random grids stay under 22 degrees (their
-# steepest at 0.2 m correlation), so only risers of more than 1.2 cm (at a 2 cm cell) are edges.
+# than this times the cell, a slope of 31 degrees: risers of more than 1.2 cm at a 2 cm cell. The
+# random grids at correlation 0.4 m have none (seeds 1-16, 21-40); at 0.2 m one seed in 36 (5) has a few.
 EDGE_SLOPE = 0.6
 
 
