@@ -47,16 +47,18 @@ def _walk_log(n=400, dt=0.005, yaw=0.3):
 
 
 def test_cop_tracking_splits_single_and_double_support_and_leaves_out_contact_changes():
+    from wbc_dcm.sim import CONTACT_CHANGE, support_masks
+
     log = _walk_log()
     out = R.cop_tracking(log)
     # the error is a constant (+4 mm, -2 mm) wherever it is measured
     for ph in ("ss", "ds"):
         assert out[f"cop_{ph}_mean_x"] == pytest.approx(0.004) and out[f"cop_{ph}_rms_x"] == pytest.approx(0.004)
         assert out[f"cop_{ph}_mean_y"] == pytest.approx(-0.002) and out[f"cop_{ph}_rms_y"] == pytest.approx(0.002)
-    ss, ds = R.support_masks(log)
+    ss, ds = support_masks(log)
     t = log["t"]
     changes = np.arange(0.5, t[-1], 0.5)
-    near = np.min(np.abs(t[:, None] - changes[None, :]), axis=1) <= R.CONTACT_CHANGE_GUARD
+    near = np.min(np.abs(t[:, None] - changes[None, :]), axis=1) <= CONTACT_CHANGE
     assert not np.any((ss | ds) & near)
     assert np.array_equal(ss | ds, ~near)  # every other sample is in one of them (one or two soles loaded)
     right = log["fz"][:, 1] > 0

@@ -76,7 +76,6 @@ EKF_VARIANTS = {
 }
 COP_MODES = {"tracking": "CoP tracking loop (foot damping on the sole sensors; the default)",
              "com_offset": "CoM-offset mapping alone (open loop)"}
-CONTACT_CHANGE_GUARD = 0.04  # s around a contact change left out of the CoP tracking figures (issue 14's rule)
 LOG_KEYS = ("t", "com", "com_plan", "com_cmd", "dcm", "dcm_ref", "cop", "cop_cmd", "fz", "feet_pos", "feet_yaw",
             "touchdowns", "sole_size", "push_time")  # what the figures read of a run's log
 # s of the flat walk Fig. 11 shows: five steps after the first, before the raw estimate with step adaptation
@@ -159,30 +158,11 @@ def placo_run(params: dict, duration: float) -> dict:
 # ---- measures of a log -------------------------------------------------------------------------------
 
 
-def support_masks(log: dict, guard: float = CONTACT_CHANGE_GUARD) -> tuple[np.ndarray, np.ndarray]:
-    """(single, double): per sample, one sole / both soles loaded (true contact forces over
-    :data:`wbc_dcm.sim.CONTACT_FORCE`), at least ``guard`` s from any contact change."""
-    from .sim import CONTACT_FORCE
-
-    t = np.asarray(log["t"], float)
-    loaded = np.asarray(log["fz"], float) > CONTACT_FORCE
-    if len(t) < 2:
-        return np.zeros(len(t), bool), np.zeros(len(t), bool)
-    changes = t[1:][np.any(loaded[1:] != loaded[:-1], axis=1)]
-    if len(changes):
-        i = np.searchsorted(changes, t)
-        before = np.abs(t - changes[np.clip(i - 1, 0, len(changes) - 1)])
-        after = np.abs(changes[np.clip(i, 0, len(changes) - 1)] - t)
-        far = np.minimum(before, after) > guard
-    else:
-        far = np.ones(len(t), bool)
-    n = loaded.sum(axis=1)
-    return (n == 1) & far, (n == 2) & far
-
-
 def cop_tracking(log: dict) -> dict:
     """The true CoP minus the balance part's command (``cop - cop_cmd``) per axis: rms and mean (m)
-    in single and double support (:func:`support_masks`), keys ``cop_{ss,ds}_{rms,mean}_{x,y}``."""
+    in single and double support (:func:`wbc_dcm.sim.support_masks`), keys ``cop_{ss,ds}_{rms,mean}_{x,y}``."""
+    from .sim import support_masks
+
     err = np.asarray(log["cop"], float) - np.asarray(log["cop_cmd"], float)
     ss, ds = support_masks(log)
     ok = np.all(np.isfinite(err), axis=1)
@@ -556,6 +536,8 @@ def ekf_figure(logs: dict, summaries: dict, window=FIG11_WINDOW):
 def cop_figure(logs: dict, window=COP_WINDOW):
     """The true CoP against the balance part's command, x and y, in both CoP realisations (flat,
     seed 0) over ``window`` s of walking (shaded: double support)."""
+    from .sim import support_masks
+
     fig = _figure((12, 6))
     axes = fig.subplots(2, 2, sharex=True)
     for c, (mode, log) in enumerate(logs.items()):
@@ -863,11 +845,13 @@ class Report:
 
     # -- 4 ----------------------------------------------------------------------------------------------
     def cop(self) -> None:
+        from .sim import CONTACT_CHANGE
+
         r, p = self.d.runner, self.p
         ids = self.d.ids["cop"]
         sec = Section("cop", "4. CoP realisation: tracking loop against the CoM-offset mapping")
         sec.text("The true CoP (from the plant's contact forces) minus the balance part's CoP command (`cop_cmd`, the "
-                 f"MPC's first stage), per axis, in single and double support, {1e3 * CONTACT_CHANGE_GUARD:.0f} ms around "
+                 f"MPC's first stage), per axis, in single and double support, {1e3 * CONTACT_CHANGE:.0f} ms around "
                  "each contact change left out: rms and mean over the run, then the mean over seeds. " + "; ".join(
                      f"<b>{k}</b>: {v}" for k, v in COP_MODES.items()) + ".")
         table = []

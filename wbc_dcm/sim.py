@@ -356,6 +356,25 @@ def cop_metrics(log: dict, sole_size) -> tuple[float, float]:
 CONTACT_CHANGE = 0.04  # s around each contact change left out of the CoP tracking figures (impacts)
 
 
+def support_masks(log: dict, guard: float = CONTACT_CHANGE) -> tuple[np.ndarray, np.ndarray]:
+    """(single, double): per sample, one sole / both soles loaded (true contact forces over
+    ``CONTACT_FORCE``), more than ``guard`` s from any contact change."""
+    t = np.asarray(log["t"], float)
+    loaded = np.asarray(log["fz"], float) > CONTACT_FORCE
+    if len(t) < 2:
+        return np.zeros(len(t), bool), np.zeros(len(t), bool)
+    changes = t[1:][np.any(loaded[1:] != loaded[:-1], axis=1)]
+    if len(changes):
+        i = np.searchsorted(changes, t)
+        before = np.abs(t - changes[np.clip(i - 1, 0, len(changes) - 1)])
+        after = np.abs(changes[np.clip(i, 0, len(changes) - 1)] - t)
+        far = np.minimum(before, after) > guard
+    else:
+        far = np.ones(len(t), bool)
+    n = loaded.sum(axis=1)
+    return (n == 1) & far, (n == 2) & far
+
+
 def cop_tracking(log: dict) -> dict:
     """How the true CoP follows the balance part's first CoP (``cop_cmd``, the quantity eq. 22
     constrains), from the sole forces' truth, with ``CONTACT_CHANGE`` around each contact change
@@ -365,13 +384,10 @@ def cop_tracking(log: dict) -> dict:
     odometry and heading drift (``cop_error_ss_rms_sole``, ``cop_error_ss_mean_sole``); the rms in
     double support (``cop_error_ds_rms``); and the 1st percentile of how far the true CoP is inside
     the stance sole in single support (``cop_inside_sole_p1``), all in m."""
-    t = log["t"]
     contact = log["fz"] > CONTACT_FORCE
-    change = np.zeros(len(t), bool)
-    for i in np.nonzero(np.any(np.diff(contact.astype(int), axis=0) != 0, axis=1))[0] + 1:
-        change |= np.abs(t - t[i]) < CONTACT_CHANGE
-    ok = ~change & np.all(np.isfinite(log["cop"]), axis=1)
-    ss, ds = ok & (contact.sum(1) == 1), ok & (contact.sum(1) == 2)
+    ok = np.all(np.isfinite(log["cop"]), axis=1)
+    ss, ds = support_masks(log)
+    ss, ds = ss & ok, ds & ok
     err = log["cop"] - log["cop_cmd"]
     out = {k: None for k in ("cop_error_ss_rms", "cop_error_ss_mean", "cop_error_ss_rms_sole", "cop_error_ss_mean_sole",
                              "cop_error_ds_rms", "cop_inside_sole_p1")}
