@@ -66,10 +66,10 @@ def test_cop_tracking_splits_single_and_double_support_and_leaves_out_contact_ch
 
 
 def test_centre_line_offset_is_the_summary_measure():
-    from wbc_dcm.sim import cop_metrics
+    from wbc_dcm.sim import centre_line_offset, cop_metrics
 
     log = _walk_log()
-    off = R.centre_line_offset(log)
+    off = centre_line_offset(log)
     single = log["fz"][:, 1] == 0
     assert np.all(np.isnan(off[~single])) and np.all(np.isfinite(off[single]))
     # the sole's lateral axis, yawed: independent of the formula's arrangement

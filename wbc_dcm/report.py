@@ -175,23 +175,6 @@ def cop_tracking(log: dict) -> dict:
     return out
 
 
-def centre_line_offset(log: dict) -> np.ndarray:
-    """Signed lateral distance (m, + to the sole's left) of the true CoP from the stance sole's
-    centre line, per sample; nan outside single support. Its mean magnitude is the summary's
-    ``cop_centerline_dev`` (the paper's Fig. 11 measure, :func:`wbc_dcm.sim.cop_metrics`)."""
-    from .sim import CONTACT_FORCE
-
-    cop, fz = np.asarray(log["cop"], float), np.asarray(log["fz"], float)
-    pos, yaw = np.asarray(log["feet_pos"], float), np.asarray(log["feet_yaw"], float)
-    loaded = fz > CONTACT_FORCE
-    single = loaded.sum(axis=1) == 1
-    i = np.argmax(loaded, axis=1)  # the loaded sole where there is one
-    k = np.arange(len(cop))
-    p, y = pos[k, i, :2], yaw[k, i]
-    off = -np.sin(y) * (cop[:, 0] - p[:, 0]) + np.cos(y) * (cop[:, 1] - p[:, 1])
-    return np.where(single, off, np.nan)
-
-
 def stance_centre(log: dict, axis: int) -> np.ndarray:
     """The stance sole's centre coordinate ``axis`` (0 x, 1 y) in single support, nan elsewhere."""
     from .sim import CONTACT_FORCE
@@ -496,6 +479,8 @@ def ekf_figure(logs: dict, summaries: dict, window=FIG11_WINDOW):
     """Fig. 11 over ``window`` s: the real ZMP (true CoP) (a) coronal and (b) sagittal with and
     without the EKF, the stance sole's centre beside it (grey), and (c) the CoP's distance from the
     stance sole's centre line (the legend: its mean over the whole run)."""
+    from .sim import centre_line_offset
+
     fig = _figure((12, 9))
     axes = fig.subplots(3, 1, sharex=True)
     colors = {"raw_fixed_steps": "tab:blue", "raw": "tab:orange", "ekf": "tab:red"}  # drawn in this order

@@ -329,12 +329,27 @@ def _frame(plant: Plant, row, report: ControlReport, pushed: bool, sc, spec, w: 
     }
 
 
+def centre_line_offset(log: dict) -> np.ndarray:
+    """Signed lateral distance (m, + to the sole's left) of the true CoP from the stance sole's
+    centre line, per sample; nan outside single support (soles carrying more than
+    ``CONTACT_FORCE``) and where the CoP is unknown. Its mean magnitude is the paper's Fig. 11
+    measure (``cop_centerline_dev``, :func:`cop_metrics`)."""
+    cop, fz = np.asarray(log["cop"], float), np.asarray(log["fz"], float)
+    pos, yaw = np.asarray(log["feet_pos"], float), np.asarray(log["feet_yaw"], float)
+    loaded = fz > CONTACT_FORCE
+    single = loaded.sum(axis=1) == 1
+    i = np.argmax(loaded, axis=1)  # the loaded sole where there is one
+    k = np.arange(len(cop))
+    p, y = pos[k, i, :2], yaw[k, i]
+    off = -np.sin(y) * (cop[:, 0] - p[:, 0]) + np.cos(y) * (cop[:, 1] - p[:, 1])
+    return np.where(single, off, np.nan)
+
+
 def cop_metrics(log: dict, sole_size) -> tuple[float, float]:
     """Minimum margin (m) of the true CoP inside the true support polygon (soles carrying more than
     ``CONTACT_FORCE``), and the mean lateral distance of the true CoP from the stance sole's centre
     line in single support (the paper's Figure 11)."""
     m_min = math.inf
-    dev = []
     cache: dict = {}
     for cop, fz, pos, yaw in zip(log["cop"], log["fz"], log["feet_pos"], log["feet_yaw"]):
         if not np.all(np.isfinite(cop)):
@@ -347,10 +362,9 @@ def cop_metrics(log: dict, sole_size) -> tuple[float, float]:
             cache[key] = halfspaces(support_polygon(feet, *sole_size))
         A, b = cache[key]
         m_min = min(m_min, float(margin(cop, A, b)[0]))
-        if len(feet) == 1:
-            p, y = feet[0]
-            dev.append(abs(-math.sin(y) * (cop[0] - p[0]) + math.cos(y) * (cop[1] - p[1])))
-    return (m_min if math.isfinite(m_min) else float("nan")), (float(np.mean(dev)) if dev else float("nan"))
+    off = centre_line_offset(log)
+    dev = np.abs(off[np.isfinite(off)])
+    return (m_min if math.isfinite(m_min) else float("nan")), (float(np.mean(dev)) if len(dev) else float("nan"))
 
 
 CONTACT_CHANGE = 0.04  # s around each contact change left out of the CoP tracking figures (impacts)
