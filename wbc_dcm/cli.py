@@ -427,7 +427,7 @@ def cmd_study(args) -> int:
 
 
 def _register_study(sub) -> None:
-    from .sweep import MAX_WORKERS
+    from .sweep import add_cluster_options
 
     p = _subcommand(
         sub, "study", cmd_study,
@@ -445,9 +445,7 @@ def _register_study(sub) -> None:
                    help="override a dotted scenario key in every run (repeatable)")
     p.add_argument("--seeds", metavar="A-B", help="seeds: A-B inclusive, N, or a comma list (default 0-2; terrain 1-3)")
     p.add_argument("--out", default="runs/studies", help="folder for NAME.json and the rows NAME.parquet (default runs/studies)")
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--workers", type=int, help=f"processes of the local cluster, 1..{MAX_WORKERS} (default: one per core)")
-    g.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://127.0.0.1:8786")
+    add_cluster_options(p)
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
 
 

@@ -1197,7 +1197,7 @@ def register(sub, subcommand) -> None:
     p.add_argument("--only", action="append", choices=SECTIONS, help="only these sections (repeatable); the headline "
                    "table and the report's own timing are always there")
     p.add_argument("--force", action="store_true", help="replace the report in --out (once the new one is whole)")
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--workers", type=int, help="processes of the local cluster (default: one per core)")
-    g.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://127.0.0.1:8786")
+    from .sweep import add_cluster_options
+
+    add_cluster_options(p)
     p.add_argument("--quiet", "-q", action="store_true", help="no progress lines")

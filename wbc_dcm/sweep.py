@@ -417,6 +417,15 @@ def check_workers(workers: int | None) -> None:
         raise ConfigError(f"--workers: must be in 1..{MAX_WORKERS}, got {workers}")
 
 
+def add_cluster_options(parser, *workers_flags: str) -> None:
+    """A command's choice of cluster (see :func:`cluster`): ``--workers N`` (or ``workers_flags``)
+    for a local one, or ``--scheduler ADDRESS``, not both."""
+    g = parser.add_mutually_exclusive_group()
+    g.add_argument(*(workers_flags or ("--workers",)), dest="workers", type=int,
+                   help=f"processes of the local cluster, 1..{MAX_WORKERS} (default: one per core)")
+    g.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://127.0.0.1:8786")
+
+
 @contextlib.contextmanager
 def cluster(workers: int | None = None, scheduler: str | None = None, timeout: float = 30.0):
     """A ``distributed.Client``: of a running ``scheduler`` (an address), else of a LocalCluster of
@@ -566,8 +575,6 @@ def register(sub, subcommand) -> None:
     p.add_argument("--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
                    help="fix a dotted scenario key for every run, a TOML value (repeatable)")
     p.add_argument("--out", "-o", required=True, help="the Parquet dataset (a folder); an existing sweep's is completed")
-    g = p.add_mutually_exclusive_group()
-    g.add_argument("--workers", "-j", type=int, help=f"processes of the local cluster, 1..{MAX_WORKERS} (default: one per core)")
-    g.add_argument("--scheduler", metavar="ADDRESS", help="a running Dask scheduler, e.g. tcp://127.0.0.1:8786")
+    add_cluster_options(p, "--workers", "-j")
     p.add_argument("--batch", type=int, help="finished runs per part file (default: one per worker)")
     p.add_argument("--quiet", "-q", action="store_true", help="no progress bar")
