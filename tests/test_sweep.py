@@ -176,14 +176,14 @@ def test_a_failed_run_is_a_row_with_the_same_columns(client, tmp_path):
 
 
 def test_push_outcome_counts_the_touchdowns_after_the_push(client, tmp_path):
-    """steps_after_push (derived in the worker from the log) against the touchdowns of the same run
+    """steps_after_push (the summary's, in the run's row) against the touchdowns of the same run
     simulated here."""
     from wbc_dcm.config import load_scenario
     from wbc_dcm.robot import load_robot
     from wbc_dcm.sim import simulate
 
     run = sweep.Run("push", {"push.time": 2.0, "push.force": [0.0, 500.0, 0.0], "duration": 4.0}, 0)
-    (row,) = sweep.execute([run], tmp_path / "p", client, derive=studies.push_outcome, progress=False)
+    (row,) = sweep.execute([run], tmp_path / "p", client, progress=False)
     res = simulate(load_scenario("push", run.overrides()), load_robot("biped12"))
     td = res.log["touchdowns"][:, 0]
     assert row["steps_after_push"] == int((td > 2.01).sum()) >= 2

@@ -49,20 +49,9 @@ ZMP_NOTE = ("the ZMP baseline replaces the DCM-MPC only: it shares the DCM loop'
 # ---- per run, in the workers ---------------------------------------------------------------------
 
 
-def push_outcome(res) -> dict:
-    """Columns a push study needs beyond the summary (a ``derive`` of :func:`wbc_dcm.sweep.execute`):
-    ``steps_after_push``, the touchdowns after the (first) push has ended (None without a push)."""
-    push = res.summary.get("push")
-    if not push:
-        return {"steps_after_push": None}
-    t_end = float(push["time"]) + float(push["duration"])
-    td = np.asarray(res.log["touchdowns"], float).reshape(-1, 4)
-    return {"steps_after_push": int(np.count_nonzero(td[:, 0] > t_end))}
-
-
 def recovered(row: dict) -> bool:
     """A push run's row is recovered (module docstring): upright to the end, no error, and at least
-    :data:`RECOVERY_STEPS` touchdowns after the push."""
+    :data:`RECOVERY_STEPS` touchdowns after the push (the summary's ``steps_after_push``)."""
     return (row.get("error") is None and row.get("fell") is False
             and (row.get("steps_after_push") or 0) >= RECOVERY_STEPS)
 
@@ -125,12 +114,12 @@ class Engine:
     def __exit__(self, *exc):
         return self._stack.__exit__(*exc)
 
-    def run(self, runs, derive=None) -> list[dict]:
+    def run(self, runs) -> list[dict]:
         """The rows of ``runs`` (see :func:`wbc_dcm.sweep.execute`), in their order."""
         from . import sweep
 
         self.reused += len({r.run_id for r in runs} & sweep.Dataset(self.out).run_ids())
-        return sweep.execute(runs, self.out, self.client, derive=derive, bar=self.bar)
+        return sweep.execute(runs, self.out, self.client, bar=self.bar)
 
 
 @contextlib.contextmanager
@@ -237,7 +226,7 @@ def push_map(robot_name: str = "biped12", phases=(0.25, 0.5, 0.75), directions=N
                 level += [(c, Run(scenario, params, s)) for s in seeds]
             if on_rung is not None:
                 on_rung(J, len(alive), len(level))
-            rows = eng.run([r for _, r in level], derive=push_outcome)
+            rows = eng.run([r for _, r in level])
             runs += len(rows)
             for (c, _), row in zip(level, rows):
                 counts[c][J] = counts[c].get(J, 0) + recovered(row)
