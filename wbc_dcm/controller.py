@@ -31,6 +31,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import pinocchio as pin
 
 from .balance import BalanceCommand, make_balance
 from .config import Scenario
@@ -350,10 +351,10 @@ class WalkingController:
         anchor sole carries load (else the kinematic trunk pose is unanchored) and bounded
         (``SWING_CORRECTION_MAX``)."""
         if loads[self.anchor] > self.cfg.cop_loop.min_load * self.weight:
-            C = self.robot.get_T_world_frame("trunk") @ np.linalg.inv(sensed.trunk)
-            angle = float(np.arccos(np.clip(0.5 * (np.trace(C[:3, :3]) - 1.0), -1.0, 1.0)))
-            if angle <= SWING_CORRECTION_MAX[0] and np.linalg.norm(C[:3, 3]) <= SWING_CORRECTION_MAX[1]:
-                self._correction = C
+            C = pin.SE3(self.robot.get_T_world_frame("trunk")) * pin.SE3(sensed.trunk).inverse()
+            if (pin.AngleAxis(C.rotation).angle <= SWING_CORRECTION_MAX[0]
+                    and np.linalg.norm(C.translation) <= SWING_CORRECTION_MAX[1]):
+                self._correction = C.homogeneous
         return self._correction
 
     def _solve_stack(self, t: float, com: np.ndarray, swing: Swing | None, lift: dict, correction: np.ndarray) -> np.ndarray:
@@ -364,12 +365,12 @@ class WalkingController:
         stack's model through the measured trunk pose (``correction``, :meth:`_trunk_correction`): the swing leg holds its joint
         angles, so the real foot sits where the model's does relative to the trunk, and a body the
         servos let tilt (a push) would otherwise put the foot down short."""
-        feet = {side: self.gait.stance_pose(side) for side in Side}
+        feet = {side: self.gait.stance_pose(side).copy() for side in Side}
         for side in Side:
             feet[side][2, 3] += lift[side]
         if swing is not None:
             self.swing_foot.retarget(self.gait.positions[swing.dst])
-            T = self.gait.foot_pose(swing.dst)
+            T = self.gait.foot_pose(swing.dst).copy()
             T[:3, 3] = self.swing_foot.target()
             feet[swing.side] = correction @ T
         self.stack.set_targets(com=com, left_foot=feet[Side.LEFT], right_foot=feet[Side.RIGHT], trunk_R=self.R_trunk,

@@ -172,7 +172,7 @@ class CopTracking(ComOffset):
     def _inside(self, pose: np.ndarray, p: np.ndarray) -> np.ndarray:
         """``p`` (2,) clamped into the sole rectangle shrunk by the margin."""
         R2, c = pose[:2, :2], pose[:2, 3]
-        local = np.clip(R2.T @ (p - c), -self.half, self.half)
+        local = (R2.T @ (p - c)).clip(-self.half, self.half)
         return c + R2 @ local
 
     def realise(self, com_ref, cop_cmd, cop_ref, feet) -> Realised:
@@ -186,18 +186,18 @@ class CopTracking(ComOffset):
             total = feet[Side.LEFT].fz + feet[Side.RIGHT].fz
             wanted = (shares[Side.LEFT] - shares[Side.RIGHT]) * total
             measured = feet[Side.LEFT].fz - feet[Side.RIGHT].fz
-            self.dz = float(np.clip(self.dz - self.dt * self.bandwidth * (wanted - measured) / self.leg_stiffness,
-                                    -LIFT_LIMIT, LIFT_LIMIT))
+            self.dz = min(max(self.dz - self.dt * self.bandwidth * (wanted - measured) / self.leg_stiffness,
+                              -LIFT_LIMIT), LIFT_LIMIT)
         else:
             targets = {s: cop_cmd for s in loaded}
             self.dz *= np.exp(-self.dt / self.release)
         targets = {s: self._inside(feet[s].pose, p) for s, p in targets.items()}
         for side in Side:
             d = self.offsets[side]
-            if side in targets and np.all(np.isfinite(feet[side].cop)):
+            if side in targets and np.isfinite(feet[side].cop).all():
                 error = feet[side].pose[:2, :2].T @ (targets[side] - feet[side].cop)  # sole frame
                 gain = self.bandwidth * feet[side].fz / self.ankle_kp
-                d = np.clip(d + self.dt * gain * (self.J_inv[side] @ error), -self.limit, self.limit)
+                d = (d + self.dt * gain * (self.J_inv[side] @ error)).clip(-self.limit, self.limit)
             elif not feet[side].planned:  # swinging: back to zero, to land flat
                 d = d * np.exp(-self.dt / self.release)
             self.offsets[side] = d

@@ -67,7 +67,7 @@ from .errors import ConfigError, StateError
 from .lipm import GRAVITY
 
 N_STATE = 8
-_I2, _I3, _I8 = np.eye(2), np.eye(3), np.eye(N_STATE)  # identities of the model's blocks, built once
+_I2, _I3, _I8 = np.eye(2), np.eye(3), np.eye(N_STATE)
 _MIN_HEIGHT = 0.05  # [m] c_z - z_s below this is not a walking state
 # The vertical specific force g + a_z the variable pendulum uses is clipped into this band [m/s^2]:
 # the trunk IMU reads jolts of the stiff servos far outside it (-0.2 to 17 m/s^2 in the first 50 ms
@@ -75,6 +75,12 @@ _MIN_HEIGHT = 0.05  # [m] c_z - z_s below this is not a walking state
 _SPECIFIC_FORCE_BAND = (0.5 * GRAVITY, 1.5 * GRAVITY)
 _ROWS_ALL = np.arange(7)
 _ROWS_NO_FT = np.array([0, 1, 2, 5, 6])  # c_kin, a_xy: the measurement rows without the F/T CoP
+# The model's constant matrices (module docstring), x = [c (3), cdot (3), p (2)]:
+_C_ACC = np.hstack([_I2, np.zeros((2, 4)), -_I2])  # c_xy - p = _C_ACC x (the pendulum's lever)
+_H0 = np.zeros((7, N_STATE))  # the measurement's linear part: c_kin = c, p_ft = p
+_H0[0:3, 0:3], _H0[3:5, 6:8] = _I3, _I2
+_E_ACC = np.zeros((7, 2))  # where the modelled a_xy enters the measurement
+_E_ACC[5:7] = _I2
 
 
 @dataclass(frozen=True)
@@ -100,6 +106,16 @@ def _finite(name: str, v, n: int) -> np.ndarray:
     if not np.isfinite(a).all():
         raise StateError(f"estimator: non-finite {name} {a.tolist()}")
     return a
+
+
+def _finite_all(**named) -> list[np.ndarray]:
+    """:func:`_finite` of several ``name=(value, n)`` at once: one test of all of them, the
+    per-name search only when it fails."""
+    arrays = [np.asarray(v, dtype=float).reshape(n) for v, n in named.values()]
+    if not np.isfinite(np.concatenate(arrays)).all():
+        for name, a in zip(named, arrays):
+            _finite(name, a, len(a))
+    return arrays
 
 
 def _finite_height(name: str, z) -> float:
@@ -138,6 +154,17 @@ class DcmEkf:
         Q[6, 6] = Q[7, 7] = cfg.sigma_cop_walk**2 * dt
         self.Q = Q
         self.R = np.diag(np.array([cfg.sigma_c_kin] * 3 + [cfg.sigma_p_ft] * 2 + [cfg.sigma_acc] * 2) ** 2)
+        # f(x) = Phi x + B_acc a_xy(x) + B_z a_z + B_cmd p_cmd (module docstring)
+        self.Phi = np.eye(N_STATE)
+        self.Phi[:3, 3:6] = dt * _I3
+        self.Phi[6:8, 6:8] = (1.0 - self.alpha) * _I2
+        self.B_acc = np.zeros((N_STATE, 2))
+        self.B_acc[0:2], self.B_acc[3:5] = 0.5 * dt * dt * _I2, dt * _I2
+        self.B_z = np.zeros(N_STATE)
+        self.B_z[2], self.B_z[5] = 0.5 * dt * dt, dt
+        self.B_cmd = np.zeros((N_STATE, 2))
+        self.B_cmd[6:8] = self.alpha * _I2
+        self._R_rows = {True: self.R, False: self.R[np.ix_(_ROWS_NO_FT, _ROWS_NO_FT)]}  # by p_ft_valid
         self.x = np.zeros(N_STATE)
         self.P = self.P0.copy()
         self._initialised = False
@@ -160,45 +187,29 @@ class DcmEkf:
         return float(force / self.height(c_z))
 
     def f(self, x: np.ndarray, p_cmd: np.ndarray, a_z: float) -> np.ndarray:
-        """Process model x_{k+1} = f(x_k, p_cmd, a_z)."""
-        dt = self.dt
-        a = np.append(self.omega2(x[2], a_z) * (x[:2] - x[6:8]), a_z)
-        return np.concatenate([x[:3] + x[3:6] * dt + 0.5 * a * dt * dt,
-                               x[3:6] + a * dt,
-                               x[6:8] + self.alpha * (p_cmd - x[6:8])])
+        """Process model x_{k+1} = f(x_k, p_cmd, a_z) = Phi x + B_acc a_xy(x) + B_z a_z + B_cmd p_cmd."""
+        a_xy = self.omega2(x[2], a_z) * (_C_ACC @ x)
+        return self.Phi @ x + self.B_acc @ a_xy + self.B_z * a_z + self.B_cmd @ p_cmd
 
     def acceleration_jacobian(self, x: np.ndarray, a_z: float) -> np.ndarray:
         """d a_xy / dx (2, 8) of a_xy = omega^2(c_z) (c_xy - p): omega^2 on c_xy, -omega^2 on p,
         -omega^2 / (c_z - z_s) (c_xy - p) on c_z."""
         w2 = self.omega2(x[2], a_z)
-        J = np.zeros((2, N_STATE))
-        J[:, 0:2] = w2 * _I2
-        J[:, 6:8] = -w2 * _I2
-        J[:, 2] = -w2 / self.height(x[2]) * (x[:2] - x[6:8])
+        J = w2 * _C_ACC
+        J[:, 2] = -w2 / self.height(x[2]) * (_C_ACC @ x)
         return J
 
     def process_jacobian(self, x: np.ndarray, a_z: float = 0.0) -> np.ndarray:
-        """A = df/dx (8, 8) at x."""
-        dt = self.dt
-        J = self.acceleration_jacobian(x, a_z)
-        A = _I8.copy()
-        A[:3, 3:6] += dt * _I3
-        A[:2] += 0.5 * dt * dt * J
-        A[3:5] += dt * J
-        A[6, 6] = A[7, 7] = 1.0 - self.alpha
-        return A
+        """A = df/dx (8, 8) at x: Phi + B_acc d a_xy / dx."""
+        return self.Phi + self.B_acc @ self.acceleration_jacobian(x, a_z)
 
     def h(self, x: np.ndarray, a_z: float = 0.0) -> np.ndarray:
         """Full measurement model [c (3), p (2), a_xy (2)] (7,)."""
-        return np.concatenate([x[:3], x[6:8], self.omega2(x[2], a_z) * (x[:2] - x[6:8])])
+        return _H0 @ x + _E_ACC @ (self.omega2(x[2], a_z) * (_C_ACC @ x))
 
     def measurement_jacobian(self, x: np.ndarray, a_z: float = 0.0) -> np.ndarray:
         """H = dh/dx (7, 8) at x."""
-        H = np.zeros((7, N_STATE))
-        H[0:3, 0:3] = _I3
-        H[3:5, 6:8] = _I2
-        H[5:7] = self.acceleration_jacobian(x, a_z)
-        return H
+        return _H0 + _E_ACC @ self.acceleration_jacobian(x, a_z)
 
     # ------------------------------------------------------------------ filter
     def _set_heights(self, z_ground, cop_z) -> None:
@@ -234,9 +245,7 @@ class DcmEkf:
             cop_z: optional new CoP height [m] (the variable pendulum's; default z_ground).
         Raises StateError on non-finite inputs or state, or a CoM too close to the ground.
         """
-        c_kin = _finite("c_kin", c_kin, 3)
-        a_imu = _finite("a_imu", a_imu, 3)
-        p_cmd = _finite("p_cmd", p_cmd, 2)
+        c_kin, a_imu, p_cmd = _finite_all(c_kin=(c_kin, 3), a_imu=(a_imu, 3), p_cmd=(p_cmd, 2))
         p_ft = _finite("p_ft", p_ft, 2) if p_ft_valid else p_cmd
         self._set_heights(z_ground, cop_z)
         if not self._initialised:
@@ -249,7 +258,7 @@ class DcmEkf:
         # update (eq. 27) with the available measurement rows
         rows = _ROWS_ALL if p_ft_valid else _ROWS_NO_FT
         H = self.measurement_jacobian(x, a_z)[rows]
-        R = self.R[np.ix_(rows, rows)]
+        R = self._R_rows[bool(p_ft_valid)]
         y = np.concatenate([c_kin, p_ft, a_imu[:2]])[rows] - self.h(x, a_z)[rows]
         S = H @ P @ H.T + R
         K = np.linalg.solve(S, H @ P).T

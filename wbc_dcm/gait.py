@@ -139,6 +139,8 @@ class GaitState:
         self.adaptations: list[tuple[float, int, float, float, float]] = []  # see adaptation_table
         self.version = 0  # bumped by every change
         self.timing_version = 0  # bumped by every change of contact times
+        self._poses: dict[int, np.ndarray] = {}  # footstep -> pose, for this version (read 4-5 times a tick)
+        self._poses_version = -1
         self.fit_ground(2)
 
     # -- reading ---------------------------------------------------------------------------
@@ -148,8 +150,15 @@ class GaitState:
         return self.swings[self.k] if self.k < len(self.swings) else None
 
     def foot_pose(self, i: int) -> np.ndarray:
-        """World pose (4x4) of footstep ``i`` as the controller believes it."""
-        return pose(self.positions[i], float(self.yaws[i]), self.tilts[i])
+        """World pose (4x4, read-only: copy it to change it) of footstep ``i`` as the controller
+        believes it; built once per :attr:`version`."""
+        if self._poses_version != self.version:
+            self._poses, self._poses_version = {}, self.version
+        T = self._poses.get(i)
+        if T is None:
+            T = self._poses[i] = pose(self.positions[i], float(self.yaws[i]), self.tilts[i])
+            T.flags.writeable = False
+        return T
 
     def stance_pose(self, side: Side) -> np.ndarray:
         """World pose of the footstep the ``side`` foot stands on."""

@@ -338,7 +338,8 @@ def dual_active_set(
     rows = _StageRows(hs_inv, cop0, A, b, slack0)
     start = None if guess is None or len(guess) == 0 else rows.equality_start(guess, factor)  # 1.
     w, lam, factor = start if start is not None else (np.empty(0, dtype=int), np.empty(0), None)
-    v, p = rows.violation(rows.primal(w, lam), w)
+    cop = rows.primal(w, lam)
+    v, p = rows.violation(cop, w)
     iterations = 0
 
     def count() -> None:
@@ -356,9 +357,9 @@ def dual_active_set(
         if grown is None or np.array_equal(grown[0], w):
             break
         w, lam, factor = grown
-        v, p = rows.violation(rows.primal(w, lam), w)
+        cop = rows.primal(w, lam)
+        v, p = rows.violation(cop, w)
     steps = 0
-    cop = rows.primal(w, lam)
     while v[p] > FEASIBILITY_TOL:  # 3. Goldfarb-Idnani steps
         cop, w, lam = _add_row(rows, p, v[p], cop, w, lam, count)
         v, p = rows.violation(cop, w)
@@ -576,8 +577,10 @@ class DcmMpc:
                 j += self.r_rate * np.vdot(cop[0] - cop_prev, cop[0] - cop_prev)
         return float(j)
 
-    def _check_state(self, xi0, xi_ref, cop_ref, cop_prev):
-        """xi0 (2,), xi_ref_1..N (N, 2), cop_ref (N, 2), cop_prev (2,) or None as float arrays."""
+    def _check_state(self, xi0, xi_ref, cop_ref, cop_prev, finite_checked: bool = False):
+        """xi0 (2,), xi_ref_1..N (N, 2), cop_ref (N, 2), cop_prev (2,) or None as float arrays;
+        ``finite_checked``: the caller tests finiteness itself (:meth:`solve`: once, on a result
+        that every input reaches)."""
         n_ = self.horizon
         xi0 = np.asarray(xi0, dtype=float)
         xi_ref = np.asarray(xi_ref, dtype=float)
@@ -590,13 +593,21 @@ class DcmMpc:
             raise SolverError(f"mpc: xi_ref must have shape ({n_ + 1}, 2) or ({n_}, 2), got {xi_ref.shape}")
         if cop_ref.shape != (n_, 2):
             raise SolverError(f"mpc: cop_ref must have shape ({n_}, 2), got {cop_ref.shape}")
-        if not (np.isfinite(xi0).all() and np.isfinite(xi_ref).all() and np.isfinite(cop_ref).all()):
-            raise SolverError("mpc: non-finite DCM state or reference")
         if cop_prev is not None:
             cop_prev = np.asarray(cop_prev, dtype=float).reshape(2)
-            if not np.isfinite(cop_prev).all():
-                raise SolverError("mpc: non-finite cop_prev")
+        if not finite_checked:
+            self._check_finite(xi0, xi_ref, cop_ref, cop_prev)
         return xi0, xi_ref, cop_ref, cop_prev
+
+    @staticmethod
+    def _check_finite(xi0, xi_ref, cop_ref, cop_prev, A=None, b=None) -> None:
+        """SolverError naming the first non-finite input."""
+        if not (np.isfinite(xi0).all() and np.isfinite(xi_ref).all() and np.isfinite(cop_ref).all()):
+            raise SolverError("mpc: non-finite DCM state or reference")
+        if cop_prev is not None and not np.isfinite(cop_prev).all():
+            raise SolverError("mpc: non-finite cop_prev")
+        if A is not None and not (np.isfinite(A).all() and np.isfinite(b).all()):
+            raise SolverError("mpc: non-finite support polygon (A, b)")
 
     def _check_polygons(self, A, b) -> tuple[np.ndarray, np.ndarray]:
         n_, m = self.horizon, self.n_poly_rows
@@ -608,8 +619,6 @@ class DcmMpc:
             )
         if A.shape[1] > m:
             raise SolverError(f"mpc: {A.shape[1]} polygon rows exceed n_poly_rows={m}")
-        if not (np.isfinite(A).all() and np.isfinite(b).all()):
-            raise SolverError("mpc: non-finite support polygon (A, b)")
         return A, b
 
     def _uses_prev(self, cop_prev) -> bool:
@@ -657,11 +666,15 @@ class DcmMpc:
         Raises SolverError if the inputs are non-finite or misshapen, the QP is infeasible, or the
         solver fails (iteration budget, failed optimality check).
         """
-        xi0, xi_ref, cop_ref, cop_prev = self._check_state(xi0, xi_ref, cop_ref, cop_prev)
+        xi0, xi_ref, cop_ref, cop_prev = self._check_state(xi0, xi_ref, cop_ref, cop_prev, finite_checked=True)
         A, b = self._check_polygons(A, b)
-        free = self.Px[:, None] * xi0  # the DCM's response to xi0 alone (eq. 19 with P = 0)
-        cop0 = self._unconstrained(free, xi_ref, cop_ref, cop_prev)
-        slack0 = stage_slack(A, b, cop0)
+        with np.errstate(invalid="ignore", over="ignore"):  # a non-finite input reaches the test below
+            free = self.Px[:, None] * xi0  # the DCM's response to xi0 alone (eq. 19 with P = 0)
+            cop0 = self._unconstrained(free, xi_ref, cop_ref, cop_prev)
+            slack0 = stage_slack(A, b, cop0)
+        if not np.isfinite(slack0).all():  # every input reaches it (A's zero rows too: 0 * nan)
+            self._check_finite(xi0, xi_ref, cop_ref, cop_prev, A, b)
+            raise SolverError("mpc: the unconstrained CoP sequence overflowed")
         if self.skip_qp_when_inactive and slack0.max() <= FEASIBILITY_TOL:  # eq. 25 is the optimum
             self.reset()
             self._x_prev = cop0.ravel()  # proxsuite's warm start: this point, zero multipliers

@@ -44,7 +44,11 @@ class Measurement:
     torque: dict = field(default_factory=dict)
 
     def check(self) -> None:
-        """StateError naming the first sensor with a non-finite reading."""
+        """StateError naming the first sensor with a non-finite reading (one test of all the
+        readings at once; the per-sensor search runs only when it fails)."""
+        readings = (self.q, self.gyro, self.acc, *(self.force[s] for s in SIDES), *(self.torque[s] for s in SIDES))
+        if np.isfinite(np.concatenate(readings, axis=None)).all():
+            return
         for name in ("q", "gyro", "acc"):
             if not np.all(np.isfinite(getattr(self, name))):
                 raise StateError(f"t={self.t:.3f} s: sensor {name} is not finite")
@@ -128,12 +132,10 @@ class SensorProcessor:
         q[self.idx_q] = m.q
         com_root = pin.centerOfMass(self.model, self.data, q)  # (runs the forward kinematics)
         pin.updateFramePlacements(self.model, self.data)
-        root = {f: self.data.oMf[i].copy() for f, i in self.frame_ids.items()}
-        if stance not in root:
-            raise KeyError(stance)
+        anchor = self.data.oMf[self.frame_ids[stance]]  # (KeyError for a frame that is not one of _FRAMES)
         R_kin = None
         if stance_loaded and stance != "trunk":
-            R_kin = np.asarray(stance_pose, dtype=float)[:3, :3] @ root[stance].rotation.T
+            R_kin = np.asarray(stance_pose, dtype=float)[:3, :3] @ anchor.rotation.T
         if self.attitude.initialised:
             self.attitude.update(m.gyro, m.acc, R_kin)
         else:
@@ -141,9 +143,9 @@ class SensorProcessor:
         R = self.attitude.R
         # the world picture: turned by the attitude, translated so the stance frame lands on its
         # known position
-        shift = np.asarray(stance_pose, dtype=float)[:3, 3] - R @ root[stance].translation
+        shift = np.asarray(stance_pose, dtype=float)[:3, 3] - R @ anchor.translation
         world = pin.SE3(R, shift)
-        oMf = {f: world * T for f, T in root.items()}
+        oMf = {f: world * self.data.oMf[i] for f, i in self.frame_ids.items()}
         com = R @ com_root + shift
         if not np.isfinite(com).all():
             raise StateError(f"t={m.t:.3f} s: kinematic CoM is not finite")
