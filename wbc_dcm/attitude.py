@@ -30,6 +30,8 @@ scenario's walking direction (yaw), and the bias at zero.
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pinocchio as pin
 
@@ -91,17 +93,18 @@ class AttitudeFilter:
         gyro = np.asarray(gyro, dtype=float)
         acc = np.asarray(acc, dtype=float)
         self.age += self.dt
+        R = self.quat.toRotationMatrix()
         e = np.zeros(3)
-        norm = np.linalg.norm(acc)
+        norm = math.sqrt(acc @ acc)
         if abs(norm - GRAVITY) < self.acc_gate:
-            e = pin.skew(acc / norm) @ (self.quat.inverse() * E_Z)  # the cross product
-            if np.linalg.norm(e) > self.max_sin_error:
+            e = pin.skew(acc / norm) @ R[2]  # the cross product; R[2] = R^T e_z, the up axis in the trunk frame
+            if e @ e > self.max_sin_error**2:
                 e = np.zeros(3)
             self.bias -= self.ki * e * self.dt
         kp = max(self.kp, 1.0 / self.age)  # at the start: a running average of the readings
         e = kp * e
         if R_kin is not None and self.kinematic > 0.0:
-            D = self.quat.toRotationMatrix().T @ np.asarray(R_kin, dtype=float)
+            D = R.T @ np.asarray(R_kin, dtype=float)
             e_k = 0.5 * np.array([D[2, 1] - D[1, 2], D[0, 2] - D[2, 0], D[1, 0] - D[0, 1]])
             self.bias -= self.ki * e_k * self.dt
             e = e + self.kinematic * e_k

@@ -42,7 +42,6 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
-import pinocchio as pin
 
 from .gait import Side
 from .lipm import GRAVITY
@@ -113,13 +112,12 @@ def sole_cop(pose: np.ndarray, force: np.ndarray, torque: np.ndarray) -> tuple[n
     """CoP (2,) world x-y on the sole's plane and normal load (N) of one sole from its force-torque
     reading (sole frame, about the sole centre; the ground's reaction is minus the reading). The
     CoP is nan when the sole carries no load."""
-    R, o = pose[:3, :3], pose[:3, 3]
-    f, tau = -R @ force, -R @ torque  # the ground's reaction, world, about the sole centre
-    n = R[:, 2]
-    fn = float(n @ f)
+    fn = -float(force[2])  # the reaction along the sole's normal
     if fn <= 0.0:
         return np.full(2, np.nan), 0.0
-    return (o + pin.skew(n) @ tau / fn)[:2], fn  # o + n x tau / f_n
+    # o + n x tau / f_n with tau = -torque the reaction's moment; in the sole frame n = e_z
+    local = np.array([torque[1], -torque[0]]) / fn
+    return pose[:2, 3] + pose[:2, :2] @ local, fn
 
 
 def distribute(target: np.ndarray, centres: dict) -> tuple[dict, dict]:
