@@ -230,3 +230,19 @@ def test_talos_walks_a_short_flat_gait_with_its_robot_settings():
     assert not s["fell"], s["fall_reason"]
     assert s["steps"] >= 6 and 0.35 < s["distance"] < 0.7
     assert s["adaptations"] == 0  # on flat ground its band holds the adaptation back
+
+
+def test_a_tipping_sole_does_not_set_the_attitude():
+    """The -25 N s push of the ladder puts the stance sole's CoP on its outer edge, and the sole
+    tips: with ``estimator.attitude_edge_margin`` its footstep orientation stops correcting the
+    attitude filter, and the estimated DCM follows the true one better over the 0.35 s after the
+    push (lateral error, mean 26 against 38 mm measured on seed 0)."""
+    errs = {}
+    for margin in (0.0, 0.02):
+        sc = load_scenario("push", ["push.force=[0, -2500, 0]", "duration=9.4",
+                                    f"controller.estimator.attitude_edge_margin={margin}"])
+        log = simulate(sc, load_robot(sc.robot)).log
+        t = np.asarray(log["t"])
+        m = (t > 9.05) & (t < 9.4)
+        errs[margin] = float(np.mean(np.abs(np.asarray(log["dcm_est"])[m, 1] - np.asarray(log["dcm"])[m, 1])))
+    assert errs[0.02] < 0.8 * errs[0.0], errs

@@ -218,6 +218,10 @@ class EstimatorConfig(_Checked):
     attitude_kinematic: float = _f(1.0, 0.0, 100.0, doc=(
         "rad/s, gain of the stance sole's orientation (its footstep's, seen through the encoders) on the attitude "
         "filter; 0: gyro and accelerometer alone (yaw drifts with the gyro bias)"))
+    attitude_edge_margin: float = _f(0.02, 0.0, 1.0, doc=(
+        "m, the stance sole's orientation corrects the attitude filter only while that sole's own CoP (its "
+        "force-torque reading) lies at least this far inside the sole's edges: a sole loaded at its edge may be "
+        "tipping over it (a push, a bump), and a tipping sole's footstep orientation is not the sole's (0: always)"))
     attitude_gate: float = _f(2.0, 0.0, 100.0, lo_open=True, doc=(
         "m/s^2, the attitude filter ignores the accelerometer while | |f| - g | exceeds this (jolts, impacts)"))
     attitude_max_error: float = _f(0.1, 0.0, 3.2, lo_open=True, doc=(

@@ -36,7 +36,7 @@ import pinocchio as pin
 from .balance import BalanceCommand, make_balance
 from .config import Scenario
 from .contacts import ContactSchedule
-from .cop_realisation import ComOffset, CopTracking, FootState, Realised, model_gains, sole_cop
+from .cop_realisation import ComOffset, CopTracking, FootState, Realised, local_cop, model_gains, sole_cop
 from .dcm_planner import plan_from_gait, replan
 from .ekf import DcmEkf, Estimate, RawEstimator
 from .footsteps import plan_footsteps
@@ -191,7 +191,7 @@ class WalkingController:
             self._early_liftoff(t)
         swing = self._swing_at(t)
         self._choose_anchor(swing, loads)
-        anchored = loads[self.anchor] > self.cfg.swing.contact_load * self.weight
+        anchored = loads[self.anchor] > self.cfg.swing.contact_load * self.weight and self._flat(meas, self.anchor)
         sensed = self.sensing.process(meas, self.anchor.frame, self.gait.stance_pose(self.anchor), anchored)
         if self.settling is not None:
             self._follow_landing(t, sensed)
@@ -223,6 +223,16 @@ class WalkingController:
             self.anchor = self.settling[1].other
         elif loads[self.anchor.other] > loads[self.anchor] + self.cfg.anchor_hysteresis * self.weight:
             self.anchor = self.anchor.other
+
+    def _flat(self, meas: Measurement, side: Side) -> bool:
+        """Whether the ``side`` sole's own CoP (sole frame, from its force-torque reading) lies at
+        least ``estimator.attitude_edge_margin`` inside its edges: a sole that may not be tipping."""
+        margin = self.cfg.estimator.attitude_edge_margin
+        if margin <= 0.0:
+            return True
+        cop = local_cop(meas.force[side.frame], meas.torque[side.frame])
+        half = 0.5 * np.asarray(self.spec.sole_size) - margin
+        return bool(np.all(np.abs(cop) <= half))
 
     def _estimate_state(self, sensed: Processed) -> Estimate:
         z_ground = float(self.gait.stance_pose(self.anchor)[2, 3])
