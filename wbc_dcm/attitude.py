@@ -19,7 +19,8 @@ seen through the leg's encoders, gives a full rotation ``R_kin`` of the trunk. W
 ``kinematic > 0`` (rad/s) each update adds the rotation error ``e_k = vee(skew(R^T R_kin)) / 2``
 with that gain (and into the bias integral), which holds roll, pitch and yaw to the feet while a
 foot stands (Mahony et al. 2008's filter with a second, direct measurement); 0 leaves gyro and
-accelerometer alone. Walking accelerations tilt ``f`` away
+accelerometer alone. The caller decides when a foot "stands" (the walking controller: a loaded
+sole whose CoP is not at its edge, where it may be tipping). Walking accelerations tilt ``f`` away
 from the vertical (about 0.6 m/s^2 of lateral sway, 3.5 degrees); a low ``k_p`` averages them out
 over the gait cycle and the correction is skipped when ``|f|`` is far from ``g`` or its direction
 far from the estimate's (a jolt, an impact);

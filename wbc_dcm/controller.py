@@ -4,7 +4,9 @@ One :meth:`WalkingController.step` per loop tick, which reads like the paper's b
 
 1. sensing (:mod:`wbc_dcm.sensors`): encoders + IMU + sole wrenches -> kinematic CoM anchored on a
    sole whose world pose the controller believes (its own footsteps, corrected by the measured
-   landings), measured CoP, trunk acceleration;
+   landings), measured CoP, trunk acceleration; that sole's believed orientation also corrects the
+   attitude filter while it carries load and its own CoP is not at its edge (a sole loaded at its
+   edge may be tipping: ``controller.estimator.attitude_edge_margin``);
 2. estimation (:mod:`wbc_dcm.ekf`): the EKF (``controller.ekf``) or the raw estimator;
 3. gait events (:mod:`wbc_dcm.gait`, :mod:`wbc_dcm.swing`, :mod:`wbc_dcm.step_adaptation`):
    lift-off, the swing in flight and its touchdown from the sole force, step adaptation outside a
