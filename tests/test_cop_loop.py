@@ -71,6 +71,15 @@ def test_a_sole_cop_from_its_wrench_and_the_split_of_a_command():
     # 700 N pressing at 3 cm ahead and 1 cm inside the sole centre: the reading is minus the reaction
     p, fz = sole_cop(pose, np.array([0.0, 0.0, -700.0]), -np.cross([0.03, 0.01, 0.0], [0.0, 0.0, 700.0]))
     assert fz == pytest.approx(700.0) and np.allclose(p, [0.33, -0.06])
+    # a turned and tilted sole: the 3-D formula o + n x tau / f_n with the world reaction
+    import pinocchio as pin
+    pose[:3, :3] = pin.rpy.rpyToMatrix(0.1, -0.15, 0.7)
+    force, torque = np.array([5.0, -3.0, -650.0]), np.array([4.0, -9.0, 0.5])
+    R, n = pose[:3, :3], pose[:3, 2]
+    f_world, tau_world = -R @ force, -R @ torque
+    expected = (pose[:3, 3] + np.cross(n, tau_world) / (n @ f_world))[:2]
+    p, fz = sole_cop(pose, force, torque)
+    assert fz == pytest.approx(650.0) and np.allclose(p, expected, atol=1e-12)
     shares, targets = distribute(np.array([0.05, 0.035]), {Side.LEFT: np.array([0.0, 0.07]),
                                                            Side.RIGHT: np.array([0.1, -0.07])})
     weighted = shares[Side.LEFT] * targets[Side.LEFT] + shares[Side.RIGHT] * targets[Side.RIGHT]
