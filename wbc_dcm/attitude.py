@@ -78,14 +78,25 @@ class AttitudeFilter:
         self.age = self.start_age  # start_age + time since reset [s]
         self.initialised = False
 
-    def reset(self, acc: np.ndarray, yaw: float) -> None:
-        """Level the filter on the accelerometer reading ``acc`` at yaw ``yaw``; zero the bias."""
+    def reset(self, acc: np.ndarray, yaw: float, R_kin: np.ndarray | None = None) -> None:
+        """Level the filter on the accelerometer reading ``acc`` at yaw ``yaw``; zero the bias.
+
+        With ``R_kin`` (the trunk's rotation as a standing foot sees it) and a filter that uses
+        the feet (``kinematic > 0``), start there instead, without the start-up average: the legs'
+        encoders see the start stance's tilt better than one accelerometer reading does (a
+        reading 1 degree off puts the kinematic CoM 1.4 cm off, and its return reads as a CoM
+        velocity)."""
         acc = np.asarray(acc, dtype=float)
         if not (np.isfinite(acc).all() and np.linalg.norm(acc) > 0.5 * GRAVITY):
             raise StateError(f"attitude: cannot level on the accelerometer reading {acc.tolist()}")
-        self.quat = pin.Quaternion(tilt_from_gravity(acc, yaw))
+        if R_kin is not None and self.kinematic > 0.0:
+            self.quat = pin.Quaternion(np.asarray(R_kin, dtype=float))
+            self.quat.normalize()
+            self.age = math.inf
+        else:
+            self.quat = pin.Quaternion(tilt_from_gravity(acc, yaw))
+            self.age = self.start_age
         self.bias = np.zeros(3)
-        self.age = self.start_age
         self.initialised = True
 
     def update(self, gyro: np.ndarray, acc: np.ndarray, R_kin: np.ndarray | None = None) -> np.ndarray:

@@ -139,7 +139,7 @@ class SensorProcessor:
         if self.attitude.initialised:
             self.attitude.update(m.gyro, m.acc, R_kin)
         else:
-            self.attitude.reset(m.acc, self.yaw0)
+            self.attitude.reset(m.acc, self.yaw0, R_kin)
         R = self.attitude.R
         # the world picture: turned by the attitude, translated so the stance frame lands on its
         # known position
