@@ -221,6 +221,23 @@ def test_attitude_filter_levels_a_still_tilted_trunk_and_learns_the_gyro_bias():
     assert np.arctan2(R_err[1, 0], R_err[0, 0]) == pytest.approx(float(bias @ up) * T, rel=0.05)
 
 
+def test_attitude_filter_starts_from_the_feet_when_it_uses_them():
+    """Started with the standing feet's view of the trunk (R_kin), a filter that uses the feet
+    begins there, not on the (here 1 degree off) accelerometer, and stays there while the feet
+    hold it; without the feet it levels on the accelerometer."""
+    R_true = pin.rpy.rpyToMatrix(np.radians(0.5), np.radians(-1.0), 0.2)
+    acc = pin.rpy.rpyToMatrix(np.radians(1.0), 0.0, 0.0).T @ R_true.T @ [0.0, 0.0, GRAVITY]  # 1 degree off
+    feet = AttitudeFilter(0.005, kp=0.1, ki=0.03, acc_gate=2.0, kinematic=1.0)
+    feet.reset(acc, yaw=0.2, R_kin=R_true)
+    np.testing.assert_allclose(feet.R, R_true, atol=1e-12)
+    for _ in range(20):  # 0.1 s standing still
+        feet.update(np.zeros(3), acc, R_true)
+    assert np.degrees(np.arccos(min(1.0, feet.R[2] @ R_true[2]))) < 0.05  # (the accelerometer pulls at kp only)
+    alone = AttitudeFilter(0.005, kp=0.1, ki=0.03, acc_gate=2.0, kinematic=0.0)
+    alone.reset(acc, yaw=0.2, R_kin=R_true)
+    assert np.degrees(np.arccos(min(1.0, alone.R[2] @ R_true[2]))) == pytest.approx(1.0, abs=0.01)
+
+
 def test_attitude_filter_rejects_a_reading_it_cannot_level_on():
     f = AttitudeFilter(0.005, 0.1, 0.01, 2.0)
     with pytest.raises(StateError, match="level"):

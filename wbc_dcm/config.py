@@ -228,7 +228,8 @@ class EstimatorConfig(_Checked):
         "rad, the attitude filter ignores an accelerometer reading more than this off its estimate "
         "(the start-up jolts read 15-20 degrees off and, averaged in, moved the kinematic CoM 4-6 mm a tick)"))
     attitude_start_age: float = _f(0.1, 0.0, 100.0, lo_open=True, doc=(
-        "s, the attitude filter starts as a running average of the level with gain 1 / (start_age + t): "
+        "s, started on the accelerometer (attitude_kinematic = 0, or no loaded sole at the start; with the feet it "
+        "starts from their view of the trunk), the attitude filter is a running average of the level with gain 1 / (start_age + t): "
         "0.1 s halved the tilt error of the standing start against 0 (one jolty reading set the level; "
         "measured on flat and terrain recordings), 1 s left it 2-3x higher on terrain"))
 
