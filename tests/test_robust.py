@@ -179,21 +179,20 @@ def test_talos_recovers_the_short_push_on_its_hip():
     assert s["steps"] >= 6
 
 
-def test_outward_push_on_the_stance_side_needs_the_inset_and_the_capped_step_width(biped):
+def test_outward_push_on_the_stance_side_needs_the_inset(biped):
     """-25 N s mid right support (the paper's push, outward of the stance foot), just beyond the
     LIPM's 0-step bound with the CoP tracking loop: recovered with the single supports' CoP
-    reference 2 cm inside the sole (gait.cop_inset, a narrower DCM sway) and biped12's cap on
-    adapted step width (0.30 m, its robot.toml); aiming 0.40 m wide, the right swing was put down
-    short by the falling body; with the paper's centred CoP reference the DCM ends outside the sole.
-    (Measured on seed 0: falls at 11.4 s and 10.6 s.)"""
+    reference 2 cm inside the sole (gait.cop_inset, a narrower DCM sway), at biped12's cap on
+    adapted step width (0.30 m, its robot.toml) and without it (0.40 m); with the paper's centred
+    CoP reference the DCM ends outside the sole (seeds 0-3 alike, measured: falls at 10.4-10.7 s)."""
     run = ["push.force=[0, -2500, 0]", "duration=12.5", "gait.cop_inset=0.02"]
-    s = simulate(load_scenario("push", run), biped).summary
     assert load_scenario("push").controller.step.max_width == 0.30
-    assert not s["fell"] and s["error"] is None, (s["fall_reason"], s["error"])
-    assert s["adaptations"] > 0
-    for extra in ("controller.step.max_width=0.4", "gait.cop_inset=0.0"):
-        s = simulate(load_scenario("push", run + [extra]), biped).summary
-        assert s["fell"] and 10.0 < s["fall_time"] < 12.5, extra
+    for extra in ([], ["controller.step.max_width=0.4"]):
+        s = simulate(load_scenario("push", run + extra), biped).summary
+        assert not s["fell"] and s["error"] is None, (extra, s["fall_reason"], s["error"])
+        assert s["adaptations"] > 0
+    s = simulate(load_scenario("push", run + ["gait.cop_inset=0.0"]), biped).summary
+    assert s["fell"] and 10.0 < s["fall_time"] < 12.5
 
 
 def _header_only_npy(path, shape, dtype="<f8"):
