@@ -23,10 +23,11 @@ accelerometer alone. The caller decides when a foot "stands" (the walking contro
 sole whose CoP is not at its edge, where it may be tipping). Walking accelerations tilt ``f`` away
 from the vertical (about 0.6 m/s^2 of lateral sway, 3.5 degrees); a low ``k_p`` averages them out
 over the gait cycle and the correction is skipped when ``|f|`` is far from ``g`` or its direction
-far from the estimate's (a jolt, an impact);
-at the start the gain is that of a running average (``start_age``).
-The filter starts level with ``R`` from the first accelerometer reading (roll and pitch) and the
-scenario's walking direction (yaw), and the bias at zero.
+far from the estimate's (a jolt, an impact).
+The filter starts from the standing feet's view of the trunk when it uses the feet and a sole
+stands (:meth:`AttitudeFilter.reset` with ``R_kin``); otherwise level with ``R`` from the first
+accelerometer reading (roll and pitch) and the scenario's walking direction (yaw), with the gain
+of a running average at first (``start_age``). The bias starts at zero.
 """
 
 from __future__ import annotations
