@@ -232,7 +232,7 @@ class WalkingController:
         margin = self.cfg.estimator.attitude_edge_margin
         if margin <= 0.0:
             return True
-        cop = local_cop(meas.force[side.frame], meas.torque[side.frame])
+        cop, _ = local_cop(meas.force[side.frame], meas.torque[side.frame])
         half = 0.5 * np.asarray(self.spec.sole_size) - margin
         return bool(np.all(np.abs(cop) <= half))
 

@@ -108,24 +108,22 @@ LIMIT_SHARE = 0.75  # the CoP loop's auto authority, in half sole lengths of CoP
 BANDWIDTH_PER_OMEGA = 8.0  # the CoP loop's auto bandwidth in units of the pendulum's omega (measured: 30 rad/s on biped12)
 
 
-def local_cop(force: np.ndarray, torque: np.ndarray) -> np.ndarray:
-    """CoP (2,) in the sole frame (x, y from the sole centre) from the sole's force-torque reading
-    (sole frame, about the sole centre; the ground's reaction is minus the reading): ``n x tau /
-    f_n`` with ``tau = -torque`` the reaction's moment and ``n = e_z``; nan without load."""
+def local_cop(force: np.ndarray, torque: np.ndarray) -> tuple[np.ndarray, float]:
+    """CoP (2,) in the sole frame (x, y from the sole centre) and normal load (N) of one sole from
+    its force-torque reading (sole frame, about the sole centre; the ground's reaction is minus the
+    reading): ``n x tau / f_n`` with ``tau = -torque`` the reaction's moment and ``n = e_z``; the
+    CoP is nan and the load 0 when the sole carries no load."""
     fn = -float(force[2])  # the reaction along the sole's normal
     if fn <= 0.0:
-        return np.full(2, np.nan)
-    return np.array([torque[1], -torque[0]]) / fn
+        return np.full(2, np.nan), 0.0
+    return np.array([torque[1], -torque[0]]) / fn, fn
 
 
 def sole_cop(pose: np.ndarray, force: np.ndarray, torque: np.ndarray) -> tuple[np.ndarray, float]:
     """CoP (2,) world x-y on the sole's plane and normal load (N) of one sole from its force-torque
-    reading (:func:`local_cop` carried to the world by the sole's pose). The CoP is nan when the
-    sole carries no load."""
-    fn = -float(force[2])
-    if fn <= 0.0:
-        return np.full(2, np.nan), 0.0
-    return pose[:2, 3] + pose[:2, :2] @ local_cop(force, torque), fn
+    reading: :func:`local_cop` carried to the world by the sole's pose (nan without load)."""
+    local, fn = local_cop(force, torque)
+    return pose[:2, 3] + pose[:2, :2] @ local, fn
 
 
 def distribute(target: np.ndarray, centres: dict) -> tuple[dict, dict]:
