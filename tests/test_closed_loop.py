@@ -34,6 +34,18 @@ def test_short_flat_walk_stays_upright_and_advances(flat_short):
     assert len(log["t"]) >= 100 * log["t"][-1] - 1  # at least 100 Hz
 
 
+def test_the_standing_start_is_calm(flat_short):
+    """Before the first lift-off (1.58 s) the CoP command moves smoothly, and over the first 0.5 s
+    (before the weight shifts) both soles stay loaded. With the EKF's old initial velocity spread
+    (0.2 m/s) the command alternated +-95 mm from tick to tick over the first 35 ms and both soles
+    left the ground (measured: 145 mm jumps, fz 0)."""
+    log = flat_short.log
+    t = log["t"]
+    assert log["fz"][t < 0.5].min() > 250.0  # measured 333 N: each sole carries nearly half the weight
+    assert np.abs(np.diff(log["cop_cmd"][t < 1.5], axis=0)).max() < 0.01  # measured 3.7 mm per tick
+    assert flat_short.summary["min_cop_margin"] > 0.02  # measured 39.6 mm
+
+
 def test_touchdowns_follow_the_footsteps(flat_short):
     log = flat_short.log
     td = log["touchdowns"]

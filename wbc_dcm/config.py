@@ -206,7 +206,11 @@ class EstimatorConfig(_Checked):
         "m/sqrt(s), CoP random walk: how fast the realised CoP may leave the command"))
     tau_cop: float = _f(0.02, 0.0, 1.0, lo_open=True, doc="s, time constant of the realised CoP following the command")
     init_std_com: float = _f(0.02, 0.0, 1.0, lo_open=True, doc="m, initial standard deviation of the CoM position")
-    init_std_vel: float = _f(0.2, 0.0, 10.0, lo_open=True, doc="m/s, initial standard deviation of the CoM velocity")
+    init_std_vel: float = _f(0.05, 0.0, 10.0, lo_open=True, doc=(
+        "m/s, initial standard deviation of the CoM velocity (the robot starts at rest). 0.2 made the "
+        "first 35 ms of every walk oscillate at the tick's Nyquist rate: the estimate followed each tick's "
+        "kinematic noise into the velocity, the CoP command alternated up to +-95 mm, and both soles left "
+        "the ground for 15 ms (biped12 flat seed 0). 0.1 is stable; 0.05 keeps a margin"))
     init_std_cop: float = _f(0.03, 0.0, 1.0, lo_open=True, doc="m, initial standard deviation of the CoP")
     raw_tau_vel: float = _f(0.03, 0.0, 1.0, lo_open=True, doc=(
         "s, low-pass of the raw estimator's finite-difference CoM velocity (controller.ekf = false)"))
