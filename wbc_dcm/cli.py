@@ -172,6 +172,10 @@ def cmd_run(args) -> int:
 
         tasks = read_tasks(args.tasks)  # checked before any work starts
     _check_viz_args(args)
+    # the run's modules are imported before the guard: an import the signal interrupts may be one a
+    # library wraps in ``except Exception`` (matplotlib's of its 3-D axes), which would swallow the
+    # Interrupted and let the run go on (measured: a SIGTERM 1.5 s into a loaded run)
+    from . import plots, sim  # noqa: F401
     folder = RunFolder(args.out or _default_run_dir(sc), force=args.force).prepare()
     with SignalGuard() as guard:
         try:
