@@ -58,6 +58,7 @@ controller decides whether to call it).
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -73,7 +74,7 @@ _MIN_HEIGHT = 0.05  # [m] c_z - z_s below this is not a walking state
 # the trunk IMU reads jolts of the stiff servos far outside it (-0.2 to 17 m/s^2 in the first 50 ms
 # of a flat run, measured), which are not the pendulum's and would flip the sign of omega^2.
 _SPECIFIC_FORCE_BAND = (0.5 * GRAVITY, 1.5 * GRAVITY)
-_ROWS_ALL = np.arange(7)
+_ROWS_ALL = slice(None)  # all seven measurement rows (a view, not a copy)
 _ROWS_NO_FT = np.array([0, 1, 2, 5, 6])  # c_kin, a_xy: the measurement rows without the F/T CoP
 # The model's constant matrices (module docstring), x = [c (3), cdot (3), p (2)]:
 _C_ACC = np.hstack([_I2, np.zeros((2, 4)), -_I2])  # c_xy - p = _C_ACC x (the pendulum's lever)
@@ -119,7 +120,7 @@ def _finite_all(**named) -> list[np.ndarray]:
 
 
 def _finite_height(name: str, z) -> float:
-    if not np.isfinite(z):
+    if not math.isfinite(z):
         raise StateError(f"estimator: non-finite {name} {z}")
     return float(z)
 
@@ -154,16 +155,13 @@ class DcmEkf:
         Q[6, 6] = Q[7, 7] = cfg.sigma_cop_walk**2 * dt
         self.Q = Q
         self.R = np.diag(np.array([cfg.sigma_c_kin] * 3 + [cfg.sigma_p_ft] * 2 + [cfg.sigma_acc] * 2) ** 2)
-        # f(x) = Phi x + B_acc a_xy(x) + B_z a_z + B_cmd p_cmd (module docstring)
+        # f(x) = Phi x + B u(x), u = [a_xy(x) (2), a_z, p_cmd (2)] (module docstring)
         self.Phi = np.eye(N_STATE)
         self.Phi[:3, 3:6] = dt * _I3
         self.Phi[6:8, 6:8] = (1.0 - self.alpha) * _I2
-        self.B_acc = np.zeros((N_STATE, 2))
-        self.B_acc[0:2], self.B_acc[3:5] = 0.5 * dt * dt * _I2, dt * _I2
-        self.B_z = np.zeros(N_STATE)
-        self.B_z[2], self.B_z[5] = 0.5 * dt * dt, dt
-        self.B_cmd = np.zeros((N_STATE, 2))
-        self.B_cmd[6:8] = self.alpha * _I2
+        self.B = np.zeros((N_STATE, 5))
+        self.B[0:3, 0:3], self.B[3:6, 0:3] = 0.5 * dt * dt * _I3, dt * _I3  # a_xy and a_z: [dt^2/2, dt]
+        self.B[6:8, 3:5] = self.alpha * _I2
         self._R_rows = {True: self.R, False: self.R[np.ix_(_ROWS_NO_FT, _ROWS_NO_FT)]}  # by p_ft_valid
         self.x = np.zeros(N_STATE)
         self.P = self.P0.copy()
@@ -187,9 +185,9 @@ class DcmEkf:
         return float(force / self.height(c_z))
 
     def f(self, x: np.ndarray, p_cmd: np.ndarray, a_z: float) -> np.ndarray:
-        """Process model x_{k+1} = f(x_k, p_cmd, a_z) = Phi x + B_acc a_xy(x) + B_z a_z + B_cmd p_cmd."""
+        """Process model x_{k+1} = f(x_k, p_cmd, a_z) = Phi x + B [a_xy(x), a_z, p_cmd]."""
         a_xy = self.omega2(x[2], a_z) * (_C_ACC @ x)
-        return self.Phi @ x + self.B_acc @ a_xy + self.B_z * a_z + self.B_cmd @ p_cmd
+        return self.Phi @ x + self.B @ np.concatenate([a_xy, [a_z], p_cmd])
 
     def acceleration_jacobian(self, x: np.ndarray, a_z: float) -> np.ndarray:
         """d a_xy / dx (2, 8) of a_xy = omega^2(c_z) (c_xy - p): omega^2 on c_xy, -omega^2 on p,
@@ -200,8 +198,8 @@ class DcmEkf:
         return J
 
     def process_jacobian(self, x: np.ndarray, a_z: float = 0.0) -> np.ndarray:
-        """A = df/dx (8, 8) at x: Phi + B_acc d a_xy / dx."""
-        return self.Phi + self.B_acc @ self.acceleration_jacobian(x, a_z)
+        """A = df/dx (8, 8) at x: Phi + B d u / dx, of which only a_xy depends on x."""
+        return self.Phi + self.B[:, :2] @ self.acceleration_jacobian(x, a_z)
 
     def h(self, x: np.ndarray, a_z: float = 0.0) -> np.ndarray:
         """Full measurement model [c (3), p (2), a_xy (2)] (7,)."""
@@ -245,8 +243,8 @@ class DcmEkf:
             cop_z: optional new CoP height [m] (the variable pendulum's; default z_ground).
         Raises StateError on non-finite inputs or state, or a CoM too close to the ground.
         """
-        c_kin, a_imu, p_cmd = _finite_all(c_kin=(c_kin, 3), a_imu=(a_imu, 3), p_cmd=(p_cmd, 2))
-        p_ft = _finite("p_ft", p_ft, 2) if p_ft_valid else p_cmd
+        c_kin, a_imu, p_cmd, p_ft = _finite_all(c_kin=(c_kin, 3), a_imu=(a_imu, 3), p_cmd=(p_cmd, 2),
+                                                p_ft=(p_ft if p_ft_valid else p_cmd, 2))
         self._set_heights(z_ground, cop_z)
         if not self._initialised:
             self.reset(c_kin, cop0=p_ft)
