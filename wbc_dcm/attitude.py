@@ -117,8 +117,7 @@ class AttitudeFilter:
         kp = max(self.kp, 1.0 / self.age)  # at the start: a running average of the readings
         e = kp * e
         if R_kin is not None and self.kinematic > 0.0:
-            D = R.T @ np.asarray(R_kin, dtype=float)
-            e_k = 0.5 * np.array([D[2, 1] - D[1, 2], D[0, 2] - D[2, 0], D[1, 0] - D[0, 1]])
+            e_k = pin.unSkew(R.T @ np.asarray(R_kin, dtype=float))  # vee of the skew part
             self.bias -= self.ki * e_k * self.dt
             e = e + self.kinematic * e_k
         self.quat = self.quat * pin.Quaternion(pin.exp3((gyro - self.bias + e) * self.dt))

@@ -171,6 +171,7 @@ class CopTracking(ComOffset):
         self.ankle_kp, self.bandwidth, self.release, self.limit = ankle_kp, bandwidth, release, limit
         self.half = np.array([0.5 * sole[0] - margin, 0.5 * sole[1] - margin])
         self.min_load, self.dt = min_load, dt
+        self.release_decay = float(np.exp(-dt / release))  # one control period of the release's decay
         self.offsets = {side: np.zeros(2) for side in Side}
 
     def _inside(self, pose: np.ndarray, p: np.ndarray) -> np.ndarray:
@@ -194,7 +195,7 @@ class CopTracking(ComOffset):
                               -LIFT_LIMIT), LIFT_LIMIT)
         else:
             targets = {s: cop_cmd for s in loaded}
-            self.dz *= np.exp(-self.dt / self.release)
+            self.dz *= self.release_decay
         targets = {s: self._inside(feet[s].pose, p) for s, p in targets.items()}
         for side in Side:
             d = self.offsets[side]
@@ -203,7 +204,7 @@ class CopTracking(ComOffset):
                 gain = self.bandwidth * feet[side].fz / self.ankle_kp
                 d = (d + self.dt * gain * (self.J_inv[side] @ error)).clip(-self.limit, self.limit)
             elif not feet[side].planned:  # swinging: back to zero, to land flat
-                d = d * np.exp(-self.dt / self.release)
+                d = d * self.release_decay
             self.offsets[side] = d
         lift = {Side.LEFT: 0.5 * self.dz, Side.RIGHT: -0.5 * self.dz}
         return Realised(self.com_target(com_ref, cop_cmd, cop_ref), dict(self.offsets), lift, targets)

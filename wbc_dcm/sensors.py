@@ -73,10 +73,11 @@ def cop_from_wrenches(soles: dict, force: dict, torque: dict, min_force: float) 
     F, n, z_weighted = np.zeros(3), np.zeros(3), 0.0
     fz = {}
     for s in SIDES:
-        w = soles[s].act(pin.Force(-np.asarray(force[s], dtype=float), -np.asarray(torque[s], dtype=float)))
-        fz[s] = max(float(w.linear[2]), 0.0)
+        w = -soles[s].act(pin.Force(np.asarray(force[s], dtype=float), np.asarray(torque[s], dtype=float)))
+        f = w.linear
+        fz[s] = max(float(f[2]), 0.0)
         if fz[s] > 0.0:
-            F += w.linear
+            F += f
             n += w.angular
             z_weighted += fz[s] * soles[s].translation[2]
     if not F[2] > min_force:
@@ -137,10 +138,10 @@ class SensorProcessor:
         if stance_loaded and stance != "trunk":
             R_kin = np.asarray(stance_pose, dtype=float)[:3, :3] @ anchor.rotation.T
         if self.attitude.initialised:
-            self.attitude.update(m.gyro, m.acc, R_kin)
+            R = self.attitude.update(m.gyro, m.acc, R_kin)
         else:
             self.attitude.reset(m.acc, self.yaw0, R_kin)
-        R = self.attitude.R
+            R = self.attitude.R
         # the world picture: turned by the attitude, translated so the stance frame lands on its
         # known position
         shift = np.asarray(stance_pose, dtype=float)[:3, 3] - R @ anchor.translation
