@@ -107,20 +107,19 @@ class AttitudeFilter:
         acc = np.asarray(acc, dtype=float)
         self.age += self.dt
         R = self.quat.toRotationMatrix()
-        e = np.zeros(3)
+        e = np.zeros(3)  # the gravity error
         norm = math.sqrt(acc @ acc)
         if abs(norm - GRAVITY) < self.acc_gate:
             e = pin.skew(acc / norm) @ R[2]  # the cross product; R[2] = R^T e_z, the up axis in the trunk frame
             if e @ e > self.max_sin_error**2:
                 e = np.zeros(3)
-            self.bias -= self.ki * e * self.dt
-        kp = max(self.kp, 1.0 / self.age)  # at the start: a running average of the readings
-        e = kp * e
+        e_k = np.zeros(3)  # the feet's rotation error
         if R_kin is not None and self.kinematic > 0.0:
             e_k = pin.unSkew(R.T @ np.asarray(R_kin, dtype=float))  # vee of the skew part
-            self.bias -= self.ki * e_k * self.dt
-            e = e + self.kinematic * e_k
-        self.quat = self.quat * pin.Quaternion(pin.exp3((gyro - self.bias + e) * self.dt))
+        self.bias -= self.ki * (e + e_k) * self.dt
+        kp = max(self.kp, 1.0 / self.age)  # at the start: a running average of the readings
+        rate = gyro - self.bias + kp * e + self.kinematic * e_k
+        self.quat = self.quat * pin.Quaternion(pin.exp3(rate * self.dt))
         self.quat.normalize()
         if not np.isfinite(self.quat.coeffs()).all():
             raise StateError("attitude: orientation became non-finite")

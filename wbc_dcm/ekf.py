@@ -258,8 +258,9 @@ class DcmEkf:
         H = self.measurement_jacobian(x, a_z)[rows]
         R = self._R_rows[bool(p_ft_valid)]
         y = np.concatenate([c_kin, p_ft, a_imu[:2]])[rows] - self.h(x, a_z)[rows]
-        S = H @ P @ H.T + R
-        K = np.linalg.solve(S, H @ P).T
+        PHt = P @ H.T
+        S = H @ PHt + R
+        K = np.linalg.solve(S, PHt.T).T  # K = P H^T S^-1 (S and P symmetric)
         x = x + K @ y
         I_KH = _I8 - K @ H
         P = I_KH @ P @ I_KH.T + K @ R @ K.T  # Joseph form
