@@ -271,7 +271,7 @@ class DcmEkf:
 
     def estimate(self) -> Estimate:
         x = self.x
-        omega = float(np.sqrt(GRAVITY / self.height(x[2])))
+        omega = math.sqrt(GRAVITY / self.height(x[2]))
         return Estimate(com=x[:3].copy(), com_vel=x[3:6].copy(), dcm=x[:2] + x[3:5] / omega, cop=x[6:8].copy(),
                         omega=omega, P=self.P.copy())
 

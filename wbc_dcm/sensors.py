@@ -128,6 +128,7 @@ class SensorProcessor:
         """``stance``: the frame (a sole, or ``"trunk"``) whose world pose ``stance_pose`` (4x4) is
         taken as known: its position anchors the kinematic picture; with ``stance_loaded`` (a sole
         carrying load) its orientation also corrects the attitude filter (:mod:`wbc_dcm.attitude`)."""
+        stance_pose = np.asarray(stance_pose, dtype=float)
         q = self.q
         q[:7] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)  # the picture in the root's frame first
         q[self.idx_q] = m.q
@@ -136,7 +137,7 @@ class SensorProcessor:
         anchor = self.data.oMf[self.frame_ids[stance]]  # (KeyError for a frame that is not one of _FRAMES)
         R_kin = None
         if stance_loaded and stance != "trunk":
-            R_kin = np.asarray(stance_pose, dtype=float)[:3, :3] @ anchor.rotation.T
+            R_kin = stance_pose[:3, :3] @ anchor.rotation.T
         if self.attitude.initialised:
             R = self.attitude.update(m.gyro, m.acc, R_kin)
         else:
@@ -144,7 +145,7 @@ class SensorProcessor:
             R = self.attitude.R
         # the world picture: turned by the attitude, translated so the stance frame lands on its
         # known position
-        shift = np.asarray(stance_pose, dtype=float)[:3, 3] - R @ anchor.translation
+        shift = stance_pose[:3, 3] - R @ anchor.translation
         world = pin.SE3(R, shift)
         oMf = {f: world * self.data.oMf[i] for f, i in self.frame_ids.items()}
         com = R @ com_root + shift
