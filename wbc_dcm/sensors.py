@@ -73,10 +73,11 @@ def cop_from_wrenches(soles: dict, force: dict, torque: dict, min_force: float) 
     F, n, z_weighted = np.zeros(3), np.zeros(3), 0.0
     fz = {}
     for s in SIDES:
-        w = soles[s].act(pin.Force(-np.asarray(force[s], dtype=float), -np.asarray(torque[s], dtype=float)))
-        fz[s] = max(float(w.linear[2]), 0.0)
+        w = -soles[s].act(pin.Force(np.asarray(force[s], dtype=float), np.asarray(torque[s], dtype=float)))
+        f = w.linear
+        fz[s] = max(float(f[2]), 0.0)
         if fz[s] > 0.0:
-            F += w.linear
+            F += f
             n += w.angular
             z_weighted += fz[s] * soles[s].translation[2]
     if not F[2] > min_force:
@@ -127,6 +128,7 @@ class SensorProcessor:
         """``stance``: the frame (a sole, or ``"trunk"``) whose world pose ``stance_pose`` (4x4) is
         taken as known: its position anchors the kinematic picture; with ``stance_loaded`` (a sole
         carrying load) its orientation also corrects the attitude filter (:mod:`wbc_dcm.attitude`)."""
+        stance_pose = np.asarray(stance_pose, dtype=float)
         q = self.q
         q[:7] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)  # the picture in the root's frame first
         q[self.idx_q] = m.q
@@ -135,15 +137,15 @@ class SensorProcessor:
         anchor = self.data.oMf[self.frame_ids[stance]]  # (KeyError for a frame that is not one of _FRAMES)
         R_kin = None
         if stance_loaded and stance != "trunk":
-            R_kin = np.asarray(stance_pose, dtype=float)[:3, :3] @ anchor.rotation.T
+            R_kin = stance_pose[:3, :3] @ anchor.rotation.T
         if self.attitude.initialised:
-            self.attitude.update(m.gyro, m.acc, R_kin)
+            R = self.attitude.update(m.gyro, m.acc, R_kin)
         else:
             self.attitude.reset(m.acc, self.yaw0, R_kin)
-        R = self.attitude.R
+            R = self.attitude.R
         # the world picture: turned by the attitude, translated so the stance frame lands on its
         # known position
-        shift = np.asarray(stance_pose, dtype=float)[:3, 3] - R @ anchor.translation
+        shift = stance_pose[:3, 3] - R @ anchor.translation
         world = pin.SE3(R, shift)
         oMf = {f: world * self.data.oMf[i] for f, i in self.frame_ids.items()}
         com = R @ com_root + shift
