@@ -254,8 +254,9 @@ def test_cli_errors_are_one_line(tmp_path, capsys):
 def test_study_ekf_runs_its_four_variants_on_the_engine(client, tmp_path):
     """study ekf: EKF on (variable and fixed pendulum omega), raw with and without step adaptation,
     each over the seeds; the rows (one per run, in OUT) carry the settings the summary reports."""
+    # 2 s: the first single support (from 1.58 s) gives the centre-line figure something to average
     data = studies.ekf_comparison(seeds=(0, 1), client=client, out=tmp_path / "ekf.parquet", progress=False,
-                                  overrides=["duration=1.0"])
+                                  overrides=["duration=2.0"])
     assert list(data["variants"]) == ["ekf", "ekf_fixed_omega", "raw", "raw_fixed_steps"]
     assert all(data[k]["runs"] == 2 and data[k]["fell"] == 0 for k in data["variants"])
     df = pd.read_parquet(tmp_path / "ekf.parquet")
@@ -270,5 +271,5 @@ def test_study_ekf_runs_its_four_variants_on_the_engine(client, tmp_path):
     assert len(table) == 6 and table[-1].split()[:4] == ["raw_fixed_steps", "False", "False", "-"]
     assert table[3].split()[:4] == ["ekf_fixed_omega", "True", "True", "fixed"]
     again = studies.ekf_comparison(seeds=(0, 1), client=client, out=tmp_path / "ekf.parquet", progress=False,
-                                   overrides=["duration=1.0"])
+                                   overrides=["duration=2.0"])
     assert again["reused_rows"] == 8 and again["raw"] == data["raw"]  # nothing run again
