@@ -58,7 +58,7 @@ def test_gains_from_the_model():
     with pytest.raises(ValueError, match="cannot hold"):
         pendulum_gains(74.8, 0.78, 400.0)
     g = robot_gains(load_robot("biped12"))
-    assert g["compliance_ff"] == pytest.approx(1 / g["cop_gain"]) and g["bandwidth"] == pytest.approx(13 * g["omega"])
+    assert g["compliance_ff"] == pytest.approx(1 / g["cop_gain"]) and g["bandwidth"] == pytest.approx(8 * g["omega"])
     assert g["limit"] == pytest.approx(0.75 * 0.11 * 74.8 * 9.81 / 3000.0, rel=0.01)
     sc = load_scenario("flat", ["controller.cop_gain=5.0", "controller.cop_loop.bandwidth=12"])
     fixed = model_gains(sc.controller, 74.8, 0.78, 3000.0, 0.22)

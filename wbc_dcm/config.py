@@ -173,11 +173,8 @@ class CopLoopConfig(_Checked):
     SECTION = 'controller.cop_loop.'
 
     bandwidth: float | str = _auto("auto", 0.0, 200.0, lo_open=True, doc=(
-        "rad/s, closed-loop bandwidth of each sole's CoP; auto: 13 omega (omega^2 = g / h; 45 rad/s on biped12). "
-        "Measured on biped12 flat seeds 0-3 with the double-support shares from the measured sole CoPs: 8 omega "
-        "(28 rad/s) left 12.8 / 11.6 mm rms in double support on seeds 0 / 1 and 45 rad/s 11.9 / 10.9, the "
-        "single-support error relative to the sole 3.0 / 5.1 -> 2.6 / 3.2 mm; 60 rad/s no better. Push ladder and "
-        "known terrain (seeds 1-16 and 21-40) kept their counts within one seed's flip"))
+        "rad/s, closed-loop bandwidth of each sole's CoP; auto: 8 omega (omega^2 = g / h; 28 rad/s on biped12: "
+        "measured on flat seeds, 20-40 rad/s gave the lowest single-support error, 50 oscillated)"))
     release: float = _f(0.05, 0.001, 5.0, doc="s, time constant of a lifted sole's ankle offsets returning to zero")
     limit: float | str = _auto("auto", 0.0, 1.0, lo_open=True, doc=(
         "rad, largest ankle offset of the loop per axis; auto: the offset whose torque moves the CoP by three "

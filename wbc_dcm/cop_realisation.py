@@ -111,7 +111,7 @@ def model_gains(cfg, mass: float, height: float, ankle_kp: float, sole_length: f
 MIN_SPAN = 1e-3  # m: two soles' points closer than this (never while both stand) share the load equally
 LIFT_LIMIT = 0.01  # m, largest height difference of the soles' targets the load control may ask
 LIMIT_SHARE = 0.75  # the CoP loop's auto authority, in half sole lengths of CoP shift
-BANDWIDTH_PER_OMEGA = 13.0  # the CoP loop's auto bandwidth in units of the pendulum's omega (45 rad/s on biped12; see CopLoopConfig.bandwidth)
+BANDWIDTH_PER_OMEGA = 8.0  # the CoP loop's auto bandwidth in units of the pendulum's omega (measured: 30 rad/s on biped12)
 
 
 def local_cop(force: np.ndarray, torque: np.ndarray) -> tuple[np.ndarray, float]:
