@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from wbc_dcm.config import load_scenario
-from wbc_dcm.cop_realisation import CopTracking, FootState, distribute, model_gains, pendulum_gains, sole_cop
+from wbc_dcm.cop_realisation import distribute, model_gains, pendulum_gains, sole_cop
 from wbc_dcm.robot import robot_gains
 from wbc_dcm.gait import Side
 from wbc_dcm.robot import load_robot
@@ -84,25 +84,3 @@ def test_a_sole_cop_from_its_wrench_and_the_split_of_a_command():
                                                            Side.RIGHT: np.array([0.1, -0.07])})
     weighted = shares[Side.LEFT] * targets[Side.LEFT] + shares[Side.RIGHT] * targets[Side.RIGHT]
     assert np.allclose(weighted, [0.05, 0.035]) and 0.5 < shares[Side.LEFT] < 1.0
-
-
-def test_double_support_shares_come_from_where_the_soles_loads_act():
-    """In double support the wanted load shares put the command between the soles' measured CoPs:
-    with both soles' CoPs 30 mm toward the left of their centres and equal loads, a command midway
-    between the centres needs more load on the right sole, so the left sole's target rises."""
-    pose = {Side.LEFT: np.eye(4), Side.RIGHT: np.eye(4)}
-    pose[Side.LEFT][:2, 3], pose[Side.RIGHT][:2, 3] = [0.0, 0.07], [0.0, -0.07]
-    feet = {side: FootState(pose[side], 350.0, pose[side][:2, 3] + [0.0, 0.03], True) for side in Side}
-    loop = CopTracking(1.0, 0.0, {side: np.eye(2) for side in Side}, ankle_kp=3000.0, leg_stiffness=1e5,
-                       bandwidth=30.0, release=0.05, limit=0.05, sole=(0.22, 0.12), margin=0.01, min_load=20.0,
-                       dt=0.005)
-    r = loop.realise(np.zeros(2), np.zeros(2), np.zeros(2), feet)
-    # wanted share of the left sole (0.03 - 0.07 + 0.07) / 0.14 off the measured CoPs: 0.286 of 700 N
-    wanted = (2 * (0.04 / 0.14) - 1) * 700.0
-    assert loop.dz == pytest.approx(-0.005 * 30.0 * wanted / 1e5)
-    assert r.lift[Side.LEFT] > 0 > r.lift[Side.RIGHT]
-    # the soles' own CoP targets stay their centres plus the residual (here none)
-    assert np.allclose(r.cop_targets[Side.LEFT], [0.0, 0.07]) and np.allclose(r.cop_targets[Side.RIGHT], [0.0, -0.07])
-    # points that coincide share the load equally instead of dividing by zero
-    shares, _ = distribute(np.array([0.1, 0.0]), {Side.LEFT: np.zeros(2), Side.RIGHT: np.zeros(2)})
-    assert shares[Side.LEFT] == shares[Side.RIGHT] == 0.5

@@ -28,12 +28,7 @@ integral law ``d_dot = (omega_c f_z / kp) J^-1 e`` then closes the CoP loop at t
 the balance part and to the servos' own response, which an unbounded loop cancels. In double
 support the load shares are controlled too (foot force difference control, Kajita et al. 2010):
 the soles' height targets move apart by ``dz``, ``dz_dot = omega_c (Delta f_wanted - Delta f) / k``
-with ``k`` the legs' vertical stiffness on their servos (:func:`wbc_dcm.robot.leg_stiffness`). The
-wanted shares put the command on the segment between the soles' *measured* CoPs, where their
-loads act: a sole's own CoP follows its target only at the loop's bandwidth and lags it through a
-0.2 s double support (measured on biped12: the old sole's CoP 15-50 mm toward the new one), and
-shares taken from the sole centres then put the total CoP that far off the command. Each sole's
-CoP target stays its centre plus the residual (:func:`distribute`). An unloaded
+with ``k`` the legs' vertical stiffness on their servos (:func:`wbc_dcm.robot.leg_stiffness`). An unloaded
 (swinging) sole's offsets return to zero with the time constant ``controller.cop_loop.release``
 so that it lands flat. The DCM feedback stays in the balance part: this loop only makes the
 measured CoP follow its command.
@@ -108,7 +103,6 @@ def model_gains(cfg, mass: float, height: float, ankle_kp: float, sole_length: f
             "limit": pick(cfg.cop_loop.limit, LIMIT_SHARE * 0.5 * sole_length * mass * GRAVITY / ankle_kp)}
 
 
-MIN_SPAN = 1e-3  # m: two soles' points closer than this (never while both stand) share the load equally
 LIFT_LIMIT = 0.01  # m, largest height difference of the soles' targets the load control may ask
 LIMIT_SHARE = 0.75  # the CoP loop's auto authority, in half sole lengths of CoP shift
 BANDWIDTH_PER_OMEGA = 8.0  # the CoP loop's auto bandwidth in units of the pendulum's omega (measured: 30 rad/s on biped12)
@@ -132,16 +126,14 @@ def sole_cop(pose: np.ndarray, force: np.ndarray, torque: np.ndarray) -> tuple[n
     return pose[:2, 3] + pose[:2, :2] @ local, fn
 
 
-def distribute(target: np.ndarray, points: dict) -> tuple[dict, dict]:
-    """Split a desired CoP ``target`` (2,) between two loaded soles at ``points`` (side -> (2,): their
-    centres, or their measured CoPs): the load share ``alpha`` of the left sole from the target's
-    projection on the segment between the points (clamped to [0, 1]; equal shares when the points
-    are less than ``MIN_SPAN`` apart), and each point offset by the residual, so that
-    ``alpha p_L + (1 - alpha) p_R = target``. Returns (shares, offset points: the CoP targets)."""
-    cl, cr = points[Side.LEFT], points[Side.RIGHT]
+def distribute(target: np.ndarray, centres: dict) -> tuple[dict, dict]:
+    """Split a desired CoP ``target`` (2,) between two loaded soles with centres ``centres`` (side ->
+    (2,)): the load share ``alpha`` of the left sole from the target's projection on the segment
+    between the centres (clamped to [0, 1]), and each sole's CoP target offset from its centre by
+    the residual, so that ``alpha p_L + (1 - alpha) p_R = target``. Returns (shares, CoP targets)."""
+    cl, cr = centres[Side.LEFT], centres[Side.RIGHT]
     d = cl - cr
-    span2 = float(d @ d)
-    alpha = 0.5 if span2 < MIN_SPAN**2 else min(max(float((target - cr) @ d) / span2, 0.0), 1.0)
+    alpha = min(max(float((target - cr) @ d / (d @ d)), 0.0), 1.0)
     residual = target - (alpha * cl + (1 - alpha) * cr)
     return {Side.LEFT: alpha, Side.RIGHT: 1 - alpha}, {Side.LEFT: cl + residual, Side.RIGHT: cr + residual}
 
@@ -194,8 +186,7 @@ class CopTracking(ComOffset):
         ankle offsets toward its CoP target; a swinging sole's offsets decay."""
         loaded = [s for s in Side if feet[s].planned and feet[s].fz > self.min_load]
         if len(loaded) == 2:
-            _, targets = distribute(cop_cmd, {s: feet[s].pose[:2, 3] for s in Side})
-            shares, _ = distribute(cop_cmd, {s: feet[s].cop for s in Side})  # where the loads act
+            shares, targets = distribute(cop_cmd, {s: feet[s].pose[:2, 3] for s in Side})
             # foot force difference control: lower the sole that should carry more (its leg pushes harder)
             total = feet[Side.LEFT].fz + feet[Side.RIGHT].fz
             wanted = (shares[Side.LEFT] - shares[Side.RIGHT]) * total
