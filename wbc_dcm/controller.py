@@ -38,7 +38,7 @@ import pinocchio as pin
 from .balance import BalanceCommand, make_balance
 from .config import Scenario
 from .contacts import ContactSchedule
-from .cop_realisation import ComOffset, CopTracking, FootState, Realised, local_cop, model_gains, sole_cop
+from .cop_realisation import ComOffset, CopTracking, FootState, Realised, local_cop, model_gains, world_cop
 from .dcm_planner import plan_from_gait, replan
 from .ekf import DcmEkf, Estimate, RawEstimator
 from .footsteps import plan_footsteps
@@ -145,6 +145,7 @@ class WalkingController:
         self._estimate: Estimate | None = None
         self._last: ControlReport | None = None
         self._correction = np.eye(4)  # measured trunk -> model trunk (see _trunk_correction)
+        self._flat_half = 0.5 * np.asarray(spec.sole_size, dtype=float) - cfg.estimator.attitude_edge_margin
         self._tables = (-1, None, None, None)  # (gait version, footsteps, touchdowns, adaptations)
 
     def _make_realisation(self):
@@ -189,11 +190,12 @@ class WalkingController:
         decide = self._ticks % self.ticks_per_decision == 0
         self._ticks += 1
         loads = {side: -float(meas.force[side.frame][2]) for side in Side}  # sole normal loads (N)
+        soles = {side: local_cop(meas.force[side.frame], meas.torque[side.frame]) for side in Side}  # (CoP, load)
         if decide:
             self._early_liftoff(t)
         swing = self._swing_at(t)
         self._choose_anchor(swing, loads)
-        anchored = loads[self.anchor] > self.cfg.swing.contact_load * self.weight and self._flat(meas, self.anchor)
+        anchored = loads[self.anchor] > self.cfg.swing.contact_load * self.weight and self._flat(soles[self.anchor][0])
         sensed = self.sensing.process(meas, self.anchor.frame, self.gait.stance_pose(self.anchor), anchored)
         if self.settling is not None:
             self._follow_landing(t, sensed)
@@ -205,7 +207,7 @@ class WalkingController:
         cmd = self.balance.command(t, est, self.plan, self.schedule)
         self.cop_cmd = cmd.cop
         com_ref = self.plan.com(t)[0]
-        realised = self.realisation.realise(com_ref, cmd.cop, cmd.cop_ref, self._feet(meas, sensed, cmd))
+        realised = self.realisation.realise(com_ref, cmd.cop, cmd.cop_ref, self._feet(soles, sensed, cmd))
         com_cmd = self._com_command(realised.com)
         q = self._solve_stack(t, com_cmd, swing, realised.lift, self._trunk_correction(sensed, loads))
         return self._report(est, sensed, cmd, com_ref, com_cmd, self._servo_targets(q, realised), swing)
@@ -226,15 +228,13 @@ class WalkingController:
         elif loads[self.anchor.other] > loads[self.anchor] + self.cfg.anchor_hysteresis * self.weight:
             self.anchor = self.anchor.other
 
-    def _flat(self, meas: Measurement, side: Side) -> bool:
-        """Whether the ``side`` sole's own CoP (sole frame, from its force-torque reading) lies at
-        least ``estimator.attitude_edge_margin`` inside its edges: a sole that may not be tipping."""
-        margin = self.cfg.estimator.attitude_edge_margin
-        if margin <= 0.0:
+    def _flat(self, cop: np.ndarray) -> bool:
+        """Whether a sole's own CoP ``cop`` (2,) (sole frame, from its force-torque reading: nan
+        without load) lies at least ``estimator.attitude_edge_margin`` inside its edges: a sole that
+        may not be tipping."""
+        if self.cfg.estimator.attitude_edge_margin <= 0.0:
             return True
-        cop, _ = local_cop(meas.force[side.frame], meas.torque[side.frame])
-        half = 0.5 * np.asarray(self.spec.sole_size) - margin
-        return bool(np.all(np.abs(cop) <= half))
+        return bool(np.all(np.abs(cop) <= self._flat_half))
 
     def _estimate_state(self, sensed: Processed) -> Estimate:
         z_ground = float(self.gait.stance_pose(self.anchor)[2, 3])
@@ -332,14 +332,15 @@ class WalkingController:
         self.plan = replan(t, xi_now, cops, durations, self.omega, self.gait.t_ds, self.gait.split,
                            t_first=t_first, com=self.plan.com(t)[0])
 
-    def _feet(self, meas: Measurement, sensed: Processed, cmd: BalanceCommand) -> dict[Side, FootState]:
-        """Each sole's pose, load and own CoP as measured, and whether the plan has it in contact now."""
+    def _feet(self, soles: dict, sensed: Processed, cmd: BalanceCommand) -> dict[Side, FootState]:
+        """Each sole's pose, load and own CoP as measured (``soles``: side -> its :func:`local_cop`),
+        and whether the plan has it in contact now."""
         planned = {self.gait.sides[i] for i in cmd.support.feet}
         feet = {}
         for side in Side:
             pose = sensed.feet[side.frame]
-            cop, fz = sole_cop(pose, meas.force[side.frame], meas.torque[side.frame])
-            feet[side] = FootState(pose, fz, cop, side in planned)
+            local, fz = soles[side]
+            feet[side] = FootState(pose, fz, world_cop(pose, local), side in planned)
         return feet
 
     def _servo_targets(self, q: np.ndarray, realised: Realised) -> np.ndarray:

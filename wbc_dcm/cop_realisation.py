@@ -119,11 +119,17 @@ def local_cop(force: np.ndarray, torque: np.ndarray) -> tuple[np.ndarray, float]
     return np.array([torque[1], -torque[0]]) / fn, fn
 
 
+def world_cop(pose: np.ndarray, local: np.ndarray) -> np.ndarray:
+    """A sole-frame CoP (2,) of :func:`local_cop` carried to world x-y on the sole's plane by the
+    sole's pose (4x4); nan stays nan."""
+    return pose[:2, 3] + pose[:2, :2] @ local
+
+
 def sole_cop(pose: np.ndarray, force: np.ndarray, torque: np.ndarray) -> tuple[np.ndarray, float]:
     """CoP (2,) world x-y on the sole's plane and normal load (N) of one sole from its force-torque
-    reading: :func:`local_cop` carried to the world by the sole's pose (nan without load)."""
+    reading: :func:`local_cop` carried to the world by :func:`world_cop` (nan without load)."""
     local, fn = local_cop(force, torque)
-    return pose[:2, 3] + pose[:2, :2] @ local, fn
+    return world_cop(pose, local), fn
 
 
 def distribute(target: np.ndarray, centres: dict) -> tuple[dict, dict]:
