@@ -51,6 +51,24 @@ def test_outward_push_makes_the_step_wider_and_earlier(biped):
     assert t_td < 4.5 - 1e-3  # earlier than the nominal touchdown
 
 
+def test_forward_push_retargets_the_swing_in_flight_and_it_lands_there(biped):
+    """+40 N s forward mid right support: adaptation moves the left swing under way forward, the leg
+    cannot follow the moving target at once, and the foot is held up until it gets there (landing
+    later than planned, measured 3.5 cm from its command; landing with the target's descent put it
+    down 15.5 cm short and the robot fell)."""
+    res = simulate(load_scenario("push", SHORT_PUSH + ["push.force=[4000, 0, 0]"]), biped)
+    s, log = res.summary, res.log
+    assert not s["fell"] and s["error"] is None, (s["fall_reason"], s["error"])
+    adapted = log["adaptations"][log["adaptations"][:, 1] == 3]  # the swing under way at 4.2 s
+    assert len(adapted) and adapted[0, 0] < 4.25
+    planned_end = adapted[0, 2]
+    nominal_x = log["footsteps_nominal"][2 + 3, 1]
+    assert adapted[:, 3].max() - nominal_x > 0.1  # the landing target moved forward by > 10 cm
+    k = np.flatnonzero((log["landing_t"] > 4.2) & (log["landing_t"] < 5.0))[0]
+    assert log["landing_t"][k] > planned_end  # it kept going past the planned touchdown
+    assert np.linalg.norm(log["landing_exec"][k, :2] - log["landing_cmd"][k, :2]) < 0.05
+
+
 def test_adaptation_off_keeps_the_nominal_steps(biped):
     sc = load_scenario("push", SHORT_PUSH + ["push.force=[0, 1500, 0]", "controller.step_adaptation=false"])
     res = simulate(sc, biped)

@@ -50,3 +50,30 @@ def test_landing_target_moves_at_the_retarget_speed():
     while foot.can_descend():
         foot.descend()
     assert foot.target()[2] == pytest.approx(-0.06, abs=0.15 * dt)
+
+
+def test_a_foot_behind_its_target_is_held_up_and_not_landed_on_the_clock():
+    """A retarget the leg cannot follow: in the second half of the swing the measured sole lags its
+    target, so the target's height is raised by lag_lift per metre of lag beyond the tolerance
+    (capped), and the swing reports it lags its landing target; a sole on its target is not."""
+    foot = SwingFoot(0.025, retarget_speed=3.0, late_descent=0.15, late_max=0.06, dt=0.005,
+                     lag_tolerance=0.03, lag_lift=0.4, lag_lift_max=0.06)
+    foot.start(np.zeros(3), np.array([0.3, 0.0, 0.0]))
+    foot.phase = 0.9
+    nominal = swing_position(np.zeros(3), np.array([0.3, 0.0, 0.0]), 0.025, 0.9)
+    foot.measure(nominal)  # on its target
+    np.testing.assert_allclose(foot.target(), nominal, atol=1e-15)
+    assert not foot.lagging  # 3 mm from the landing target
+    foot.measure(nominal - [0.13, 0.0, 0.0])  # 13 cm behind: 0.4 * (0.13 - 0.03) = 4 cm up
+    assert foot.target()[2] == pytest.approx(0.04)
+    assert foot.lagging
+    foot.measure(nominal - [0.5, 0.0, 0.0])  # far behind: capped
+    assert foot.target()[2] == pytest.approx(0.06)
+    foot.phase = 0.3  # rising half: the ordinary profile
+    foot.measure(np.zeros(3))
+    np.testing.assert_allclose(foot.target(), swing_position(np.zeros(3), foot.goal, 0.025, 0.3), atol=1e-15)
+    foot.phase, foot.lag_lift = 0.9, 0.0  # lag_lift 0 holds the apex
+    foot.measure(nominal - [0.13, 0.0, 0.0])
+    assert foot.target()[2] == pytest.approx(0.025)
+    foot.measure(foot.goal)
+    assert not foot.lagging

@@ -138,7 +138,11 @@ class StepConfig(_Checked):
     max_length: float = _f(0.35, 0.0, 1.0, lo_open=True, doc="m, largest forward/backward step")
     min_width: float = _f(0.13, 0.0, 1.0, doc="m, narrowest lateral foot distance (no crossing; > the sole width)")
     max_width: float = _f(0.40, 0.0, 1.5, lo_open=True, doc="m, widest lateral foot distance")
-    dead_band: tuple = _f((0.08, 0.04), 0.0, 1.0, doc="m (forward, lateral) DCM error ignored by adaptation")
+    dead_band: tuple = _f((0.05, 0.04), 0.0, 1.0, doc=(
+        "m (forward, lateral) DCM error ignored by adaptation. Forward 0.05, not the sole's 0.08 CoP slack: "
+        "after a sagittal push the estimated DCM error is about half the true one for 0.2 s (a 30 N s push: "
+        "47-77 mm estimated, 121 mm true), so at 0.08 the swing in flight was never retargeted (biped12 push "
+        "map seed 0, +x 25/25/30 -> 30/35/35 N s, -x 25/25/25 -> 35/35/25); flat walking never reaches 0.035"))
     until_phase: float = _f(0.8, 0.0, 1.0, doc="share of a swing after which it is no longer adapted")
     min_swing_left: float = _f(0.15, 0.0, 1.0, doc="s of swing kept after an adaptation (the foot must get there)")
     inward_late_phase: float = _f(0.3, 0.0, 1.0, doc=(
@@ -164,6 +168,14 @@ class SwingConfig(_Checked):
         "(a retargeted swing landed ~5 cm before where it came to rest)"))
     late_descent: float = _f(0.15, 0.0, 2.0, doc="m/s: known terrain, a swing that found no ground on time keeps descending ...")
     late_max: float = _f(0.06, 0.0, 0.5, doc="m ... at most this far below its target")
+    lag_tolerance: float = _f(0.03, 0.0, 1.0, lo_open=True, doc=(
+        "m, horizontal distance of the measured swing sole behind its target beyond which the foot is held up "
+        "(``lag_lift``) and a swing at its planned end keeps going instead of landing in the air (a retargeted "
+        "swing lagged its target by 15-20 cm and touched down 18 cm short under a +40 N s push)"))
+    lag_lift: float = _f(0.4, 0.0, 10.0, doc=(
+        "m of extra sole height per m of lag beyond ``lag_tolerance`` in the second half of a swing; 0 holds "
+        "the apex height instead"))
+    lag_lift_max: float = _f(0.06, 0.0, 0.5, doc="m, the most ``lag_lift`` raises the swing sole")
 
 
 @dataclass(frozen=True)

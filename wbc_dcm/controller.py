@@ -133,7 +133,8 @@ class WalkingController:
         self.adaptation = (StepAdaptationPolicy(self.omega, cfg.step, plan.t_ds, plan.ds_split, cfg.replan_steps)
                            if adapts else None)
         self.swing_foot = SwingFoot(sc.gait.swing_height, cfg.swing.retarget_speed, cfg.swing.late_descent,
-                                    cfg.swing.late_max, cfg.dt)
+                                    cfg.swing.late_max, cfg.dt, cfg.swing.lag_tolerance, cfg.swing.lag_lift,
+                                    cfg.swing.lag_lift_max)
         self.ticks_per_decision = max(1, round(cfg.dt / cfg.tick))
         self.anchor = Side(sc.gait.first_swing).other  # the sole the kinematics are anchored on
         self.settling: tuple[float, Side, int] | None = None  # (until, side, footstep) of a landing
@@ -277,10 +278,11 @@ class WalkingController:
                 self.adaptation.new_swing()
         else:
             foot.advance(t, swing.t_land)
+        foot.measure(sensed.feet[swing.side.frame][:3, 3])
         contact = loads[swing.side] > self.cfg.swing.contact_load * self.weight
         uneven = self.height_map is not None or self.blind
-        if foot.ended and uneven and not contact and foot.can_descend():
-            foot.descend()  # no ground yet on uneven ground: extend the single support
+        if foot.ended and (uneven or foot.lagging) and not contact and foot.can_descend():
+            foot.descend()  # no ground yet (uneven ground, or a foot behind its target): extend the single support
             gait.shift_events(swing.t_land, t + self.cfg.dt - swing.t_land)
             self._replan(t)
         elif foot.ended or (contact and foot.phase > self.cfg.swing.early_contact_phase

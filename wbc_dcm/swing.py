@@ -1,6 +1,6 @@
 """Swing foot: its trajectory (smooth lift-off and touchdown, apex ``height`` above the straight
 path) and the swing in flight (phase, a landing target that moves smoothly when step adaptation
-retargets it, late descent on rough ground).
+retargets it, late descent on rough ground, a foot held up while it lags its target).
 
 Phase ``s`` in [0, 1]. Horizontal motion and height difference blend by the quintic
 ``sigma(s) = 10 s^3 - 15 s^4 + 6 s^5`` (zero velocity and acceleration at both ends); the lift is
@@ -42,17 +42,27 @@ class SwingFoot:
     target toward the footstep at most ``retarget_speed`` (m/s), and ``target`` is the foot's
     position now. On known rough ground a swing that finds no ground on time keeps descending at
     ``late_descent`` (m/s), at most ``late_max`` (m) below its target (``descend``).
+
+    A fast retarget can outrun the leg: the sole then lags its target and, following the target's
+    descent, lands short. ``measure`` gives the sole's measured position each control period; in
+    the second half of the swing, while it lags its target horizontally by more than
+    ``lag_tolerance`` (m), the target's height is raised to at least ``lag_lift`` (m/m) times the
+    excess lag (at most ``lag_lift_max``; ``lag_lift`` 0: the apex height), and ``lagging`` tells
+    the controller not to land it on the clock.
     """
 
-    def __init__(self, height: float, retarget_speed: float, late_descent: float, late_max: float, dt: float):
+    def __init__(self, height: float, retarget_speed: float, late_descent: float, late_max: float, dt: float,
+                 lag_tolerance: float = np.inf, lag_lift: float = 0.0, lag_lift_max: float = 0.0):
         self.height = height
         self.retarget_speed = retarget_speed
         self.late_descent = late_descent
         self.late_max = late_max
         self.dt = dt
+        self.lag_tolerance, self.lag_lift, self.lag_lift_max = lag_tolerance, lag_lift, lag_lift_max
         self.active = False
         self.phase = 0.0
         self.late = 0.0
+        self.measured: np.ndarray | None = None
 
     def start(self, lift: np.ndarray, goal: np.ndarray, clearance: float = 0.0) -> None:
         """Lift-off from ``lift`` (3,) toward ``goal`` (3,), with ``clearance`` (m) added to the apex."""
@@ -62,6 +72,7 @@ class SwingFoot:
         self.apex = self.height + clearance
         self.phase = 0.0
         self.late = 0.0
+        self.measured = None
 
     def advance(self, t: float, t_land: float) -> float:
         """One control period later: the phase, reaching 1 at ``t_land``."""
@@ -91,8 +102,26 @@ class SwingFoot:
         """No ground yet at the end of the swing: keep lowering the foot one control period more."""
         self.late += self.late_descent * self.dt
 
+    def measure(self, position: np.ndarray) -> None:
+        """The swing sole's measured position (3,), world, this control period."""
+        self.measured = np.asarray(position, dtype=float)
+
+    def _lag(self, point: np.ndarray) -> float:
+        """Horizontal distance (m) of the measured sole from ``point`` (0 before any measurement)."""
+        return 0.0 if self.measured is None else float(np.linalg.norm(point[:2] - self.measured[:2]))
+
+    @property
+    def lagging(self) -> bool:
+        """The measured sole is farther than ``lag_tolerance`` from the landing target."""
+        return self._lag(self.goal) > self.lag_tolerance
+
     def target(self) -> np.ndarray:
         """The foot's position target now (3,), world."""
         p = swing_position(self.lift, self.goal, self.apex, self.phase)
+        excess = self._lag(p) - self.lag_tolerance
+        if self.phase > 0.5 and excess > 0:  # held up while it lags (class docstring)
+            path_z = self.lift[2] + _sigma(self.phase)[0] * (self.goal[2] - self.lift[2])
+            hold = min(self.lag_lift * excess, self.lag_lift_max) if self.lag_lift > 0 else self.apex
+            p[2] = max(p[2], path_z + hold)
         p[2] -= self.late
         return p
