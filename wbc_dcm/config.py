@@ -166,7 +166,9 @@ class SwingConfig(_Checked):
     settle_time: float = _f(0.15, 0.0, 2.0, doc=(
         "s after a touchdown during which the landed sole's position is re-measured "
         "(a retargeted swing landed ~5 cm before where it came to rest)"))
-    late_descent: float = _f(0.15, 0.0, 2.0, doc="m/s: known terrain, a swing that found no ground on time keeps descending ...")
+    late_descent: float = _f(0.15, 0.0, 2.0, doc=(
+        "m/s: uneven ground, or a swing sole lagging its target (``lag_tolerance``): a swing that found no ground "
+        "on time keeps descending ..."))
     late_max: float = _f(0.06, 0.0, 0.5, doc="m ... at most this far below its target")
     lag_tolerance: float = _f(0.03, 0.0, 1.0, lo_open=True, doc=(
         "m, horizontal distance of the measured swing sole behind its target beyond which the foot is held up "
