@@ -214,11 +214,8 @@ class EstimatorConfig(_Checked):
     sigma_acc: float = _f(0.3, 0.0, 100.0, lo_open=True, doc=(
         "m/s^2, IMU acceleration noise as the EKF sees it (the trunk's jolts on stiff servos included): "
         "0.1 let a start-up jolt blow the estimate up; 1.0 noticed pushes too late"))
-    sigma_acc_model: float = _f(1.5, 0.0, 100.0, lo_open=True, doc=(
-        "m/s^2, horizontal acceleration model error (arms, angular momentum, unmodelled forces), process noise. "
-        "It sets how fast the kinematic CoM corrects the velocity: at 0.5, after a -35 N s push the estimated "
-        "DCM stayed 6-7 cm off the true one for 0.12 s and step adaptation fired 0.125 s late (biped12 seed 0); "
-        "1.5 fires it at once, and flat estimation is no worse (seed 0 RMSE 8.1 mm against 8.5)"))
+    sigma_acc_model: float = _f(0.5, 0.0, 100.0, lo_open=True, doc=(
+        "m/s^2, horizontal acceleration model error (arms, angular momentum, unmodelled forces), process noise"))
     sigma_cop_walk: float = _f(0.2, 0.0, 10.0, lo_open=True, doc=(
         "m/sqrt(s), CoP random walk: how fast the realised CoP may leave the command"))
     tau_cop: float = _f(0.02, 0.0, 1.0, lo_open=True, doc="s, time constant of the realised CoP following the command")
