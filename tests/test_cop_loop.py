@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from wbc_dcm.config import load_scenario
-from wbc_dcm.cop_realisation import distribute, model_gains, pendulum_gains, sole_cop
+from wbc_dcm.cop_realisation import distribute, local_cop, model_gains, pendulum_gains, world_cop
 from wbc_dcm.robot import robot_gains
 from wbc_dcm.gait import Side
 from wbc_dcm.robot import load_robot
@@ -63,6 +63,12 @@ def test_gains_from_the_model():
     sc = load_scenario("flat", ["controller.cop_gain=5.0", "controller.cop_loop.bandwidth=12"])
     fixed = model_gains(sc.controller, 74.8, 0.78, 3000.0, 0.22)
     assert fixed["cop_gain"] == 5.0 and fixed["bandwidth"] == 12.0
+
+
+def sole_cop(pose, force, torque):
+    """The controller's path from a sole's force-torque reading to its world CoP and load."""
+    local, fz = local_cop(force, torque)
+    return world_cop(pose, local), fz
 
 
 def test_a_sole_cop_from_its_wrench_and_the_split_of_a_command():

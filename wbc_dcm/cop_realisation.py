@@ -125,13 +125,6 @@ def world_cop(pose: np.ndarray, local: np.ndarray) -> np.ndarray:
     return pose[:2, 3] + pose[:2, :2] @ local
 
 
-def sole_cop(pose: np.ndarray, force: np.ndarray, torque: np.ndarray) -> tuple[np.ndarray, float]:
-    """CoP (2,) world x-y on the sole's plane and normal load (N) of one sole from its force-torque
-    reading: :func:`local_cop` carried to the world by :func:`world_cop` (nan without load)."""
-    local, fn = local_cop(force, torque)
-    return world_cop(pose, local), fn
-
-
 def distribute(target: np.ndarray, centres: dict) -> tuple[dict, dict]:
     """Split a desired CoP ``target`` (2,) between two loaded soles with centres ``centres`` (side ->
     (2,)): the load share ``alpha`` of the left sole from the target's projection on the segment
