@@ -18,14 +18,20 @@ def _sigma(s: float) -> tuple[float, float]:
     return s**3 * (10 - 15 * s + 6 * s**2), 30 * s**2 * (1 - s) ** 2
 
 
+def _bump(s: float) -> tuple[float, float]:
+    """The lift profile 16 s^2 (1 - s)^2 (1 at s = 0.5) and its derivative d/ds."""
+    return 16 * s**2 * (1 - s) ** 2, 32 * s * (1 - s) * (1 - 2 * s)
+
+
 def swing_state(p0, p1, height: float, s: float, duration: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
     """Position (3,) and velocity (3,) (m/s, for a swing of ``duration`` s) at phase ``s`` from
     ``p0`` to ``p1`` (3,)."""
     s = min(max(float(s), 0.0), 1.0)
     p0, p1 = np.asarray(p0, dtype=float), np.asarray(p1, dtype=float)
     sig, dsig = _sigma(s)
-    lift = np.array([0.0, 0.0, 16 * height * s**2 * (1 - s) ** 2])
-    dlift = np.array([0.0, 0.0, 32 * height * s * (1 - s) * (1 - 2 * s)])
+    bump, dbump = _bump(s)
+    lift = np.array([0.0, 0.0, height * bump])
+    dlift = np.array([0.0, 0.0, height * dbump])
     return p0 + sig * (p1 - p0) + lift, (dsig * (p1 - p0) + dlift) / duration
 
 
@@ -120,8 +126,7 @@ class SwingFoot:
         p = swing_position(self.lift, self.goal, self.apex, self.phase)
         excess = self._lag(p) - self.lag_tolerance
         if self.phase > 0.5 and excess > 0:  # held up while it lags (class docstring)
-            path_z = self.lift[2] + _sigma(self.phase)[0] * (self.goal[2] - self.lift[2])
             hold = min(self.lag_lift * excess, self.lag_lift_max) if self.lag_lift > 0 else self.apex
-            p[2] = max(p[2], path_z + hold)
+            p[2] += max(hold - self.apex * _bump(self.phase)[0], 0.0)  # lift above the path at least hold
         p[2] -= self.late
         return p
