@@ -155,6 +155,24 @@ def test_short_terrain_walk_known_heights(biped):
         assert -0.002 < p[2] - z_map < 0.009
 
 
+
+def test_a_swing_down_a_riser_takes_the_com_down_before_it_lands(biped):
+    """Known steps, seed 7: the first riser drops 3.8 cm. The CoM target goes down while the foot
+    swings down to the lower tread (the landing's footstep height, low-passed over ground_tau), not
+    after it has landed: the stance leg cannot reach a step down and ahead from the upper tread's
+    height (with the old rule the stance sole lifted off and the robot fell at 5.4 s)."""
+    res = simulate(load_scenario("steps", ["seed=7", "duration=4.5"]), biped)
+    assert not res.summary["fell"]
+    log = res.log
+    fp = log["footsteps_planned"]
+    down = next(r for r in fp[2:] if r[3] < -0.03)  # the first footstep on the lower tread
+    t_lift = max(r[6] for r in fp if r[0] == down[0] and r[6] < down[5])  # that foot's lift-off
+    i0, i1 = np.searchsorted(log["t"], [t_lift, down[5]])
+    z = log["com_cmd"][:, 2]
+    assert z[i0] == pytest.approx(biped.com_height, abs=2e-3)  # still on the upper tread
+    assert z[i1] < z[i0] - 0.02  # most of the 3.8 cm before the planned touchdown
+
+
 def test_push_map_stops_at_the_first_fall_and_passes_overrides():
     """studies.push_map: the ladder stops at the first rung no seed recovers; ``overrides`` reach
     every run (here a 10x shorter push turns the 200 N s rung into 20 N s, which is recovered).

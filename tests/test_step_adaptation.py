@@ -142,3 +142,47 @@ def test_dead_band():
     # the band is in the stance-foot frame: a 0.07 m error along a 90 deg yawed foot is lateral
     assert outside_band([0.07, 0.0], band, yaw=np.pi / 2)
     assert not outside_band([0.0, 0.07], band, yaw=np.pi / 2)
+
+
+def test_a_landing_kept_on_its_stretch_still_captures_the_dcm():
+    """fwd_bounds (a tread the landing must stay on): a forward push that would land past the
+    stretch's end lands at its end instead, and the step's timing and offset change so that the
+    DCM still ends the step at u + b (the QP's equality)."""
+    sa = adapter()
+    xi = nominal_dcm() + [0.04, 0.0]
+    free = solve(sa, xi)
+    assert free.u[0] > 0.13
+    kept = solve(sa, xi, fwd_bounds=(0.0, 0.12))
+    assert kept.u[0] == pytest.approx(0.12, abs=1e-6)
+    tau = np.exp(OMEGA * kept.T_remaining)
+    np.testing.assert_allclose(kept.u + kept.b, (xi - STANCE) * tau + STANCE, atol=1e-6)
+    assert kept.T_remaining < free.T_remaining - 1e-3  # held short, it steps sooner
+    with pytest.raises(SolverError, match="outside the step box"):
+        solve(sa, xi, fwd_bounds=(0.5, 0.6))  # beyond max_length: no landing there
+
+
+def test_foothold_stretch_is_the_nearest_free_run_preferring_clearance():
+    """foothold_stretch: the run of free places nearest to the point, along the heading; places
+    with the clearance if any lie within the search, else any free place; None if none is."""
+    from wbc_dcm.footsteps import FOOTHOLD_CLEARANCE
+    from wbc_dcm.step_adaptation import foothold_stretch
+
+    def across(x, c):  # a riser band at x in (0.30, 0.40), kept c away from
+        return 0.30 - c < x < 0.40 + c
+
+    def foothold(x, y, yaw, c):
+        return not across(x, c)
+
+    lo, hi = foothold_stretch(foothold, [0.33, -0.07], 0.0)
+    assert hi == pytest.approx(0.30 - FOOTHOLD_CLEARANCE, abs=0.011) and lo == pytest.approx(0.21, abs=1e-9)
+    lo, hi = foothold_stretch(foothold, [0.38, -0.07], 0.0)  # nearer the far side
+    assert lo == pytest.approx(0.40 + FOOTHOLD_CLEARANCE, abs=0.011) and hi == pytest.approx(0.50, abs=1e-9)
+    # turned by 90 degrees the walk runs along y: the same band across x is then everywhere or nowhere
+    assert foothold_stretch(foothold, [0.35, 0.0], np.pi / 2) is None
+    lo, hi = foothold_stretch(foothold, [0.20, 0.0], np.pi / 2)
+    assert lo == pytest.approx(-0.12, abs=1e-9) and hi == pytest.approx(0.12, abs=1e-9)
+    # no place with the clearance within the search, a free one without it
+    narrow = lambda x, y, yaw, c: not (0.30 - 3 * c < x < 0.40 + 3 * c or 0.45 - c < x < 0.50 + c)  # noqa: E731
+    lo, hi = foothold_stretch(narrow, [0.35, 0.0], 0.0, search=0.08)
+    assert narrow(lo, 0.0, 0.0, 0.0) and narrow(hi, 0.0, 0.0, 0.0) and hi - lo >= 0.02 - 1e-9
+    assert not narrow(lo, 0.0, 0.0, FOOTHOLD_CLEARANCE)

@@ -156,18 +156,55 @@ def test_step_edges_are_risers_not_slopes():
         assert not any(rough.edge_under(x, y, 0.0, 0.22, 0.12) for x in xs for y in (-0.07, 0.07))
 
 
-def test_known_steps_plan_keeps_every_sole_off_the_risers():
-    """On the steps kind the planned landings move (along the walk, nearest first) so that no sole
-    stands across a riser; the same plan without the map has soles across them."""
-    from wbc_dcm.footsteps import plan_footsteps
+def test_known_steps_plan_keeps_every_sole_off_the_risers(monkeypatch):
+    """On the steps kind the planned landings move along the walk (at most FOOTHOLD_SEARCH) so that
+    no sole stands across a riser, and fewer stand within FOOTHOLD_CLEARANCE of one than if nearness
+    cost nothing; the same plan without the map has soles across risers."""
+    import wbc_dcm.footsteps as fs
 
     sc = load_scenario("steps", ["seed=21"])
     ter = make_terrain(sc.terrain, sc.seed)
-    free = lambda x, y, yaw: not ter.edge_under(x, y, yaw, 0.22, 0.12)  # noqa: E731
-    plain = plan_footsteps(sc.gait, sole_size=(0.22, 0.12))
-    placed = plan_footsteps(sc.gait, sole_size=(0.22, 0.12), foothold=free)
-    across = [f for f in plain.footsteps if not free(f.position[0], f.position[1], f.yaw)]
+    free = fs.sole_foothold(ter, (0.22, 0.12))
+
+    def near(plan):
+        return sum(not free(f.position[0], f.position[1], f.yaw, fs.FOOTHOLD_CLEARANCE) for f in plan.footsteps)
+
+    plain = fs.plan_footsteps(sc.gait, sole_size=(0.22, 0.12))
+    placed = fs.plan_footsteps(sc.gait, sole_size=(0.22, 0.12), foothold=free)
+    across = [f for f in plain.footsteps if not free(f.position[0], f.position[1], f.yaw, 0.0)]
     assert len(across) >= 3
-    assert all(free(f.position[0], f.position[1], f.yaw) for f in placed.footsteps)
+    assert all(free(f.position[0], f.position[1], f.yaw, 0.0) for f in placed.footsteps)
     moved = [abs(a.position[0] - b.position[0]) for a, b in zip(plain.footsteps, placed.footsteps)]
-    assert 0.0 < max(moved) <= 0.12 + 1e-9 and sum(m > 0 for m in moved) == len(across)
+    assert 0.0 < max(moved) <= fs.FOOTHOLD_SEARCH + 1e-9
+    monkeypatch.setattr(fs, "FOOTHOLD_COST_NEAR", 0.0)
+    careless = fs.plan_footsteps(sc.gait, sole_size=(0.22, 0.12), foothold=free)
+    assert near(placed) < near(careless)
+
+
+def test_footholds_are_the_best_sequence_not_each_nearest():
+    """choose_footholds returns the cheapest sequence of shifts (checked against every sequence of a
+    small case): a landing that must move takes the steps around it along, so no step doubles."""
+    import itertools
+
+    from wbc_dcm.footsteps import FOOTHOLD_COST_SHIFT, FOOTHOLD_SHIFTS, choose_footholds
+
+    nominal = np.array([0.0, 0.1, 0.2, 0.3, 0.4])
+    banned = (0.12, 0.27)  # no landing may stand with its centre in here
+
+    def cost(k, d):
+        return 1.0 if banned[0] < nominal[k] + d < banned[1] else 0.0
+
+    def total(shifts):
+        x, xn = np.concatenate([[0.0], nominal[1:] + shifts]), nominal
+        return (np.sum((np.diff(x) - np.diff(xn)) ** 2) + FOOTHOLD_COST_SHIFT * np.sum(np.square(shifts))
+                + sum(cost(k + 1, d) for k, d in enumerate(shifts)))
+
+    got = choose_footholds(nominal, cost)
+    d = np.array(FOOTHOLD_SHIFTS)
+    sub = d[np.abs(d) <= 0.08 + 1e-9]  # every sequence of a smaller set: the optimum lies in it
+    best = min(total(np.array(c)) for c in itertools.product(sub, repeat=4))
+    assert total(got) == pytest.approx(best, abs=1e-12)
+    x = nominal[1:] + got
+    assert not any(banned[0] < v < banned[1] for v in x)
+    assert np.count_nonzero(got) >= 3  # the neighbours moved too, not only the two banned landings
+    assert np.max(np.diff(np.concatenate([[0.0], x]))) < 0.2

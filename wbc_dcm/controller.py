@@ -41,7 +41,7 @@ from .contacts import ContactSchedule
 from .cop_realisation import ComOffset, CopTracking, FootState, Realised, local_cop, model_gains, world_cop
 from .dcm_planner import plan_from_gait, replan
 from .ekf import DcmEkf, Estimate, RawEstimator
-from .footsteps import plan_footsteps
+from .footsteps import plan_footsteps, sole_foothold
 from .gait import GaitState, HeightMap, Side, Swing
 from .lipm import GRAVITY, omega as lipm_omega
 from .robot import KINDS, RobotSpec, ankle_axes, build_placo, leg_stiffness
@@ -104,9 +104,9 @@ class WalkingController:
         self.z_c = sc.gait.com_height if sc.gait.com_height > 0 else spec.com_height
         self.omega = lipm_omega(self.z_c)
         self.height_map = height_map if sc.terrain.known else None
+        foothold = None if self.height_map is None else sole_foothold(self.height_map, spec.sole_size)
         plan = plan_footsteps(sc.gait, sole_size=spec.sole_size,
-                              height=None if self.height_map is None else self._ground_height,
-                              foothold=None if self.height_map is None else self._foothold)
+                              height=None if self.height_map is None else self._ground_height, foothold=foothold)
         # blind on uneven ground: footstep heights and tilts come from the landings, and a swing that
         # finds no ground on time keeps descending, as on known terrain
         self.blind = sc.terrain.kind != "flat" and not sc.terrain.known
@@ -130,7 +130,8 @@ class WalkingController:
         self.realisation = self._make_realisation()
         # the paper's ZMP baseline walks its footsteps as planned: no step adaptation (nor early lift-off)
         adapts = cfg.step_adaptation and cfg.mpc.kind != "zmp_fixed"
-        self.adaptation = (StepAdaptationPolicy(self.omega, cfg.step, plan.t_ds, plan.ds_split, cfg.replan_steps)
+        self.adaptation = (StepAdaptationPolicy(self.omega, cfg.step, plan.t_ds, plan.ds_split, cfg.replan_steps,
+                                                foothold=None if self.height_map is None else foothold)
                            if adapts else None)
         self.swing_foot = SwingFoot(sc.gait.swing_height, cfg.swing.retarget_speed, cfg.swing.late_descent,
                                     cfg.swing.late_max, cfg.dt, cfg.swing.lag_tolerance, cfg.swing.lag_lift,
@@ -209,7 +210,7 @@ class WalkingController:
         self.cop_cmd = cmd.cop
         com_ref = self.plan.com(t)[0]
         realised = self.realisation.realise(com_ref, cmd.cop, cmd.cop_ref, self._feet(soles, sensed, cmd))
-        com_cmd = self._com_command(realised.com)
+        com_cmd = self._com_command(realised.com, swing)
         q = self._solve_stack(t, com_cmd, swing, realised.lift, self._trunk_correction(sensed, loads))
         return self._report(est, sensed, cmd, com_ref, com_cmd, self._servo_targets(q, realised), swing)
 
@@ -352,11 +353,17 @@ class WalkingController:
             ctrl[idx] += realised.ankle[side]
         return ctrl
 
-    def _com_command(self, com_xy: np.ndarray) -> np.ndarray:
+    def _com_command(self, com_xy: np.ndarray, swing: Swing | None) -> np.ndarray:
         """The task stack's CoM target: the CoP realisation's x-y at the LIPM height above the
-        low-passed support height (``controller.ground_tau``)."""
+        low-passed support height (``controller.ground_tau``). The support height is the mean of
+        the two soles' footsteps; during a swing down to a lower footstep, that footstep's height, so
+        the CoM goes down while the foot does: the stance leg cannot lower the swing foot a step
+        down and a step ahead from the height of the tread it stands on (known steps, 2.4-4 cm down:
+        the swing hung above its tread and the stance sole lifted off)."""
         g = self.gait
         support = 0.5 * (g.positions[g.current[Side.LEFT], 2] + g.positions[g.current[Side.RIGHT], 2])
+        if swing is not None:
+            support = min(support, float(g.positions[swing.dst, 2]))
         self.ground += (support - self.ground) * min(1.0, self.cfg.dt / self.cfg.ground_tau)
         return np.array([com_xy[0], com_xy[1], self.ground + self.z_c])
 
@@ -405,10 +412,6 @@ class WalkingController:
 
     def _ground_height(self, x: float, y: float) -> float:
         return float(self.height_map.height_at(x, y))
-
-    def _foothold(self, x: float, y: float, yaw: float) -> bool:
-        """A sole may stand at ``x, y`` (known terrain) unless a step edge lies under it."""
-        return not self.height_map.edge_under(x, y, yaw, *self.spec.sole_size)
 
     # -- reports ------------------------------------------------------------------------------
     def _gait_tables(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

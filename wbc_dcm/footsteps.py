@@ -105,8 +105,67 @@ def stance_cop(position, yaw: float, side: str, inset: float) -> np.ndarray:
 
 
 FOOTHOLD_SEARCH = 0.12  # m: how far a landing may move along the walk to keep its sole off a step edge
-# the shifts tried, nearest first, forward before backward (0.01 m apart)
-FOOTHOLD_SHIFTS = sorted((0.01 * i for i in range(-12, 13)), key=lambda d: (abs(d), -d))
+# the shifts tried (0.01 m apart)
+FOOTHOLD_SHIFTS = tuple(0.01 * i for i in range(-12, 13))
+# m: the clearance a landing should keep between its sole and a step edge, fore and aft. A sole
+# lands up to 1.5-2 cm from its target (measured, steps seed 21: 1.4 cm forward), and a toe that
+# lands on the next tread's rim tilts the sole (steps seed 21 fell after such a landing).
+FOOTHOLD_CLEARANCE = 0.03
+# The footholds are chosen together (see choose_footholds): each cost is in m^2, a squared
+# deviation of a step's length from its nominal one. A sole across an edge costs as much as a step
+# 1 m off; a sole nearer an edge than FOOTHOLD_CLEARANCE as one 0.2 m off, so the plan keeps the
+# clearance unless that needs a step 0.2 m longer (measured, steps seeds 1-20: 6 of 20 walked at
+# 0.07 m, 10 at 0.14, 11 at 0.2 and beyond, where no plan changes any more; 3 on the former
+# build); each metre a landing moves off its nominal place costs a tenth of one of step.
+FOOTHOLD_COST_EDGE = 1.0
+FOOTHOLD_COST_NEAR = 0.2 ** 2
+FOOTHOLD_COST_SHIFT = 0.1
+
+
+def sole_foothold(height_map, sole_size: tuple[float, float]) -> Callable[[float, float, float, float], bool]:
+    """The ``foothold(x, y, yaw, clearance)`` of :func:`plan_footsteps` on a known height map (the
+    controller's ``HeightMap``): whether a sole centred at ``x, y``, turned by ``yaw`` and grown by
+    ``clearance`` (m) fore and aft, has no step edge under it. Edges that drop away count as much as
+    rising ones: a sole whose toe landed at a drop's rim tipped over it (steps seed 1: the true CoP
+    stuck at the rim, the robot fell back; seeds 1-20 walked 10 with both kinds kept at a
+    distance, 8 with rising rims only)."""
+    length, width = sole_size
+
+    def foothold(x: float, y: float, yaw: float, clearance: float) -> bool:
+        return not height_map.edge_under(x, y, yaw, length + 2.0 * clearance, width)
+
+    return foothold
+
+
+def choose_footholds(nominal: np.ndarray, cost: Callable[[int, float], float]) -> np.ndarray:
+    """Shifts ``d_k`` (m, along the walk) of the landings ``k = 1 .. n`` at ``nominal[k]`` (m along
+    the walk, ``nominal[0]`` the start stance, which does not move), chosen together by dynamic
+    programming over ``FOOTHOLD_SHIFTS``. They minimise
+
+        sum_k (x_k - x_{k-1} - (nominal_k - nominal_{k-1}))^2 + FOOTHOLD_COST_SHIFT d_k^2 + cost(k, d_k)
+
+    with ``x_k = nominal_k + d_k``: the landings alternate feet, so ``x_k - x_{k-1}`` is step ``k``'s
+    length, and a tread too short for one nominal step spreads its shift over the steps around it
+    instead of making one step 0.2 m long. ``cost(k, d)`` is the foothold's own cost (m^2)."""
+    d = np.asarray(FOOTHOLD_SHIFTS)
+    n = len(nominal) - 1
+    total = np.zeros(1)  # best cost of landings 1 .. k ending at each shift of landing k
+    prev_d = np.zeros(1)  # the start stance does not move
+    back = []
+    for k in range(1, n + 1):
+        own = np.array([cost(k, dk) for dk in d]) + FOOTHOLD_COST_SHIFT * d ** 2
+        step = (d[:, None] - prev_d[None, :]) ** 2  # (this shift, previous shift): the step's change
+        options = total[None, :] + step
+        best = np.argmin(options, axis=1)
+        back.append(best)
+        total = options[np.arange(len(d)), best] + own
+        prev_d = d
+    shifts = np.zeros(n)
+    j = int(np.argmin(total))
+    for k in range(n, 0, -1):
+        shifts[k - 1] = d[j]
+        j = int(back[k - 1][j])
+    return shifts
 
 
 def plan_footsteps(
@@ -120,9 +179,11 @@ def plan_footsteps(
     """Plan ``gait.n_steps`` straight steps along ``gait.direction`` from a stance centred at ``start``.
 
     ``height(x, y)``, if given, sets each footstep's z (known terrain); otherwise z = 0.
-    ``foothold(x, y, yaw)``, if given, says whether a sole may stand there (known terrain: not
-    across a step edge); a landing where it may not moves along the walking direction to the
-    nearest place where it may, within ``FOOTHOLD_SEARCH`` (nearest first, forward on a tie).
+    ``foothold(x, y, yaw, clearance)``, if given, says whether a sole grown by ``clearance`` (m) fore
+    and aft may stand there (known terrain: not across a step edge); the landings then move along
+    the walking direction, by at most ``FOOTHOLD_SEARCH``, to places chosen together
+    (:func:`choose_footholds`): off the edges, ``FOOTHOLD_CLEARANCE`` from them where a tread allows,
+    with step lengths as even as the treads let them be.
     """
     n = gait.n_steps
     if n < 1:
@@ -142,16 +203,19 @@ def plan_footsteps(
         xy = start + x_fwd * fwd + sign * hw * lat
         return np.array([xy[0], xy[1], float(z(xy[0], xy[1]))])
 
-    def landing(x_fwd: float, sign: float) -> np.ndarray:
-        if foothold is not None:
-            for d in FOOTHOLD_SHIFTS:
-                xy = start + (x_fwd + d) * fwd + sign * hw * lat
-                if foothold(xy[0], xy[1], gait.direction):
-                    return pos(x_fwd + d, sign)
-        return pos(x_fwd, sign)
-
     sign = {"left": 1.0, "right": -1.0}
     other = {"left": "right", "right": "left"}
+    sides = [gait.first_swing if k % 2 else other[gait.first_swing] for k in range(1, n + 1)]
+    nominal = np.array([0.0] + [k * gait.step_length if k < n else (n - 1) * gait.step_length for k in range(1, n + 1)])
+    shifts = np.zeros(n)
+    if foothold is not None:
+        def cost(k: int, d: float) -> float:
+            xy = start + (nominal[k] + d) * fwd + sign[sides[k - 1]] * hw * lat
+            if foothold(xy[0], xy[1], gait.direction, FOOTHOLD_CLEARANCE):
+                return 0.0
+            return FOOTHOLD_COST_NEAR if foothold(xy[0], xy[1], gait.direction, 0.0) else FOOTHOLD_COST_EDGE
+        shifts = choose_footholds(nominal, cost)
+
     t_bound = t_start + gait.initial_double_support + T * np.arange(n + 1)  # b_0 .. b_n
     lift = t_bound[:-1] + (1 - a) * t_ds
     land = t_bound[1:] - a * t_ds
@@ -168,11 +232,11 @@ def plan_footsteps(
     for k in range(1, n + 1):
         stance = current[other[side]]
         stance_cops.append(stance_cop(contacts[stance]["position"], gait.direction, other[side], gait.cop_inset))
-        x_land = k * gait.step_length if k < n else (n - 1) * gait.step_length
+        x_land = nominal[k] + shifts[k - 1]
         src = current[side]
         contacts[src]["t_end"] = float(lift[k - 1])
         contacts.append(
-            dict(side=side, position=landing(x_land, sign[side]), yaw=gait.direction, t_start=float(land[k - 1]), t_end=math.inf)
+            dict(side=side, position=pos(x_land, sign[side]), yaw=gait.direction, t_start=float(land[k - 1]), t_end=math.inf)
         )
         dst = len(contacts) - 1
         swings.append(Swing(k, side, src, dst, stance, float(lift[k - 1]), float(land[k - 1])))

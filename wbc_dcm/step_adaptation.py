@@ -37,12 +37,14 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Callable
 
 import numpy as np
 from proxsuite import proxqp
 
 from .config import StepConfig
 from .errors import ConfigError, SolverError
+from .footsteps import FOOTHOLD_CLEARANCE, FOOTHOLD_SEARCH
 
 _INF = 1e20
 
@@ -156,6 +158,7 @@ class StepAdapter:
         T_nom_remaining: float,
         b_nom,
         stance_foot=None,
+        fwd_bounds: tuple[float, float] | None = None,
     ) -> StepAdaptation:
         """Adapt the next step.
 
@@ -169,6 +172,8 @@ class StepAdapter:
             T_nom_remaining: nominal remaining time of the step [s].
             b_nom: (2,) nominal end-of-step DCM offset xi_eos_nom - u_nom [m].
             stance_foot: (2,) stance foot position the step box is relative to (default: stance_cop).
+            fwd_bounds: optional (lo, hi) [m] on e_fwd . u (world frame), intersected with the step
+                box: the stretch of ground along the walk the landing must stay on (a tread).
         Raises SolverError on non-finite inputs, an infeasible QP or a failed solve.
         """
         if side not in ("left", "right"):
@@ -197,6 +202,10 @@ class StepAdapter:
         lat_lo, lat_hi = (self.min_width, self.max_width) if sgn > 0 else (-self.max_width, -self.min_width)
         l = np.array([fwd @ f - self.max_back, lat @ f + lat_lo, tau_lo, -_INF, -_INF])
         u = np.array([fwd @ f + self.max_length, lat @ f + lat_hi, tau_hi, _INF, _INF])
+        if fwd_bounds is not None:
+            l[0], u[0] = max(l[0], fwd_bounds[0]), min(u[0], fwd_bounds[1])
+            if l[0] > u[0]:
+                raise SolverError(f"step adaptation: the landing's stretch {fwd_bounds} lies outside the step box")
         if self.b_max is not None:
             l[3:] = -self.b_max
             u[3:] = self.b_max
@@ -232,6 +241,29 @@ class StepAdapter:
         return StepAdaptation(u=x[:2].copy(), T_remaining=T_rem, b=x[3:].copy(), changed=changed)
 
 
+def foothold_stretch(foothold: Callable[[float, float, float, float], bool], point, yaw: float,
+                     search: float = FOOTHOLD_SEARCH, spacing: float = 0.01) -> tuple[float, float] | None:
+    """The stretch ``(lo, hi)`` of ``e_fwd . u`` (m, world frame) nearest to ``point`` (2,) along the
+    heading ``yaw`` where ``foothold(x, y, yaw, clearance)`` lets a sole stand: one with
+    ``FOOTHOLD_CLEARANCE`` from higher rims if there is one within ``search``, else any free one;
+    None if no place within ``search`` is free. Sampled every ``spacing``."""
+    fwd, _ = _frame(yaw)
+    point = np.asarray(point, dtype=float)
+    offsets = spacing * np.arange(-round(search / spacing), round(search / spacing) + 1)
+    for clearance in (FOOTHOLD_CLEARANCE, 0.0):
+        ok = np.array([foothold(*(point + d * fwd), yaw, clearance) for d in offsets])
+        if ok.any():
+            i = int(np.flatnonzero(ok)[np.argmin(np.abs(offsets[ok]))])
+            lo = hi = i
+            while lo > 0 and ok[lo - 1]:
+                lo -= 1
+            while hi < len(ok) - 1 and ok[hi + 1]:
+                hi += 1
+            base = float(fwd @ point)
+            return base + float(offsets[lo]), base + float(offsets[hi])
+    return None
+
+
 class StepAdaptationPolicy:
     """When and how the swing under way is adapted (``controller.step``), around :class:`StepAdapter`.
 
@@ -246,8 +278,10 @@ class StepAdaptationPolicy:
     3/3 seeds). QP failures leave the step as planned and are counted in ``failures``.
     """
 
-    def __init__(self, omega: float, cfg: StepConfig, t_ds: float, ds_split: float, replan_steps: int):
+    def __init__(self, omega: float, cfg: StepConfig, t_ds: float, ds_split: float, replan_steps: int,
+                 foothold: Callable[[float, float, float, float], bool] | None = None):
         self.omega = omega
+        self.foothold = foothold  # known steps: where a sole may land (footsteps.sole_foothold)
         self.cfg = cfg
         self.replan_steps = replan_steps
         self.qp = StepAdapter(omega, cfg.min_duration + t_ds, cfg.max_duration + t_ds, cfg.max_length, cfg.min_width,
@@ -289,4 +323,15 @@ class StepAdaptationPolicy:
             return None
         if not res.changed:
             return None
+        if self.foothold is not None and not self.foothold(res.u[0], res.u[1], yaw, 0.0):
+            # the landing would stand across a step edge: solve again on the tread nearest to it
+            stretch = foothold_stretch(self.foothold, res.u, yaw)
+            if stretch is None:
+                return None
+            try:
+                res = self.qp.solve(t - t_start, xi, cops[0], yaw, swing.side.value, u_nom, step_end - t, b_nom,
+                                    stance_foot=gait.positions[swing.stance, :2], fwd_bounds=stretch)
+            except SolverError as e:
+                self.failures.append((t, str(e)))
+                return None
         return res.u, t + res.T_remaining
