@@ -161,7 +161,8 @@ def test_a_swing_down_a_riser_takes_the_com_down_before_it_lands(biped):
     swings down to the lower tread (the landing's footstep height, low-passed over ground_tau), not
     after it has landed: the stance leg cannot reach a step down and ahead from the upper tread's
     height (with the old rule the stance sole lifted off and the robot fell at 5.4 s)."""
-    res = simulate(load_scenario("steps", ["seed=7", "duration=4.5"]), biped)
+    res = simulate(load_scenario("steps", ["seed=7", "duration=4.5", "gait.step_duration=0.8",
+                                           "gait.double_support_ratio=0.25"]), biped)  # the paper's timing
     assert not res.summary["fell"]
     log = res.log
     fp = log["footsteps_planned"]
