@@ -356,13 +356,15 @@ class WalkingController:
     def _com_command(self, com_xy: np.ndarray, swing: Swing | None) -> np.ndarray:
         """The task stack's CoM target: the CoP realisation's x-y at the LIPM height above the
         low-passed support height (``controller.ground_tau``). The support height is the mean of
-        the two soles' footsteps; during a swing down to a lower footstep, that footstep's height, so
-        the CoM goes down while the foot does: the stance leg cannot lower the swing foot a step
-        down and a step ahead from the height of the tread it stands on (known steps, 2.4-4 cm down:
-        the swing hung above its tread and the stance sole lifted off)."""
+        the two soles' footsteps; on known ground, during a swing down to a lower footstep, that
+        footstep's height, so the CoM goes down while the foot does: the stance leg cannot lower the
+        swing foot a step down and a step ahead from the height of the tread it stands on (known
+        steps, 2.4-4 cm down: the swing hung above its tread and the stance sole lifted off). Blind,
+        the landing's height is a guess until it lands (blind seeds 21-30: 0 of 10 with the rule, 1
+        of 10 without)."""
         g = self.gait
         support = 0.5 * (g.positions[g.current[Side.LEFT], 2] + g.positions[g.current[Side.RIGHT], 2])
-        if swing is not None:
+        if swing is not None and self.height_map is not None:
             support = min(support, float(g.positions[swing.dst, 2]))
         self.ground += (support - self.ground) * min(1.0, self.cfg.dt / self.cfg.ground_tau)
         return np.array([com_xy[0], com_xy[1], self.ground + self.z_c])
