@@ -208,3 +208,32 @@ def test_footholds_are_the_best_sequence_not_each_nearest():
     assert not any(banned[0] < v < banned[1] for v in x)
     assert np.count_nonzero(got) >= 3  # the neighbours moved too, not only the two banned landings
     assert np.max(np.diff(np.concatenate([[0.0], x]))) < 0.2
+
+
+def test_a_landing_off_its_aim_does_not_carry_later_footsteps_onto_a_riser():
+    """GaitState.move_footsteps on a map with risers: a later footstep moves with a landing's error
+    unless that would stand it nearer a riser than it stands now, then it keeps its place; the
+    same shift on ground without edges moves every later footstep."""
+    from wbc_dcm.footsteps import FOOTHOLD_CLEARANCE, plan_footsteps, sole_foothold
+    from wbc_dcm.gait import GaitState
+
+    sc = load_scenario("steps", ["seed=21"])
+    ter = make_terrain(sc.terrain, sc.seed)
+    free = sole_foothold(ter, (0.22, 0.12))
+    plan = plan_footsteps(sc.gait, sole_size=(0.22, 0.12), foothold=free)
+    gait = GaitState(plan, (0.22, 0.12), ter)
+    before = gait.positions.copy()
+    gait.move_footsteps(4, np.array([0.04, 0.0]))  # footstep 4 landed 4 cm beyond its aim
+    moved = np.abs(gait.positions[:, 0] - before[:, 0]) > 1e-9
+    assert moved[4] and not moved[:4].any()
+    kept = [j for j in range(5, len(before)) if not moved[j]]
+    assert kept and any(moved[5:])  # some follow the landing, some keep their tread
+    for j in kept:  # each kept one would have stood nearer a riser
+        x, y = before[j, 0], before[j, 1]
+        grade = lambda x: free(x, y, 0.0, FOOTHOLD_CLEARANCE) + free(x, y, 0.0, 0.0)  # noqa: E731
+        assert grade(x + 0.04) < grade(x)
+    flat = GaitState(plan_footsteps(sc.gait, sole_size=(0.22, 0.12)), (0.22, 0.12),
+                     Terrain(np.zeros((50, 180)), 0.02, (-0.6, -0.5)))
+    b = flat.positions.copy()
+    flat.move_footsteps(4, np.array([0.04, 0.0]))
+    assert np.allclose(flat.positions[4:, 0] - b[4:, 0], 0.04)

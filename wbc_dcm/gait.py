@@ -24,7 +24,7 @@ from typing import Protocol
 
 import numpy as np
 
-from .footsteps import GaitPlan, stance_cop
+from .footsteps import FOOTHOLD_CLEARANCE, GaitPlan, sole_foothold, stance_cop
 
 
 class Side(str, Enum):
@@ -226,11 +226,29 @@ class GaitState:
             self.positions[i, 2] = z
             self.tilts[i] = tilt_rotation(n)
 
+    def _foothold_grade(self, xy: np.ndarray, yaw: float) -> int:
+        """2: a sole at ``xy`` keeps ``FOOTHOLD_CLEARANCE`` from every step edge of the map; 1: it
+        stands across none; 0: it stands across one (see :func:`~wbc_dcm.footsteps.sole_foothold`)."""
+        free = sole_foothold(self.height_map, self.sole_size)
+        if free(xy[0], xy[1], yaw, FOOTHOLD_CLEARANCE):
+            return 2
+        return 1 if free(xy[0], xy[1], yaw, 0.0) else 0
+
     def move_footsteps(self, first: int, delta_xy: np.ndarray) -> None:
         """Shift footstep ``first`` and every later one by ``delta_xy`` (m) on the ground, heights
         and tilts from the map (a landing's kinematic height drifts by millimetres a step and would
-        tilt the whole plan)."""
-        self.positions[first:, :2] += delta_xy
+        tilt the whole plan). On a map with step edges a later footstep stays where the plan put it
+        if the shift would stand it nearer an edge (:meth:`_foothold_grade`): its place was chosen
+        on the map, and a landing 2 cm off its aim moved the next one onto a riser (steps seed 24)."""
+        delta_xy = np.asarray(delta_xy, dtype=float)
+        later = self.positions[first + 1:, :2]
+        keep = np.zeros(len(later), bool)
+        if self.height_map is not None and np.any(delta_xy):
+            for j, p in enumerate(later):
+                yaw = float(self.yaws[first + 1 + j])
+                keep[j] = self._foothold_grade(p + delta_xy, yaw) < self._foothold_grade(p, yaw)
+        self.positions[first, :2] += delta_xy
+        later[~keep] += delta_xy
         self.fit_ground(first)
         self._changed(timing=False)
 
