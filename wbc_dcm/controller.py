@@ -131,7 +131,7 @@ class WalkingController:
         # the paper's ZMP baseline walks its footsteps as planned: no step adaptation (nor early lift-off)
         adapts = cfg.step_adaptation and cfg.mpc.kind != "zmp_fixed"
         self.adaptation = (StepAdaptationPolicy(self.omega, cfg.step, plan.t_ds, plan.ds_split, cfg.replan_steps,
-                                                foothold=None if self.height_map is None else foothold)
+                                                foothold=foothold)
                            if adapts else None)
         self.swing_foot = SwingFoot(sc.gait.swing_height, cfg.swing.retarget_speed, cfg.swing.late_descent,
                                     cfg.swing.late_max, cfg.dt, cfg.swing.lag_tolerance, cfg.swing.lag_lift,

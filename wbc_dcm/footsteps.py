@@ -107,9 +107,10 @@ def stance_cop(position, yaw: float, side: str, inset: float) -> np.ndarray:
 FOOTHOLD_SEARCH = 0.12  # m: how far a landing may move along the walk to keep its sole off a step edge
 # the shifts tried (0.01 m apart)
 FOOTHOLD_SHIFTS = tuple(0.01 * i for i in range(-12, 13))
-# m: the clearance a landing should keep between its sole and a step edge, fore and aft. A sole
-# lands up to 1.5-2 cm from its target (measured, steps seed 21: 1.4 cm forward), and a toe that
-# lands on the next tread's rim tilts the sole (steps seed 21 fell after such a landing).
+# m: the clearance a landing should keep between its sole and a step edge, fore and aft. Landings
+# miss their aim by 8 mm rms along the walk (101 landings of 7 steps and terrain runs, mean
+# -0.6 mm), up to 2-3.5 cm on long steps, and a sole that comes down with its toe or heel on a rim
+# tips over it (steps seeds 1, 7 and 21 fell after such landings).
 FOOTHOLD_CLEARANCE = 0.03
 # The footholds are chosen together (see choose_footholds): each cost is in m^2, a squared
 # deviation of a step's length from its nominal one. A sole across an edge costs as much as a step

@@ -123,6 +123,7 @@ class GaitState:
         self.cop_inset = cop_inset  # see footsteps.stance_cop
         self.sole_size = (float(sole_size[0]), float(sole_size[1]))
         self.height_map = height_map
+        self._free = None if height_map is None else sole_foothold(height_map, self.sole_size)  # see _foothold_grade
         fs = plan.footsteps
         self.positions = np.array([f.position for f in fs], dtype=float)
         self.yaws = np.array([f.yaw for f in fs], dtype=float)
@@ -229,17 +230,17 @@ class GaitState:
     def _foothold_grade(self, xy: np.ndarray, yaw: float) -> int:
         """2: a sole at ``xy`` keeps ``FOOTHOLD_CLEARANCE`` from every step edge of the map; 1: it
         stands across none; 0: it stands across one (see :func:`~wbc_dcm.footsteps.sole_foothold`)."""
-        free = sole_foothold(self.height_map, self.sole_size)
-        if free(xy[0], xy[1], yaw, FOOTHOLD_CLEARANCE):
+        if self._free(xy[0], xy[1], yaw, FOOTHOLD_CLEARANCE):
             return 2
-        return 1 if free(xy[0], xy[1], yaw, 0.0) else 0
+        return 1 if self._free(xy[0], xy[1], yaw, 0.0) else 0
 
     def move_footsteps(self, first: int, delta_xy: np.ndarray) -> None:
         """Shift footstep ``first`` and every later one by ``delta_xy`` (m) on the ground, heights
         and tilts from the map (a landing's kinematic height drifts by millimetres a step and would
         tilt the whole plan). On a map with step edges a later footstep stays where the plan put it
         if the shift would stand it nearer an edge (:meth:`_foothold_grade`): its place was chosen
-        on the map, and a landing 2 cm off its aim moved the next one onto a riser (steps seed 24)."""
+        on the map. (Steps seed 24: the first two landings, each a few mm short, and their settling
+        carried the footstep after them 3.2 cm back, onto the first riser.)"""
         delta_xy = np.asarray(delta_xy, dtype=float)
         later = self.positions[first + 1:, :2]
         keep = np.zeros(len(later), bool)

@@ -245,7 +245,7 @@ def foothold_stretch(foothold: Callable[[float, float, float, float], bool], poi
                      search: float = FOOTHOLD_SEARCH, spacing: float = 0.01) -> tuple[float, float] | None:
     """The stretch ``(lo, hi)`` of ``e_fwd . u`` (m, world frame) nearest to ``point`` (2,) along the
     heading ``yaw`` where ``foothold(x, y, yaw, clearance)`` lets a sole stand: one with
-    ``FOOTHOLD_CLEARANCE`` from higher rims if there is one within ``search``, else any free one;
+    ``FOOTHOLD_CLEARANCE`` from every edge if there is one within ``search``, else any free one;
     None if no place within ``search`` is free. Sampled every ``spacing``."""
     fwd, _ = _frame(yaw)
     point = np.asarray(point, dtype=float)
