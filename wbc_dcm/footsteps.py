@@ -138,6 +138,14 @@ def sole_foothold(height_map, sole_size: tuple[float, float]) -> Callable[[float
     return foothold
 
 
+def foothold_grade(foothold: Callable[[float, float, float, float], bool], x: float, y: float, yaw: float) -> int:
+    """How well a sole may stand at ``x, y`` turned by ``yaw`` (``foothold``: see :func:`sole_foothold`):
+    2 with ``FOOTHOLD_CLEARANCE`` from every step edge, 1 across none but nearer one, 0 across one."""
+    if foothold(x, y, yaw, FOOTHOLD_CLEARANCE):
+        return 2
+    return 1 if foothold(x, y, yaw, 0.0) else 0
+
+
 def choose_footholds(nominal: np.ndarray, cost: Callable[[int, float], float]) -> np.ndarray:
     """Shifts ``d_k`` (m, along the walk) of the landings ``k = 1 .. n`` at ``nominal[k]`` (m along
     the walk, ``nominal[0]`` the start stance, which does not move), chosen together by dynamic
@@ -210,11 +218,11 @@ def plan_footsteps(
     nominal = np.array([0.0] + [k * gait.step_length if k < n else (n - 1) * gait.step_length for k in range(1, n + 1)])
     shifts = np.zeros(n)
     if foothold is not None:
+        grade_cost = (FOOTHOLD_COST_EDGE, FOOTHOLD_COST_NEAR, 0.0)  # by foothold_grade
+
         def cost(k: int, d: float) -> float:
             xy = start + (nominal[k] + d) * fwd + sign[sides[k - 1]] * hw * lat
-            if foothold(xy[0], xy[1], gait.direction, FOOTHOLD_CLEARANCE):
-                return 0.0
-            return FOOTHOLD_COST_NEAR if foothold(xy[0], xy[1], gait.direction, 0.0) else FOOTHOLD_COST_EDGE
+            return grade_cost[foothold_grade(foothold, xy[0], xy[1], gait.direction)]
         shifts = choose_footholds(nominal, cost)
 
     t_bound = t_start + gait.initial_double_support + T * np.arange(n + 1)  # b_0 .. b_n

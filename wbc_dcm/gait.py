@@ -24,7 +24,7 @@ from typing import Protocol
 
 import numpy as np
 
-from .footsteps import FOOTHOLD_CLEARANCE, GaitPlan, sole_foothold, stance_cop
+from .footsteps import GaitPlan, foothold_grade, sole_foothold, stance_cop
 
 
 class Side(str, Enum):
@@ -123,7 +123,7 @@ class GaitState:
         self.cop_inset = cop_inset  # see footsteps.stance_cop
         self.sole_size = (float(sole_size[0]), float(sole_size[1]))
         self.height_map = height_map
-        self._free = None if height_map is None else sole_foothold(height_map, self.sole_size)  # see _foothold_grade
+        self._free = None if height_map is None else sole_foothold(height_map, self.sole_size)  # see move_footsteps
         fs = plan.footsteps
         self.positions = np.array([f.position for f in fs], dtype=float)
         self.yaws = np.array([f.yaw for f in fs], dtype=float)
@@ -227,18 +227,11 @@ class GaitState:
             self.positions[i, 2] = z
             self.tilts[i] = tilt_rotation(n)
 
-    def _foothold_grade(self, xy: np.ndarray, yaw: float) -> int:
-        """2: a sole at ``xy`` keeps ``FOOTHOLD_CLEARANCE`` from every step edge of the map; 1: it
-        stands across none; 0: it stands across one (see :func:`~wbc_dcm.footsteps.sole_foothold`)."""
-        if self._free(xy[0], xy[1], yaw, FOOTHOLD_CLEARANCE):
-            return 2
-        return 1 if self._free(xy[0], xy[1], yaw, 0.0) else 0
-
     def move_footsteps(self, first: int, delta_xy: np.ndarray) -> None:
         """Shift footstep ``first`` and every later one by ``delta_xy`` (m) on the ground, heights
         and tilts from the map (a landing's kinematic height drifts by millimetres a step and would
         tilt the whole plan). On a map with step edges a later footstep stays where the plan put it
-        if the shift would stand it nearer an edge (:meth:`_foothold_grade`): its place was chosen
+        if the shift would stand it nearer an edge (:func:`~wbc_dcm.footsteps.foothold_grade`): its place was chosen
         on the map. (Steps seed 24: the first two landings, each a few mm short, and their settling
         carried the footstep after them 3.2 cm back, onto the first riser.)"""
         delta_xy = np.asarray(delta_xy, dtype=float)
@@ -247,7 +240,7 @@ class GaitState:
         if self.height_map is not None and np.any(delta_xy):
             for j, p in enumerate(later):
                 yaw = float(self.yaws[first + 1 + j])
-                keep[j] = self._foothold_grade(p + delta_xy, yaw) < self._foothold_grade(p, yaw)
+                keep[j] = foothold_grade(self._free, *(p + delta_xy), yaw) < foothold_grade(self._free, *p, yaw)
         self.positions[first, :2] += delta_xy
         later[~keep] += delta_xy
         self.fit_ground(first)

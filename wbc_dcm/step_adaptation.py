@@ -44,7 +44,7 @@ from proxsuite import proxqp
 
 from .config import StepConfig
 from .errors import ConfigError, SolverError
-from .footsteps import FOOTHOLD_CLEARANCE, FOOTHOLD_SEARCH
+from .footsteps import FOOTHOLD_SEARCH, foothold_grade
 
 _INF = 1e20
 
@@ -245,13 +245,15 @@ def foothold_stretch(foothold: Callable[[float, float, float, float], bool], poi
                      search: float = FOOTHOLD_SEARCH, spacing: float = 0.01) -> tuple[float, float] | None:
     """The stretch ``(lo, hi)`` of ``e_fwd . u`` (m, world frame) nearest to ``point`` (2,) along the
     heading ``yaw`` where ``foothold(x, y, yaw, clearance)`` lets a sole stand: one with
-    ``FOOTHOLD_CLEARANCE`` from every edge if there is one within ``search``, else any free one;
+    ``footsteps.FOOTHOLD_CLEARANCE`` from every edge (grade 2 of ``foothold_grade``) if there is one
+    within ``search``, else any free one (grade 1);
     None if no place within ``search`` is free. Sampled every ``spacing``."""
     fwd, _ = _frame(yaw)
     point = np.asarray(point, dtype=float)
     offsets = spacing * np.arange(-round(search / spacing), round(search / spacing) + 1)
-    for clearance in (FOOTHOLD_CLEARANCE, 0.0):
-        ok = np.array([foothold(*(point + d * fwd), yaw, clearance) for d in offsets])
+    grades = np.array([foothold_grade(foothold, *(point + d * fwd), yaw) for d in offsets])
+    for least in (2, 1):
+        ok = grades >= least
         if ok.any():
             i = int(np.flatnonzero(ok)[np.argmin(np.abs(offsets[ok]))])
             lo = hi = i
@@ -315,23 +317,22 @@ class StepAdaptationPolicy:
         u_nom = gait.positions[swing.dst, :2].copy()
         b_nom = end_of_step_dcm(cops, durations, self.omega)[0] - u_nom
         step_end = float(gait.bounds[step])
-        try:
-            res = self.qp.solve(t - t_start, xi, cops[0], yaw, swing.side.value, u_nom, step_end - t, b_nom,
-                                stance_foot=gait.positions[swing.stance, :2])
-        except SolverError as e:
-            self.failures.append((t, str(e)))
-            return None
-        if not res.changed:
+
+        def solve(fwd_bounds=None) -> StepAdaptation | None:
+            try:
+                return self.qp.solve(t - t_start, xi, cops[0], yaw, swing.side.value, u_nom, step_end - t, b_nom,
+                                     stance_foot=gait.positions[swing.stance, :2], fwd_bounds=fwd_bounds)
+            except SolverError as e:
+                self.failures.append((t, str(e)))
+                return None
+
+        res = solve()
+        if res is None or not res.changed:
             return None
         if self.foothold is not None and not self.foothold(res.u[0], res.u[1], yaw, 0.0):
             # the landing would stand across a step edge: solve again on the tread nearest to it
             stretch = foothold_stretch(self.foothold, res.u, yaw)
-            if stretch is None:
-                return None
-            try:
-                res = self.qp.solve(t - t_start, xi, cops[0], yaw, swing.side.value, u_nom, step_end - t, b_nom,
-                                    stance_foot=gait.positions[swing.stance, :2], fwd_bounds=stretch)
-            except SolverError as e:
-                self.failures.append((t, str(e)))
+            res = None if stretch is None else solve(stretch)
+            if res is None:
                 return None
         return res.u, t + res.T_remaining
