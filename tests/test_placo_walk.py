@@ -71,7 +71,7 @@ def test_bench_prints_the_issue_keys_and_the_reference():
                            "--repeat", "1")
     assert rc == 0, err
     d = json.loads(out)
-    for k in ("ekf_us", "mpc_us", "wbc_us", "physics_us", "loop_rtf", "physics_rtf", "loop_over_physics",
+    for k in ("ekf_us", "mpc_us", "cop_loop_us", "wbc_us", "physics_us", "loop_rtf", "physics_rtf", "loop_over_physics",
               "reference_rtf", "reference_once_rtf", "reference_replan_us", "loop_vs_reference"):
         assert isinstance(d[k], float) and math.isfinite(d[k]) and d[k] > 0, k
     assert d["loop_vs_reference"] == d["loop_rtf"] / d["reference_rtf"]

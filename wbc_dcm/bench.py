@@ -100,7 +100,7 @@ class _Timer:
 
 def bench_loop(scenario: str = "flat", duration: float = 6.0, overrides=()) -> dict:
     """Closed-loop timing: per-call us of the controller's parts (sensing, EKF, balance and its MPC,
-    task stack, step adaptation) and of the plant (physics step, measure, sample); real-time factors."""
+    CoP realisation, task stack, step adaptation) and of the plant (physics step, measure, sample); real-time factors."""
     from .config import load_scenario
     from .robot import load_robot
     from . import sim as sim_mod
@@ -122,6 +122,7 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0, overrides=()) -> d
         timers["ekf"] = _Timer(parts["estimator"], "step")
         timers["balance"] = _Timer(parts["balance"], "command")
         timers["mpc"] = _Timer(parts["mpc"], "solve")
+        timers["cop_loop"] = _Timer(parts["realisation"], "realise")
         timers["wbc"] = _Timer(parts["stack"], "solve")
         if parts["adaptation"] is not None:
             timers["step_adapt"] = _Timer(parts["adaptation"].qp, "solve")
@@ -167,6 +168,7 @@ def bench_loop(scenario: str = "flat", duration: float = 6.0, overrides=()) -> d
         "ekf_us": timers["ekf"].us,
         "mpc_us": timers["mpc"].us,
         "balance_us": timers["balance"].us,  # the MPC, its reference and polygons
+        "cop_loop_us": timers["cop_loop"].us,  # the CoP realisation (controller.cop_mode): CoP loop, load control, CoM target
         "wbc_us": timers["wbc"].us,
         "sensors_us": timers["sensors"].us,
         "physics_us": timers["physics_call"].us / n_sub,

@@ -179,7 +179,7 @@ class WalkingController:
     def parts(self) -> dict:
         """The parts of the controller by name (for profiling: ``wbc-dcm bench`` times their calls)."""
         parts = {"sensing": self.sensing, "estimator": self.estimator, "balance": self.balance,
-                 "stack": self.stack, "adaptation": self.adaptation}
+                 "realisation": self.realisation, "stack": self.stack, "adaptation": self.adaptation}
         inner = getattr(self.balance, "mpc", None) or getattr(self.balance, "zmp", None)
         parts["mpc"] = inner
         return parts

@@ -958,7 +958,8 @@ class Report:
                   f"--duration {self.p.bench_duration:g}"
             keys = [("loop_rtf", "closed loop, real-time factor", ".2f"), ("tick_us", "one 5 ms control tick, us", ".0f"),
                     ("controller_us", "controller step, us", ".0f"), ("mpc_us", "MPC solve in the loop, us", ".0f"),
-                    ("ekf_us", "EKF step, us", ".0f"), ("wbc_us", "task stack solve, us", ".0f"),
+                    ("ekf_us", "EKF step, us", ".0f"), ("cop_loop_us", "CoP realisation (CoP loop), us", ".0f"),
+                    ("wbc_us", "task stack solve, us", ".0f"),
                     ("physics_us", "physics step (1 kHz), us", ".0f"),
                     ("physics_rtf", "physics alone, real-time factor", ".1f"),
                     ("mpc_bound_us", "MPC with binding constraints (30 stages), us", ".0f"),
