@@ -69,6 +69,37 @@ def test_forward_push_retargets_the_swing_in_flight_and_it_lands_there(biped):
     assert np.linalg.norm(log["landing_exec"][k, :2] - log["landing_cmd"][k, :2]) < 0.05
 
 
+def test_a_backward_push_far_from_the_origin_lands_every_step_where_it_was_aimed(biped):
+    """-35 N s mid right support at 9.00 s, 0.9 m from the world origin: the pushed body pitches up
+    to 13 degrees against the task stack's model, and the correction that carries the swing targets
+    into the model must follow it. Bounded on the translation of ``model * measured^-1`` (which
+    grows with the rotation times the distance from the origin), the correction froze for 0.35 s,
+    the second landing missed its aim by 92 mm and the robot fell at 11.2 s."""
+    res = simulate(load_scenario("push", ["push.force=[-3500, 0, 0]", "duration=13.0"]), biped)
+    s, log = res.summary, res.log
+    assert not s["fell"] and s["error"] is None, (s["fall_reason"], s["error"])
+    assert s["steps_after_push"] >= 3
+    after = log["landing_t"] > 9.0
+    miss = np.linalg.norm(log["landing_exec"][after, :2] - log["landing_cmd"][after, :2], axis=1)
+    assert len(miss) >= 3 and miss.max() < 0.03  # measured 21, 19, 14 mm
+
+
+def test_the_trunk_discrepancy_does_not_depend_on_where_the_robot_stands():
+    import pinocchio as pin
+
+    from wbc_dcm.controller import SWING_CORRECTION_MAX, trunk_discrepancy
+
+    pitch = pin.rpy.rpyToMatrix(0.0, np.radians(5.0), 0.0)
+    for x in (0.0, 2.0):
+        model = pin.SE3(np.eye(3), np.array([x, 0.0, 0.9]))
+        measured = pin.SE3(pitch, np.array([x + 0.02, 0.0, 0.9]))
+        angle, distance = trunk_discrepancy(model, measured)
+        assert angle == pytest.approx(np.radians(5.0)) and distance == pytest.approx(0.02)
+        assert angle <= SWING_CORRECTION_MAX[0] and distance <= SWING_CORRECTION_MAX[1]
+    # the old test read the 2 m case as 0.17 m apart, a glitch
+    assert np.linalg.norm((model * measured.inverse()).translation) > SWING_CORRECTION_MAX[1]
+
+
 def test_adaptation_off_keeps_the_nominal_steps(biped):
     sc = load_scenario("push", SHORT_PUSH + ["push.force=[0, 1500, 0]", "controller.step_adaptation=false"])
     res = simulate(sc, biped)

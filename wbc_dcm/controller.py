@@ -52,8 +52,21 @@ from .task_stack import TaskDef, TaskStack, read_tasks
 
 SWING_CLEARANCE_SAMPLES = 12  # points along a swing's straight path checked against known terrain
 LANDING_MOVED = 1e-3  # m: a settling landing that moved more than this moves its footstep at once
-SWING_CORRECTION_MAX = (0.3, 0.1)  # rad, m: a larger measured-to-model trunk discrepancy is a kinematics glitch
+# rad, m: a larger angle or distance between the measured trunk and the task stack's model trunk
+# (trunk_discrepancy) is a kinematics glitch and the last correction is kept. Measured on
+# biped12: flat <= 1.1 deg / 29 mm, known terrain <= 3.8 deg / 68 mm, steps <= 4.6 deg / 53 mm, and
+# a -35 N s push at 9.00 s 13 deg / 108 mm (held for its peak, and recovered).
+SWING_CORRECTION_MAX = (0.3, 0.1)
 LANDING_TAU = 0.02  # s, low-pass of a settling landing's measured position (encoder noise ~0.3 mm a tick)
+
+
+def trunk_discrepancy(model: pin.SE3, measured: pin.SE3) -> tuple[float, float]:
+    """How far apart two poses of the trunk are: the angle (rad) of the rotation between them and
+    the distance (m) between their origins. Both are independent of where in the world the robot
+    stands, unlike the translation of ``model * measured.inverse()``, which also carries the
+    rotation times the distance from the world origin (a 3 degree pitch 1.9 m out reads 0.1 m)."""
+    return (float(pin.AngleAxis(model.rotation @ measured.rotation.T).angle),
+            float(np.linalg.norm(model.translation - measured.translation)))
 
 
 @dataclass(frozen=True)
@@ -372,13 +385,13 @@ class WalkingController:
     def _trunk_correction(self, sensed: Processed, loads: dict) -> np.ndarray:
         """The transform (4x4) from where the measured trunk is to where the task stack's model has
         it: what carries a world target of the swing sole into the model. Updated only while the
-        anchor sole carries load (else the kinematic trunk pose is unanchored) and bounded
-        (``SWING_CORRECTION_MAX``)."""
+        anchor sole carries load (else the kinematic trunk pose is unanchored) and while the two
+        trunks are within ``SWING_CORRECTION_MAX`` of each other (:func:`trunk_discrepancy`)."""
         if loads[self.anchor] > self.cfg.cop_loop.min_load * self.weight:
-            C = pin.SE3(self.robot.get_T_world_frame("trunk")) * pin.SE3(sensed.trunk).inverse()
-            if (pin.AngleAxis(C.rotation).angle <= SWING_CORRECTION_MAX[0]
-                    and np.linalg.norm(C.translation) <= SWING_CORRECTION_MAX[1]):
-                self._correction = C.homogeneous
+            model, measured = pin.SE3(self.robot.get_T_world_frame("trunk")), pin.SE3(sensed.trunk)
+            angle, distance = trunk_discrepancy(model, measured)
+            if angle <= SWING_CORRECTION_MAX[0] and distance <= SWING_CORRECTION_MAX[1]:
+                self._correction = (model * measured.inverse()).homogeneous
         return self._correction
 
     def _solve_stack(self, t: float, com: np.ndarray, swing: Swing | None, lift: dict, correction: np.ndarray) -> np.ndarray:
