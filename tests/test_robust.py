@@ -96,7 +96,7 @@ def test_the_trunk_discrepancy_does_not_depend_on_where_the_robot_stands():
         angle, distance = trunk_discrepancy(model, measured)
         assert angle == pytest.approx(np.radians(5.0)) and distance == pytest.approx(0.02)
         assert angle <= SWING_CORRECTION_MAX[0] and distance <= SWING_CORRECTION_MAX[1]
-    # the old test read the 2 m case as 0.17 m apart, a glitch
+    # the old gate (the translation of model * measured^-1) read the 2 m case as 0.17 m apart: a glitch
     assert np.linalg.norm((model * measured.inverse()).translation) > SWING_CORRECTION_MAX[1]
 
 
