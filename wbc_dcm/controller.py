@@ -54,8 +54,10 @@ SWING_CLEARANCE_SAMPLES = 12  # points along a swing's straight path checked aga
 LANDING_MOVED = 1e-3  # m: a settling landing that moved more than this moves its footstep at once
 # rad, m: a larger angle or distance between the measured trunk and the task stack's model trunk
 # (trunk_discrepancy) is a kinematics glitch and the last correction is kept. Measured on
-# biped12: flat <= 1.1 deg / 29 mm, known terrain <= 3.8 deg / 68 mm, steps <= 4.6 deg / 53 mm, and
-# a -35 N s push at 9.00 s 13 deg / 108 mm (held for its peak, and recovered).
+# biped12, largest while the anchor sole is loaded: flat seed 0 1.1 deg / 29 mm, terrain seed 2
+# 3.8 deg / 68 mm, steps seed 25 4.6 deg / 53 mm, a -35 N s push at 9.00 s 13 deg / 108 mm (held
+# for its peak, and recovered); steps seed 4, whose stance foot slips 25 deg in yaw before it
+# falls, up to 34 deg / 0.49 m.
 SWING_CORRECTION_MAX = (0.3, 0.1)
 LANDING_TAU = 0.02  # s, low-pass of a settling landing's measured position (encoder noise ~0.3 mm a tick)
 
