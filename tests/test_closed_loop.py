@@ -258,3 +258,18 @@ def test_a_tipping_sole_does_not_set_the_attitude():
         m = (t > 9.05) & (t < 9.4)
         errs[margin] = float(np.mean(np.abs(np.asarray(log["dcm_est"])[m, 1] - np.asarray(log["dcm"])[m, 1])))
     assert errs[0.02] < 0.8 * errs[0.0], errs
+
+
+def test_the_believed_heading_follows_the_true_one():
+    """The gyro's yaw bias (calibrated on the standing start, :mod:`wbc_dcm.attitude`) no longer
+    turns the controller's world away from the true one: after 12 flat steps each sole's footstep
+    heading against the sole's true heading, mean over seeds 0-3 measured 0.13 degrees (0.06, 0.07,
+    0.21, 0.19); without the calibration 0.29 (0.35, 0.21, 0.03, 0.56)."""
+    errs = []
+    for seed in range(4):
+        log = simulate(load_scenario("flat", [f"seed={seed}", "gait.n_steps=12"]), load_robot("biped12")).log
+        table, k = log["footsteps_planned"], len(log["t"]) - 1
+        for side in (0, 1):
+            believed = table[table[:, 0] == side][-1, 4]
+            errs.append(abs(np.degrees(believed - log["feet_yaw"][k, side])))
+    assert np.mean(errs) < 0.2, errs

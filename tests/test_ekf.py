@@ -285,3 +285,38 @@ def test_estimator_settings_are_config_fields():
         load_scenario("flat", ["controller.estimator.sigma_acc=-1"])
     with pytest.raises(ConfigError, match="controller.estimator.pendulum"):
         load_scenario("flat", ['controller.estimator.pendulum="round"'])
+
+
+def _standing_start(seed: int, duration: float, still: bool) -> tuple[float, float]:
+    """A trunk swaying on still feet (1, 0.5, 0.3 degrees of roll, pitch, yaw at 0.6 Hz) with a gyro
+    bias drawn as ``noise.gyro_bias`` (2 mrad/s), gyro noise 5e-3 rad/s and 1e-3 rad on the feet's
+    view ``R_kin``, for ``duration`` s at 200 Hz. Returns the filter's error on the vertical bias and
+    the bias itself (mrad/s)."""
+    rng = np.random.default_rng(seed)
+    dt, bias = 0.005, rng.normal(0.0, 2e-3, 3)
+    amp, w = np.radians([1.0, 0.5, 0.3]), 2 * np.pi * 0.6
+
+    def R_at(t):
+        return pin.rpy.rpyToMatrix(0.0, 0.0, 0.3) @ pin.rpy.rpyToMatrix(*(amp * np.sin(w * t)))
+
+    f = AttitudeFilter(dt, kp=0.3, ki=0.03, acc_gate=2.0, kinematic=1.0)
+    f.reset(np.array([0.0, 0.0, GRAVITY]), 0.3, R_at(0.0))
+    for k in range(round(duration / dt)):
+        t0, t1 = k * dt, (k + 1) * dt
+        gyro = pin.log3(R_at(t0).T @ R_at(t1)) / dt + bias + rng.normal(0.0, 5e-3, 3)
+        acc = R_at(t1).T @ [0.0, 0.0, GRAVITY] + rng.normal(0.0, 0.05, 3)
+        f.update(gyro, acc, R_at(t1) @ pin.exp3(rng.normal(0.0, 1e-3, 3)), still=still)
+    up = f.R[2]
+    return 1e3 * float((f.bias - bias) @ up), 1e3 * float(bias @ up)
+
+
+def test_attitude_filter_calibrates_the_vertical_gyro_bias_on_a_standing_start():
+    """On still feet the gyro's integral against the feet's view of the trunk gives its vertical
+    (yaw) bias, which gravity cannot: after the 1.4 s standing start of the scenarios, measured
+    0.1-0.6 mrad/s off on these seeds (biases 0.6-3.3 mrad/s; 0.8 at most over seeds 0-19); the
+    Mahony integral alone has learnt almost none of it (its error is 98-99 % of the bias)."""
+    for seed in range(5):
+        err, bias = _standing_start(seed, 1.4, still=True)
+        assert abs(err) < 0.8, (seed, err, bias)
+        err_alone, _ = _standing_start(seed, 1.4, still=False)
+        assert abs(err_alone) > 0.9 * abs(bias), (seed, err_alone, bias)

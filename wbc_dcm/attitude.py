@@ -24,6 +24,20 @@ sole whose CoP is not at its edge, where it may be tipping). Walking acceleratio
 from the vertical (about 0.6 m/s^2 of lateral sway, 3.5 degrees); a low ``k_p`` averages them out
 over the gait cycle and the correction is skipped when ``|f|`` is far from ``g`` or its direction
 far from the estimate's (a jolt, an impact).
+The gyro's vertical bias is calibrated on the standing start. Gravity observes only the bias's
+horizontal part; its vertical (yaw) part reaches the filter only through the feet, whose integral
+has the time constant ``kinematic / ki`` (33 s), and an uncorrected yaw bias ``b`` turns the
+robot's believed heading away from its true one: each landed sole's heading is measured through
+the filter's yaw, which leads the feet by about ``b / kinematic`` (biped12 flat seed 0, a 1.3 mrad/s
+yaw bias: believed minus true heading -0.5 degrees after 22 steps, against -0.1 without the bias).
+While the feet stand still (``still`` in :meth:`AttitudeFilter.update`, with ``R_kin``), the gyro's
+integral minus the trunk's rotation as the feet see it, ``y(t) = sum(w dt) - log3(R_kin(0)^T
+R_kin(t))``, grows as ``b t`` plus noise (the rotations of a standing start are a few degrees, where
+``sum(w dt)`` is the rotation vector to second order), and once the fit spans ``CALIBRATION_MIN``
+the bias's part along ``R^T e_z`` is the least-squares slope of ``y`` over ``t``. The horizontal
+part stays gravity's: the fit reads it 1.1-1.5 mrad/s off about x on biped12 (flat seeds 0-2; the
+soles roll into MuJoCo's soft contact as the weight shifts, which the encoders do not see), and
+taking it made the DCM estimate worse on terrain (seeds 2, 3, 6, 10: rmse 22-51 mm against 15-36).
 The filter starts from the standing feet's view of the trunk when it uses the feet and a sole
 stands (:meth:`AttitudeFilter.reset` with ``R_kin``); otherwise level with ``R`` from the first
 accelerometer reading (roll and pitch) and the scenario's walking direction (yaw), with the gain
@@ -41,6 +55,11 @@ from .errors import StateError
 from .lipm import GRAVITY
 
 E_Z = np.array([0.0, 0.0, 1.0])
+# s: the shortest standing start whose bias fit is used (a shorter one keeps the integral's). The
+# fit's spread over 20 seeds of the synthetic swaying start of tests/test_ekf.py (1e-3 rad on R_kin,
+# gyro noise 5e-3 rad/s, 200 Hz): 1.8 mrad/s after 0.3 s, 0.75 after 0.5 s, 0.4 after 1.4 s (the
+# scenarios' start), against the 2 mrad/s spread of the bias itself (noise.gyro_bias).
+CALIBRATION_MIN = 0.5
 
 
 def tilt_from_gravity(acc: np.ndarray, yaw: float) -> np.ndarray:
@@ -50,6 +69,28 @@ def tilt_from_gravity(acc: np.ndarray, yaw: float) -> np.ndarray:
     tilt = pin.Quaternion.FromTwoVectors(up, E_Z).toRotationMatrix()  # trunk -> a level frame
     rpy = pin.rpy.matrixToRpy(tilt)
     return pin.rpy.rpyToMatrix(rpy[0], rpy[1], yaw)
+
+
+class _SlopeFit:
+    """Running least-squares fit of ``y = a + b t`` (``y`` (3,)): its sums, and the rotation and
+    gyro integral the standing start's ``y`` is measured from."""
+
+    def __init__(self, R0: np.ndarray) -> None:
+        self.R0, self.gyro_integral = R0, np.zeros(3)
+        self.n, self.t, self.st, self.stt = 0, 0.0, 0.0, 0.0
+        self.sy, self.sty = np.zeros(3), np.zeros(3)
+
+    def add(self, t: float, y: np.ndarray) -> None:
+        self.n += 1
+        self.t = t
+        self.st += t
+        self.stt += t * t
+        self.sy += y
+        self.sty += t * y
+
+    def slope(self) -> np.ndarray:
+        """``b`` (3,): ``cov(t, y) / var(t)``."""
+        return (self.sty - self.st * self.sy / self.n) / (self.stt - self.st**2 / self.n)
 
 
 class AttitudeFilter:
@@ -78,6 +119,7 @@ class AttitudeFilter:
         self.bias = np.zeros(3)
         self.age = self.start_age  # start_age + time since reset [s]
         self.initialised = False
+        self._fit = None  # the standing start's bias fit (see calibrate)
 
     def reset(self, acc: np.ndarray, yaw: float, R_kin: np.ndarray | None = None) -> None:
         """Level the filter on the accelerometer reading ``acc`` at yaw ``yaw``; zero the bias.
@@ -100,11 +142,28 @@ class AttitudeFilter:
         self.bias = np.zeros(3)
         self.initialised = True
 
-    def update(self, gyro: np.ndarray, acc: np.ndarray, R_kin: np.ndarray | None = None) -> np.ndarray:
+    def calibrate(self, gyro: np.ndarray, R_kin: np.ndarray) -> None:
+        """One sample of the standing start's bias fit (module docstring): ``gyro`` (3,) this
+        step's reading, ``R_kin`` (3, 3) the trunk's rotation as the standing feet see it. Once the
+        fit spans ``CALIBRATION_MIN``, the bias's vertical part is its slope."""
+        if self._fit is None:
+            self._fit = _SlopeFit(np.asarray(R_kin, dtype=float).copy())
+        f = self._fit
+        f.gyro_integral += np.asarray(gyro, dtype=float) * self.dt
+        f.add(f.t + self.dt, f.gyro_integral - pin.log3(f.R0.T @ np.asarray(R_kin, dtype=float)))
+        if f.t >= CALIBRATION_MIN:
+            up = self.quat.toRotationMatrix()[2]  # world z in the trunk frame
+            self.bias = self.bias + ((f.slope() - self.bias) @ up) * up
+
+    def update(self, gyro: np.ndarray, acc: np.ndarray, R_kin: np.ndarray | None = None,
+               still: bool = False) -> np.ndarray:
         """One filter step; ``R_kin`` (3, 3): the trunk's rotation as a standing foot sees it, or
-        None. Returns the new trunk rotation ``R`` (3, 3) (world from trunk)."""
+        None; ``still``: the feet stand still (the standing start: the gyro's bias is fitted, see
+        the module docstring). Returns the new trunk rotation ``R`` (3, 3) (world from trunk)."""
         gyro = np.asarray(gyro, dtype=float)
         acc = np.asarray(acc, dtype=float)
+        if still and R_kin is not None:
+            self.calibrate(gyro, R_kin)
         self.age += self.dt
         R = self.quat.toRotationMatrix()
         e = np.zeros(3)  # the gravity error

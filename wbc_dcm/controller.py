@@ -213,7 +213,8 @@ class WalkingController:
         swing = self._swing_at(t)
         self._choose_anchor(swing, loads)
         anchored = loads[self.anchor] > self.cfg.swing.contact_load * self.weight and self._flat(soles[self.anchor][0])
-        sensed = self.sensing.process(meas, self.anchor.frame, self.gait.stance_pose(self.anchor), anchored)
+        still = self.gait.k == 0 and swing is None and min(loads.values()) > self.cfg.swing.contact_load * self.weight
+        sensed = self.sensing.process(meas, self.anchor.frame, self.gait.stance_pose(self.anchor), anchored, still)
         if self.settling is not None:
             self._follow_landing(t, sensed)
         est = self._estimate = self._estimate_state(sensed)

@@ -124,10 +124,12 @@ class SensorProcessor:
         self.attitude = AttitudeFilter(dt, cfg.attitude_kp, cfg.attitude_ki, cfg.attitude_gate,
                                        cfg.attitude_max_error, cfg.attitude_start_age, cfg.attitude_kinematic)
 
-    def process(self, m: Measurement, stance: str, stance_pose: np.ndarray, stance_loaded: bool = False) -> Processed:
+    def process(self, m: Measurement, stance: str, stance_pose: np.ndarray, stance_loaded: bool = False,
+                still: bool = False) -> Processed:
         """``stance``: the frame (a sole, or ``"trunk"``) whose world pose ``stance_pose`` (4x4) is
         taken as known: its position anchors the kinematic picture; with ``stance_loaded`` (a sole
-        carrying load) its orientation also corrects the attitude filter (:mod:`wbc_dcm.attitude`)."""
+        carrying load) its orientation also corrects the attitude filter (:mod:`wbc_dcm.attitude`);
+        ``still``: the feet stand still (the standing start), so the filter calibrates the gyro's bias."""
         stance_pose = np.asarray(stance_pose, dtype=float)
         q = self.q
         q[:7] = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0)  # the picture in the root's frame first
@@ -139,7 +141,7 @@ class SensorProcessor:
         if stance_loaded and stance != "trunk":
             R_kin = stance_pose[:3, :3] @ anchor.rotation.T
         if self.attitude.initialised:
-            R = self.attitude.update(m.gyro, m.acc, R_kin)
+            R = self.attitude.update(m.gyro, m.acc, R_kin, still)
         else:
             self.attitude.reset(m.acc, self.yaw0, R_kin)
             R = self.attitude.R
