@@ -273,3 +273,11 @@ def test_the_believed_heading_follows_the_true_one():
             believed = table[table[:, 0] == side][-1, 4]
             errs.append(abs(np.degrees(believed - log["feet_yaw"][k, side])))
     assert np.mean(errs) < 0.2, errs
+
+
+def test_a_landing_that_settles_into_the_final_stance_replans():
+    """The last landing's settle window (``controller.swing.settle_time``, up to 2 s) may end in the
+    final stance, where one CoP is left: the replan then starts from the last transfer (it raised
+    "a DCM plan needs at least two steps" at 5.5 s)."""
+    s = simulate(load_scenario("flat", ["controller.swing.settle_time=1.0", "gait.n_steps=4"]), load_robot("biped12")).summary
+    assert s["error"] is None and not s["fell"] and s["steps"] == 4, s
