@@ -10,7 +10,8 @@ protocol.
 A fall is a trunk tilt over 30 degrees, a CoM height under 75 % of its start, or any body other
 than the feet touching the ground; the run stops there.
 
-Log keys (per tick, world frame, SI): the truth ``t``, ``qpos`` (MuJoCo order), ``com``,
+Log keys (per tick, world frame, SI; each row one instant: the truth when the controller reads its
+sensors, beside what it made of them): the truth ``t``, ``qpos`` (MuJoCo order), ``com``,
 ``com_vel``, ``dcm``, ``cop`` (from the sole wrenches), ``tilt``, ``fz`` (K, 2) and ``feet_pos``
 (K, 2, 3), ``feet_yaw`` of the left and right soles; the controller's ``dcm_est``, ``com_est``;
 the current reference ``dcm_ref``, ``cop_ref``, ``com_ref`` (re-anchored at every replan) and the
@@ -168,13 +169,14 @@ def simulate(
     pushed_since_frame = False
     try:
         while plant.t < T_end - 1e-9:
+            now = plant.sample()  # the truth when the sensors are read (see _log)
             meas = plant.measure()
             report = ctrl.step(meas)
-            plant.step(report.ctrl, n_sub)
-            row = plant.sample()
-            t = plant.t
-            samples.append(row)
+            samples.append(now)
             reports.append(report)
+            plant.step(report.ctrl, n_sub)
+            row = plant.sample()  # the state after the tick: fall detection, the viewer, on_tick
+            t = plant.t
             # pushed during any physics step of this tick (steps at t - (j + 1/2) dt, j < n_sub)
             pushing = any(plant.push_active(t - (j + 0.5) * sc.sim.dt) for j in range(n_sub))
             pushes.append(pushing)
@@ -259,7 +261,13 @@ _REPORTED = ("dcm_est", "dcm_ref", "cop_ref", "com_ref", "cop_cmd", "com_cmd", "
 
 
 def _log(plant: Plant, samples: list, reports: list, pushes: list, ctrl: WalkingController) -> dict:
-    """The per-tick log: the plant's samples turned into the truth, beside the controller's reports."""
+    """The per-tick log: the plant's samples turned into the truth, beside the controller's reports.
+
+    Row ``k`` is one instant, ``t[k]``: the truth when the controller read its sensors, and what the
+    controller made of that reading (its estimate, reference and commands); ``push_active[k]``: a
+    push acts during the tick that follows. Truth sampled after the tick's physics instead, 5 ms after
+    the reading, would put a tick's offset into every truth-against-controller figure (in double
+    support, where the CoP crosses between the soles at up to 0.7 m/s, 3.5 mm)."""
     tr = plant.truth_series(samples)
     w = ctrl.omega
     log = {k: tr[k] for k in ("t", "qpos", "com", "com_vel", "cop", "tilt", "fz", "feet_pos")}
@@ -434,7 +442,7 @@ def _summary(sc, spec, log, fell, fall_time, fall_reason, wall, plant: Plant, er
     made before walking, see the README), estimation, CoP, timing."""
     t = log["t"]
     n = len(t)
-    sim_t = float(t[-1]) if n else 0.0
+    sim_t = float(plant.t)  # simulated time: the end of the last tick (the log's rows are the ticks' starts)
 
     def err(a, b):
         return np.linalg.norm(log[a][:, :2] - log[b][:, :2], axis=1) if n else np.zeros(0)
