@@ -260,7 +260,7 @@ def test_live_push_button_lands_in_the_summary_and_the_log(browser, tmp_path):
     log = np.load(out / "log.npz")
     assert np.array_equal(log["pushes"], [[t_page, 0.01, 0.0, -1200.0, 0.0, 0.0, 0.0, 0.0]])
     t = log["t"]
-    assert log["push_active"][(t > t_page) & (t <= t_page + 0.01 + 1e-9)].all()
+    assert log["push_active"][(t >= t_page - 1e-9) & (t < t_page + 0.01 - 1e-9)].all()  # the ticks it acts on
     assert "push from the page: 12 N s towards 270 deg on right_hip_roll" in stdout
     assert "--set 'push=[{body = \"right_hip_roll\"" in stdout  # how to replay it
 

@@ -303,7 +303,7 @@ def test_a_push_returned_by_on_frame_acts_and_the_run_replays_from_the_scenario_
     assert push["body"] == "right_hip_roll_link"
     assert np.array_equal(live.log["pushes"], [[t0, 0.01, 0.0, 2000.0, 0.0, 0.0, 0.0, 0.0]])
     t, active = live.log["t"], live.log["push_active"]
-    assert np.all(active[(t > t0 + 1e-9) & (t <= t0 + 0.01 + 1e-9)]) and not np.any(active[t <= t0])
+    assert np.all(active[(t >= t0 - 1e-9) & (t < t0 + 0.01 - 1e-9)]) and not np.any(active[t < t0 - 1e-9])
     # the push moved the robot: the CoM's lateral speed 5 ms after it ended is up by about J / m (20 N s on
     # biped12's 74.8 kg: measured 0.91 J / m; the soles' friction takes the rest)
     m = live.summary["mass"]

@@ -99,9 +99,10 @@ class RunResult:
 
 
 class TickState:
-    """What ``on_tick`` sees each control tick (read-only): ``t``, the ``measurement`` the
-    controller read, its ``report`` (:class:`~wbc_dcm.controller.ControlReport`), and ``truth``,
-    the plant's true state now (a dict of the log's truth keys, built on first access)."""
+    """What ``on_tick`` sees each control tick (read-only), the log's row of that tick: ``t``, the
+    time of the ``measurement`` the controller read, its ``report``
+    (:class:`~wbc_dcm.controller.ControlReport`), and ``truth``, the plant's true state at ``t`` (a
+    dict of the log's truth keys, built on first access)."""
 
     __slots__ = ("t", "measurement", "report", "_plant", "_row", "_truth")
 
@@ -175,13 +176,13 @@ def simulate(
             samples.append(now)
             reports.append(report)
             plant.step(report.ctrl, n_sub)
-            row = plant.sample()  # the state after the tick: fall detection, the viewer, on_tick
+            row = plant.sample()  # the state after the tick: fall detection, the viewer
             t = plant.t
             # pushed during any physics step of this tick (steps at t - (j + 1/2) dt, j < n_sub)
             pushing = any(plant.push_active(t - (j + 0.5) * sc.sim.dt) for j in range(n_sub))
             pushes.append(pushing)
-            if on_tick is not None:
-                on_tick(TickState(t, meas, report, plant, row))
+            if on_tick is not None:  # the log's row: the instant of the reading
+                on_tick(TickState(meas.t, meas, report, plant, now))
             if peak is not None and report.swing_side:  # the extra tasks' errors on the plant, single support
                 peak.add({f: plant.frame_pose(f) for f in peak.frames})
             pushed_since_frame |= pushing
