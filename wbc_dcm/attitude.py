@@ -140,6 +140,7 @@ class AttitudeFilter:
             self.quat = pin.Quaternion(tilt_from_gravity(acc, yaw))
             self.age = self.start_age
         self.bias = np.zeros(3)
+        self._fit = None
         self.initialised = True
 
     def calibrate(self, gyro: np.ndarray, R_kin: np.ndarray) -> None:
