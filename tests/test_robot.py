@@ -133,6 +133,9 @@ def test_robots_report_table():
     assert lines[0].split()[0] == "robot" and len(lines) == 1 + len(list_robots())
     row = next(line for line in lines if line.startswith("biped12")).split()
     assert row[1] == "12" and row[3] == "0.400" and row[4] == "0.380"
+    # the CoP loop's authority: LIMIT_SHARE (0.75) of half the 0.22 m sole's CoP shift under m g on
+    # the 3000 N m/rad ankle, 0.75 * 0.11 * 74.8 * 9.81 / 3000 = 20.2 mrad
+    assert "CoP loop limit mrad" in lines[0] and row[10] == "20.2"
 
 
 # ---- bad robot.toml files ----------------------------------------------------------------------

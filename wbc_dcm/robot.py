@@ -638,7 +638,8 @@ def _joint_axis(joint) -> np.ndarray:
 def robot_gains(spec, cfg=None) -> dict:
     """Every gain of the CoP realisation for a robot, from its model (the module docstring's
     formulas): ``omega`` (1/s), ``cop_gain`` (kappa), ``compliance_ff``, the CoP loop's
-    ``bandwidth`` (rad/s) and the legs' vertical ``leg_stiffness`` (N/m); ``cfg``: a
+    ``bandwidth`` (rad/s) and ``limit`` (its authority on each ankle offset, rad) and the legs'
+    vertical ``leg_stiffness`` (N/m); ``cfg``: a
     :class:`~wbc_dcm.config.ControllerConfig` whose numbers replace the ``"auto"`` ones (default:
     the robot's own ``[controller]`` table over the defaults)."""
     import pinocchio as pin
@@ -682,7 +683,7 @@ def robots_report(robots: list | None = None) -> str:
     import pinocchio as pin
 
     rows = [("robot", "DoF", "mass kg", "thigh m", "shank m", "com_height m", "standing CoM m", "cop_gain",
-             "compliance_ff", "CoP loop rad/s", "leg kN/m", "contact")]
+             "compliance_ff", "CoP loop rad/s", "CoP loop limit mrad", "leg kN/m", "contact")]
     for which in robots or list_robots():
         spec = load_robot(which)
         model = pin_model(spec)
@@ -691,7 +692,7 @@ def robots_report(robots: list | None = None) -> str:
         rows.append((spec.name, str(model.nv - 6), f"{pin.computeTotalMass(model):.2f}", f"{thigh:.3f}",
                      f"{shank:.3f}", f"{spec.com_height:.3f}", f"{standing_com_height(spec, model):.4f}",
                      f"{g['cop_gain']:.2f}", f"{g['compliance_ff']:.3f}", f"{g['bandwidth']:.1f}",
-                     f"{g['leg_stiffness'] / 1e3:.0f}", f"{spec.cone} {spec.impratio:g}"))
+                     f"{g['limit'] * 1e3:.1f}", f"{g['leg_stiffness'] / 1e3:.0f}", f"{spec.cone} {spec.impratio:g}"))
     widths = [max(len(r[i]) for r in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(r, widths)).rstrip() for r in rows)
 
