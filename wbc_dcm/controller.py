@@ -346,9 +346,6 @@ class WalkingController:
         step = self.gait.step_index(t)
         if step == 0:
             return  # still in the standing start: nothing has changed yet
-        # in the final stance the plan is its last transfer: replan from the step before, which ends
-        # on the final CoP (a plan needs a start and a final CoP; a long swing.settle_time ends here)
-        step = min(step, len(self.gait.step_cops()) - 2)
         cops, durations, t_first = self.gait.steps_from(step, self.cfg.replan_steps)
         xi_now = self.plan.dcm(t)[0] if xi is None else xi
         self.plan = replan(t, xi_now, cops, durations, self.omega, self.gait.t_ds, self.gait.split,

@@ -178,8 +178,12 @@ class GaitState:
 
     def steps_from(self, i: int, count: int) -> tuple[np.ndarray, np.ndarray, float]:
         """CoP references, durations (the last made infinite: the plan ends standing) and start time
-        of ``count`` steps from step ``i``, for a replan of the DCM reference."""
+        of ``count`` steps from step ``i``, for a replan of the DCM reference. In the final stance
+        (``i`` the last step) they start from the step before: a plan needs a start and a final
+        CoP, and the last transfer ends on the final one (a landing's long settle window,
+        ``swing.settle_time``, can end there)."""
         cops = self.step_cops()
+        i = min(i, len(cops) - 2)
         t0 = np.concatenate([[self.nominal.step_t0[0]], self.bounds])
         t1 = np.concatenate([self.bounds, [math.inf]])
         sel = slice(i, min(i + count, len(cops)))
