@@ -212,8 +212,9 @@ class WalkingController:
             self._early_liftoff(t)
         swing = self._swing_at(t)
         self._choose_anchor(swing, loads)
-        anchored = loads[self.anchor] > self.cfg.swing.contact_load * self.weight and self._flat(soles[self.anchor][0])
-        still = self.gait.k == 0 and swing is None and min(loads.values()) > self.cfg.swing.contact_load * self.weight
+        contact = self.cfg.swing.contact_load * self.weight  # N: a sole carrying more stands
+        anchored = loads[self.anchor] > contact and self._flat(soles[self.anchor][0])
+        still = self.gait.k == 0 and swing is None and min(loads.values()) > contact  # the standing start
         sensed = self.sensing.process(meas, self.anchor.frame, self.gait.stance_pose(self.anchor), anchored, still)
         if self.settling is not None:
             self._follow_landing(t, sensed)
