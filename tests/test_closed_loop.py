@@ -260,19 +260,35 @@ def test_a_tipping_sole_does_not_set_the_attitude():
     assert errs[0.02] < 0.8 * errs[0.0], errs
 
 
-def test_the_believed_heading_follows_the_true_one():
-    """The gyro's yaw bias (calibrated on the standing start, :mod:`wbc_dcm.attitude`) no longer
-    turns the controller's world away from the true one: after 12 flat steps each sole's footstep
-    heading against the sole's true heading, mean over seeds 0-3 measured 0.13 degrees (0.06, 0.07,
-    0.21, 0.19); without the calibration 0.29 (0.35, 0.21, 0.03, 0.56)."""
-    errs = []
+@pytest.fixture(scope="module")
+def twelve_steps():
+    """12 flat steps on seeds 0-3: each sole's last footstep as the controller believes it (side,
+    x, y, z, yaw rows of ``footsteps_planned``) and the true sole at the end of the walk."""
+    out = []
     for seed in range(4):
         log = simulate(load_scenario("flat", [f"seed={seed}", "gait.n_steps=12"]), load_robot("biped12")).log
         table, k = log["footsteps_planned"], len(log["t"]) - 1
         for side in (0, 1):
-            believed = table[table[:, 0] == side][-1, 4]
-            errs.append(abs(np.degrees(believed - log["feet_yaw"][k, side])))
+            out.append((table[table[:, 0] == side][-1], log["feet_pos"][k, side], log["feet_yaw"][k, side]))
+    return out
+
+
+def test_the_believed_heading_follows_the_true_one(twelve_steps):
+    """The gyro's yaw bias (calibrated on the standing start, :mod:`wbc_dcm.attitude`) no longer
+    turns the controller's world away from the true one: after 12 flat steps each sole's footstep
+    heading against the sole's true heading, mean over seeds 0-3 measured 0.13 degrees (0.06, 0.07,
+    0.21, 0.19); without the calibration 0.29 (0.35, 0.21, 0.03, 0.56)."""
+    errs = [abs(np.degrees(believed[4] - yaw)) for believed, _, yaw in twelve_steps]
     assert np.mean(errs) < 0.2, errs
+
+
+def test_the_believed_footsteps_stand_where_the_soles_do(twelve_steps):
+    """A settling landing is measured from the old stance sole only while that sole carries at
+    least the landed one's load (:meth:`WalkingController._follow_landing`): after 12 flat steps
+    each sole's footstep against the true sole, mean distance over seeds 0-3 measured 1.99 mm
+    (seed 2's 3.6 / 3.4 the largest); measured through the whole settle window, 2.53 (seed 2: 5.4 / 5.2)."""
+    errs = [1e3 * float(np.linalg.norm(believed[1:3] - true[:2])) for believed, true, _ in twelve_steps]
+    assert np.mean(errs) < 2.25, errs
 
 
 def test_a_landing_that_settles_into_the_final_stance_replans():

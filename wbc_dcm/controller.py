@@ -217,7 +217,7 @@ class WalkingController:
         still = self.gait.k == 0 and swing is None and min(loads.values()) > contact  # the standing start
         sensed = self.sensing.process(meas, self.anchor.frame, self.gait.stance_pose(self.anchor), anchored, still)
         if self.settling is not None:
-            self._follow_landing(t, sensed)
+            self._follow_landing(t, sensed, loads)
         est = self._estimate = self._estimate_state(sensed)
         if not decide:
             return self._hold(t, est, sensed)
@@ -322,15 +322,23 @@ class WalkingController:
         self._replan(t)
         self.settling = (t + self.cfg.swing.settle_time, swing.side, swing.dst)
 
-    def _follow_landing(self, t: float, sensed: Processed) -> None:
+    def _follow_landing(self, t: float, sensed: Processed, loads: dict) -> None:
         """While a landing settles: follow the landed sole's measured position, low-passed over
         ``LANDING_TAU`` against the encoders' noise; at the end of the window the footstep takes the
         filtered measurement exactly (and its heading, and on unknown ground its height and tilt:
-        :meth:`~wbc_dcm.gait.GaitState.place`) and the plan continues from there."""
+        :meth:`~wbc_dcm.gait.GaitState.place`) and the plan continues from there.
+
+        The landing is measured from the anchor, the old stance sole, and only while that sole
+        carries at least the landed sole's load: past that it unloads, rolls onto its toe and creeps
+        back in push-off, and kinematics anchored on it would carry the creep into the landing as a
+        believed world ahead of the true one (flat seed 1: the single-support CoP's sagittal mean
+        error -3.1 mm with every tick of the window measured, -2.2 without the unloaded ones)."""
         until, side, i = self.settling
         measured = sensed.feet[side.frame][:3, 3]
-        self._landing = measured.copy() if self._landing is None else (
-            self._landing + (measured - self._landing) * min(1.0, self.cfg.tick / LANDING_TAU))
+        if self._landing is None:
+            self._landing = measured.copy()
+        elif loads[self.anchor] >= loads[side]:
+            self._landing = self._landing + (measured - self._landing) * min(1.0, self.cfg.tick / LANDING_TAU)
         error = self._landing[:2] - self.gait.positions[i, :2]
         if np.linalg.norm(error) > LANDING_MOVED and t < until:
             self.gait.move_footsteps(i, error)
