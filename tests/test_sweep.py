@@ -84,6 +84,35 @@ def test_dataset_refuses_a_folder_that_is_not_one(tmp_path):
         sweep.Dataset(tmp_path / "notes.txt")
 
 
+def test_rows_name_their_build_and_a_rerun_says_which_reused_rows_another_build_made(tmp_path):
+    """Every row carries ``build`` (this checkout: the version, its commit, ``-dirty`` with
+    uncommitted changes). A sweep rerun on a dataset whose row another build made reuses the row
+    (its run id leaves the build out) and says so; rows without a build (older datasets) count as
+    unknown."""
+    import re
+
+    from wbc_dcm import __version__
+
+    b = sweep.build_id()
+    assert re.fullmatch(re.escape(__version__) + r"(\+g[0-9a-f]{12}(-dirty)?)?", b), b
+    run = sweep.Run("push", {"push.force": [0, 1500, 0], "duration": 1.0}, 0)
+    assert sweep.make_row(run, {"error": "x", "build": b})["build"] == b
+    out = tmp_path / "s"
+    ds = sweep.Dataset(out)
+    ds.append([sweep.make_row(run, {"summary": {"steps": 3}, "build": "0.0.1+gdeadbeef0000"})])
+    assert ds.other_builds({run.run_id}) == {"0.0.1+gdeadbeef0000": 1}
+    assert ds.other_builds({run.run_id}, build="0.0.1+gdeadbeef0000") == {}
+    assert ds.other_builds({"another"}) == {}
+    old = sweep.Dataset(tmp_path / "old")
+    old.append([{k: v for k, v in sweep.make_row(run, {"summary": {"steps": 3}}).items() if k != "build"}])
+    assert old.other_builds({run.run_id}) == {"unknown": 1}
+    rc, so, se = run_cli("sweep", "push", "--grid", "push.force=[[0, 1500, 0]]", "--seeds", "0", "--set", SHORT,
+                         "--workers", "1", "--out", str(out), "-q")
+    assert rc == 0, se
+    assert "1 already in" in se and "(0 new, 0 failed)" in so
+    assert "1 of those rows were made by another build (0.0.1+gdeadbeef0000: 1; this is " + b in se
+
+
 def test_recovered_needs_three_steps_after_the_push_and_k_of_n_climbs_the_ladder():
     ok = {"error": None, "fell": False, "steps_after_push": 3}
     assert studies.recovered(ok)

@@ -427,6 +427,13 @@ def cmd_study(args) -> int:
     if data.get("reused_rows"):
         print(f"note: {data['reused_rows']} runs were not run again: their rows were already in {rows} "
               "(give another --out after changing the code)", file=sys.stderr)
+    other = data.get("reused_other_builds") or {}
+    if other:
+        from .sweep import build_id
+
+        print(f"warning: {sum(other.values())} of the reused rows were made by another build "
+              f"({', '.join(f'{b}: {n}' for b, n in sorted(other.items()))}; this is {build_id()}): "
+              "their figures are not this code's", file=sys.stderr)
     return 0
 
 

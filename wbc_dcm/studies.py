@@ -6,7 +6,8 @@ rows as runs finish, a rerun with the same ``out`` finishes an interrupted study
 a run); the study's table is made from the rows and returned as a plain dict; ``wbc-dcm study
 NAME`` prints it and writes ``DIR/NAME.json`` beside the rows in ``DIR/NAME.parquet``. A row is
 reused whenever its run (scenario, values, seed) is already there, whatever code made it: after
-changing the controller, give a new ``out`` (the table's ``reused_rows`` counts them).
+changing the controller, give a new ``out`` (the table's ``reused_rows`` counts them, and
+``reused_other_builds`` those another build made, by build: :func:`wbc_dcm.sweep.build_id`).
 
 Seeds: push and terrain outcomes flip on rounding, so every figure is over ``seeds`` (default
 :data:`DEFAULT_SEEDS`, three) and a recovery is reported as recovered-on-k-of-n.
@@ -99,6 +100,7 @@ class Engine:
         self.progress, self.desc = progress, desc
         self.bar = None
         self.reused = 0  # runs whose rows were already in ``out`` (an earlier, interrupted or finished, study)
+        self.other_builds: dict[str, int] = {}  # of those, how many each other build made (sweep.Dataset.other_builds)
 
     def __enter__(self):
         from . import progress as prog
@@ -118,7 +120,11 @@ class Engine:
         """The rows of ``runs`` (see :func:`wbc_dcm.sweep.execute`), in their order."""
         from . import sweep
 
-        self.reused += len({r.run_id for r in runs} & sweep.Dataset(self.out).run_ids())
+        ds = sweep.Dataset(self.out)
+        done = {r.run_id for r in runs} & ds.run_ids()
+        self.reused += len(done)
+        for b, n in (ds.other_builds(done) if done else {}).items():
+            self.other_builds[b] = self.other_builds.get(b, 0) + n
         return sweep.execute(runs, self.out, self.client, bar=self.bar)
 
 
@@ -231,7 +237,7 @@ def push_map(robot_name: str = "biped12", phases=(0.25, 0.5, 0.75), directions=N
             for (c, _), row in zip(level, rows):
                 counts[c][J] = counts[c].get(J, 0) + recovered(row)
             alive = [c for c in alive if counts[c][J] > 0]
-        reused = eng.reused
+        reused, other = eng.reused, dict(eng.other_builds)
     n = len(seeds)
     table = []
     for dname in directions:
@@ -247,7 +253,7 @@ def push_map(robot_name: str = "biped12", phases=(0.25, 0.5, 0.75), directions=N
             table.append(row)
     return {"robot": robot_name, "ladder": list(ladder), "seeds": seeds, "settle": settle,
             "recovered_when": f"no fall or stop before the end ({settle:g} s after the push) and >= {RECOVERY_STEPS} "
-            "touchdowns after the push", "runs": runs, "reused_rows": reused, "table": table}
+            "touchdowns after the push", "runs": runs, "reused_rows": reused, "reused_other_builds": other, "table": table}
 
 
 # ---- the other studies ---------------------------------------------------------------------------------
@@ -284,6 +290,7 @@ def mpc_comparison(seeds=DEFAULT_SEEDS, workers: int | None = None, scheduler: s
                           overrides=[*overrides, f'controller.mpc.kind="{k}"'])
             result[k] = {"flat": aggregate(flat[k]), "push_map": pm["table"], "runs": len(flat[k]) + pm["runs"]}
         result["reused_rows"] = eng.reused
+        result["reused_other_builds"] = dict(eng.other_builds)
     return result
 
 
@@ -305,7 +312,7 @@ def ekf_comparison(scenario: str = "flat", seeds=DEFAULT_SEEDS, workers: int | N
     pairs = _runs(scenario, EKF_VARIANTS, seeds, _fixed(overrides))
     with Engine(out=out, client=client, workers=workers, scheduler=scheduler, progress=progress, desc="study ekf") as eng:
         by = _by_variant(pairs, eng.run([r for _, r in pairs]))
-    return {"scenario": scenario, "seeds": [int(s) for s in seeds], "reused_rows": eng.reused,
+    return {"scenario": scenario, "seeds": [int(s) for s in seeds], "reused_rows": eng.reused, "reused_other_builds": dict(eng.other_builds),
             "variants": {k: dict(v) for k, v in EKF_VARIANTS.items()},
             **{k: aggregate(by[k]) for k in EKF_VARIANTS}}
 
@@ -318,7 +325,7 @@ def terrain_sweep(seeds=TERRAIN_SEEDS, workers: int | None = None, scheduler: st
     pairs = _runs("terrain", variants, seeds, _fixed(overrides))
     with Engine(out=out, client=client, workers=workers, scheduler=scheduler, progress=progress, desc="study terrain") as eng:
         rows = eng.run([r for _, r in pairs])
-        reused = eng.reused
+        reused, other = eng.reused, dict(eng.other_builds)
     keys = ("fell", "fall_time", "error", "steps", "distance", "max_dcm_error", "rms_dcm_error", "min_cop_margin",
             "adaptations")
     table = [{"seed": run.seed, "step_adaptation": a, **{k: row.get(k) for k in keys}}
@@ -327,7 +334,7 @@ def terrain_sweep(seeds=TERRAIN_SEEDS, workers: int | None = None, scheduler: st
     upright = {("with_adaptation" if a else "without_adaptation"):
                f"{sum(not (r['fell'] or r['error']) for r in table if r['step_adaptation'] == a)}/{len(seeds)}"
                for a in (True, False)}
-    return {"seeds": [int(s) for s in seeds], "reused_rows": reused, "upright": upright, "rows": table}
+    return {"seeds": [int(s) for s in seeds], "reused_rows": reused, "reused_other_builds": other, "upright": upright, "rows": table}
 
 
 def report(name: str, data: dict) -> str:

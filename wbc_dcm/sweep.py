@@ -39,6 +39,11 @@ flight. Rerun with the same ``DIR``, a sweep runs only the runs whose ``run_id``
 it adds the missing rows and replaces none (a failed run keeps its row; delete the dataset's
 files to run everything again). One sweep at a time writes to a dataset.
 
+Builds. A row also names the code that made it: ``build`` (:func:`build_id`, the package version
+and, in a git checkout, its commit, ``-dirty`` with uncommitted changes). The run id leaves it out,
+so a rerun after a code change still reuses the old rows; ``wbc-dcm sweep`` and ``wbc-dcm study``
+then say how many of the reused rows another build made (:meth:`Dataset.other_builds`).
+
 Schema. Parquet readers take a dataset's columns from its first file, so the first part file
 (in name order) always holds the union of every part's columns: a batch that brings a new column,
 or the first value of a column that was empty so far, rewrites the first part with the widened
@@ -56,11 +61,13 @@ Workers need this package installed and, for a scenario given as a path, that pa
 from __future__ import annotations
 
 import contextlib
+import functools
 import hashlib
 import itertools
 import json
 import math
 import os
+import subprocess
 import sys
 import time
 import uuid
@@ -72,7 +79,7 @@ from .errors import ConfigError, WbcError
 
 FLUSH_SECONDS = 60.0  # s: a run finishing this long after the last part writes the rows so far (bounds a kill's loss)
 PART_GLOB = "part-*.parquet"
-RESERVED = ("run_id", "scenario", "seed", "error")  # columns of every row, never a parameter's name
+RESERVED = ("run_id", "scenario", "seed", "build", "error")  # columns of every row, never a parameter's name
 EXTRA_HINT = "pip install 'wbc-dcm[sweep]'"
 
 
@@ -231,6 +238,24 @@ def _one_line(e: BaseException) -> str:
     return f"{type(e).__name__}: {msg[0]}" if msg else type(e).__name__
 
 
+@functools.lru_cache(maxsize=None)
+def build_id() -> str:
+    """The code this process runs: ``wbc_dcm.__version__``, and in a git checkout ``+g`` and the
+    commit's first 12 hex digits, ``-dirty`` when the package's files differ from it (one ``git``
+    call per process; without git, or outside a checkout, the version alone)."""
+    from . import __version__
+
+    here = Path(__file__).resolve().parent
+    try:
+        commit = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True,
+                                timeout=10, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "status", "--porcelain", "--", "."], cwd=here, capture_output=True,
+                               text=True, timeout=10, check=True).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return __version__
+    return f"{__version__}+g{commit[:12]}{'-dirty' if dirty else ''}"
+
+
 def execute_run(run: Run, derive: Callable | None = None) -> dict:
     """Simulate one run (in a worker): ``{"summary": dict, "derived": dict}``, or ``{"error": str}``
     when it raised. ``derive(result)`` (a module-level function: it travels to the workers) adds
@@ -241,9 +266,9 @@ def execute_run(run: Run, derive: Callable | None = None) -> dict:
 
         sc = load_scenario(run.scenario, run.overrides())
         res = simulate(sc, _robot(sc.robot))
-        return {"summary": res.summary, "derived": derive(res) if derive is not None else {}}
+        return {"summary": res.summary, "derived": derive(res) if derive is not None else {}, "build": build_id()}
     except Exception as e:  # noqa: BLE001  (a failed run is a row, never lost)
-        return {"error": _one_line(e)}
+        return {"error": _one_line(e), "build": build_id()}
 
 
 # ---- rows and the dataset ---------------------------------------------------------------------------
@@ -263,6 +288,7 @@ def make_row(run: Run, result: dict) -> dict:
     row: dict = {"run_id": run.run_id, "scenario": run.scenario}
     row.update({k: _plain(v) for k, v in run.params.items()})
     row["seed"] = int(run.seed)
+    row["build"] = result.get("build")
     summary = result.get("summary") or {}
     for k, v in summary.items():
         if k not in row and k != "error":
@@ -360,6 +386,22 @@ class Dataset:
         """The ``run_id`` of every row."""
         pq = _need("pyarrow.parquet")
         return {i for p in self.parts() for i in pq.read_table(p, columns=["run_id"]).column("run_id").to_pylist()}
+
+    def other_builds(self, run_ids: set[str], build: str | None = None) -> dict[str, int]:
+        """Of the rows of ``run_ids``, how many each build other than ``build`` (default this
+        process's, :func:`build_id`) made; rows from before builds were recorded count as
+        ``"unknown"``."""
+        pq = _need("pyarrow.parquet")
+        build = build_id() if build is None else build
+        counts: dict[str, int] = {}
+        for p in self.parts():
+            names = pq.read_schema(p).names
+            cols = ["run_id"] + (["build"] if "build" in names else [])
+            t = pq.read_table(p, columns=cols).to_pydict()
+            for rid, b in zip(t["run_id"], t.get("build", [None] * len(t["run_id"]))):
+                if rid in run_ids and b != build:
+                    counts[b or "unknown"] = counts.get(b or "unknown", 0) + 1
+        return counts
 
     def rows(self) -> list[dict]:
         """Every row (dicts, the dataset's columns)."""
@@ -529,6 +571,11 @@ def cmd_sweep(args) -> int:
     done = ds.run_ids() & {r.run_id for r in runs}
     print(f"sweep {args.scenario}: {len(runs)} runs ({len(runs) // len(seeds)} combinations x {len(seeds)} seeds), "
           f"{len(done)} already in {args.out}", file=sys.stderr)
+    other = ds.other_builds(done) if done else {}
+    if other:
+        print(f"warning: {sum(other.values())} of those rows were made by another build "
+              f"({', '.join(f'{b}: {n}' for b, n in sorted(other.items()))}; this is {build_id()}) and are not run "
+              "again: give a new --out to run them with this code", file=sys.stderr)
 
     def stop(signum, frame):  # SIGTERM ends like Ctrl-C: the finished rows are written first
         raise KeyboardInterrupt
