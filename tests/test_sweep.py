@@ -100,17 +100,18 @@ def test_rows_name_their_build_and_a_rerun_says_which_reused_rows_another_build_
     out = tmp_path / "s"
     ds = sweep.Dataset(out)
     ds.append([sweep.make_row(run, {"summary": {"steps": 3}, "build": "0.0.1+gdeadbeef0000"})])
-    assert ds.other_builds({run.run_id}) == {"0.0.1+gdeadbeef0000": 1}
-    assert ds.other_builds({run.run_id}, build="0.0.1+gdeadbeef0000") == {}
-    assert ds.other_builds({"another"}) == {}
+    assert ds.builds() == {run.run_id: "0.0.1+gdeadbeef0000"}
+    assert sweep.other_builds(ds.builds(), {run.run_id}) == {"0.0.1+gdeadbeef0000": 1}
+    assert sweep.other_builds(ds.builds(), {run.run_id}, build="0.0.1+gdeadbeef0000") == {}
+    assert sweep.other_builds(ds.builds(), {"another"}) == {}
     old = sweep.Dataset(tmp_path / "old")
     old.append([{k: v for k, v in sweep.make_row(run, {"summary": {"steps": 3}}).items() if k != "build"}])
-    assert old.other_builds({run.run_id}) == {"unknown": 1}
+    assert sweep.other_builds(old.builds(), {run.run_id}) == {"unknown": 1}
     rc, so, se = run_cli("sweep", "push", "--grid", "push.force=[[0, 1500, 0]]", "--seeds", "0", "--set", SHORT,
                          "--workers", "1", "--out", str(out), "-q")
     assert rc == 0, se
     assert "1 already in" in se and "(0 new, 0 failed)" in so
-    assert "1 of those rows were made by another build (0.0.1+gdeadbeef0000: 1; this is " + b in se
+    assert "of those rows another build made 1 (0.0.1+gdeadbeef0000: 1; this is " + b + ")" in se
 
 
 def test_recovered_needs_three_steps_after_the_push_and_k_of_n_climbs_the_ladder():

@@ -427,13 +427,11 @@ def cmd_study(args) -> int:
     if data.get("reused_rows"):
         print(f"note: {data['reused_rows']} runs were not run again: their rows were already in {rows} "
               "(give another --out after changing the code)", file=sys.stderr)
-    other = data.get("reused_other_builds") or {}
-    if other:
-        from .sweep import build_id
+    if data.get("reused_other_builds"):
+        from .sweep import other_builds_text
 
-        print(f"warning: {sum(other.values())} of the reused rows were made by another build "
-              f"({', '.join(f'{b}: {n}' for b, n in sorted(other.items()))}; this is {build_id()}): "
-              "their figures are not this code's", file=sys.stderr)
+        print(f"warning: of the reused rows {other_builds_text(data['reused_other_builds'])}: their figures are "
+              "not this code's", file=sys.stderr)
     return 0
 
 

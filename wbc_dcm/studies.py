@@ -100,7 +100,7 @@ class Engine:
         self.progress, self.desc = progress, desc
         self.bar = None
         self.reused = 0  # runs whose rows were already in ``out`` (an earlier, interrupted or finished, study)
-        self.other_builds: dict[str, int] = {}  # of those, how many each other build made (sweep.Dataset.other_builds)
+        self.other_builds: dict[str, int] = {}  # of those, how many each other build made (sweep.other_builds)
 
     def __enter__(self):
         from . import progress as prog
@@ -120,12 +120,16 @@ class Engine:
         """The rows of ``runs`` (see :func:`wbc_dcm.sweep.execute`), in their order."""
         from . import sweep
 
-        ds = sweep.Dataset(self.out)
-        done = {r.run_id for r in runs} & ds.run_ids()
+        builds = sweep.Dataset(self.out).builds()
+        done = {r.run_id for r in runs} & builds.keys()
         self.reused += len(done)
-        for b, n in (ds.other_builds(done) if done else {}).items():
+        for b, n in sweep.other_builds(builds, done).items():
             self.other_builds[b] = self.other_builds.get(b, 0) + n
         return sweep.execute(runs, self.out, self.client, bar=self.bar)
+
+    def reuse(self) -> dict:
+        """A study table's ``reused_rows`` and ``reused_other_builds`` (the module docstring)."""
+        return {"reused_rows": self.reused, "reused_other_builds": dict(self.other_builds)}
 
 
 @contextlib.contextmanager
@@ -237,7 +241,7 @@ def push_map(robot_name: str = "biped12", phases=(0.25, 0.5, 0.75), directions=N
             for (c, _), row in zip(level, rows):
                 counts[c][J] = counts[c].get(J, 0) + recovered(row)
             alive = [c for c in alive if counts[c][J] > 0]
-        reused, other = eng.reused, dict(eng.other_builds)
+        reuse = eng.reuse()
     n = len(seeds)
     table = []
     for dname in directions:
@@ -253,7 +257,7 @@ def push_map(robot_name: str = "biped12", phases=(0.25, 0.5, 0.75), directions=N
             table.append(row)
     return {"robot": robot_name, "ladder": list(ladder), "seeds": seeds, "settle": settle,
             "recovered_when": f"no fall or stop before the end ({settle:g} s after the push) and >= {RECOVERY_STEPS} "
-            "touchdowns after the push", "runs": runs, "reused_rows": reused, "reused_other_builds": other, "table": table}
+            "touchdowns after the push", "runs": runs, **reuse, "table": table}
 
 
 # ---- the other studies ---------------------------------------------------------------------------------
@@ -289,8 +293,7 @@ def mpc_comparison(seeds=DEFAULT_SEEDS, workers: int | None = None, scheduler: s
             pm = push_map(phases=(0.5,), seeds=seeds, ladder=push_ladder, engine=eng,
                           overrides=[*overrides, f'controller.mpc.kind="{k}"'])
             result[k] = {"flat": aggregate(flat[k]), "push_map": pm["table"], "runs": len(flat[k]) + pm["runs"]}
-        result["reused_rows"] = eng.reused
-        result["reused_other_builds"] = dict(eng.other_builds)
+        result.update(eng.reuse())
     return result
 
 
@@ -312,7 +315,7 @@ def ekf_comparison(scenario: str = "flat", seeds=DEFAULT_SEEDS, workers: int | N
     pairs = _runs(scenario, EKF_VARIANTS, seeds, _fixed(overrides))
     with Engine(out=out, client=client, workers=workers, scheduler=scheduler, progress=progress, desc="study ekf") as eng:
         by = _by_variant(pairs, eng.run([r for _, r in pairs]))
-    return {"scenario": scenario, "seeds": [int(s) for s in seeds], "reused_rows": eng.reused, "reused_other_builds": dict(eng.other_builds),
+    return {"scenario": scenario, "seeds": [int(s) for s in seeds], **eng.reuse(),
             "variants": {k: dict(v) for k, v in EKF_VARIANTS.items()},
             **{k: aggregate(by[k]) for k in EKF_VARIANTS}}
 
@@ -325,7 +328,7 @@ def terrain_sweep(seeds=TERRAIN_SEEDS, workers: int | None = None, scheduler: st
     pairs = _runs("terrain", variants, seeds, _fixed(overrides))
     with Engine(out=out, client=client, workers=workers, scheduler=scheduler, progress=progress, desc="study terrain") as eng:
         rows = eng.run([r for _, r in pairs])
-        reused, other = eng.reused, dict(eng.other_builds)
+        reuse = eng.reuse()
     keys = ("fell", "fall_time", "error", "steps", "distance", "max_dcm_error", "rms_dcm_error", "min_cop_margin",
             "adaptations")
     table = [{"seed": run.seed, "step_adaptation": a, **{k: row.get(k) for k in keys}}
@@ -334,7 +337,7 @@ def terrain_sweep(seeds=TERRAIN_SEEDS, workers: int | None = None, scheduler: st
     upright = {("with_adaptation" if a else "without_adaptation"):
                f"{sum(not (r['fell'] or r['error']) for r in table if r['step_adaptation'] == a)}/{len(seeds)}"
                for a in (True, False)}
-    return {"seeds": [int(s) for s in seeds], "reused_rows": reused, "reused_other_builds": other, "upright": upright, "rows": table}
+    return {"seeds": [int(s) for s in seeds], **reuse, "upright": upright, "rows": table}
 
 
 def report(name: str, data: dict) -> str:

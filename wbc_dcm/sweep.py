@@ -42,7 +42,7 @@ files to run everything again). One sweep at a time writes to a dataset.
 Builds. A row also names the code that made it: ``build`` (:func:`build_id`, the package version
 and, in a git checkout, its commit, ``-dirty`` with uncommitted changes). The run id leaves it out,
 so a rerun after a code change still reuses the old rows; ``wbc-dcm sweep`` and ``wbc-dcm study``
-then say how many of the reused rows another build made (:meth:`Dataset.other_builds`).
+then say how many of the reused rows another build made (:func:`other_builds`).
 
 Schema. Parquet readers take a dataset's columns from its first file, so the first part file
 (in name order) always holds the union of every part's columns: a batch that brings a new column,
@@ -256,6 +256,27 @@ def build_id() -> str:
     return f"{__version__}+g{commit[:12]}{'-dirty' if dirty else ''}"
 
 
+def other_builds(builds: dict[str, str | None], run_ids, build: str | None = None) -> dict[str, int]:
+    """Of the rows of ``run_ids`` in ``builds`` (:meth:`Dataset.builds`), how many each build other
+    than ``build`` (default this process's, :func:`build_id`) made; rows without a build count as
+    ``"unknown"``."""
+    if not run_ids:
+        return {}  # (nothing reused: no git call)
+    build = build_id() if build is None else build
+    counts: dict[str, int] = {}
+    for rid in run_ids:
+        b = builds.get(rid, build)
+        if b != build:
+            counts[b or "unknown"] = counts.get(b or "unknown", 0) + 1
+    return counts
+
+
+def other_builds_text(counts: dict[str, int]) -> str:
+    """``another build made N (build: n, ...; this is B)``, for a warning about reused rows."""
+    listed = ", ".join(f"{b}: {n}" for b, n in sorted(counts.items()))
+    return f"another build made {sum(counts.values())} ({listed}; this is {build_id()})"
+
+
 def execute_run(run: Run, derive: Callable | None = None) -> dict:
     """Simulate one run (in a worker): ``{"summary": dict, "derived": dict}``, or ``{"error": str}``
     when it raised. ``derive(result)`` (a module-level function: it travels to the workers) adds
@@ -384,24 +405,18 @@ class Dataset:
 
     def run_ids(self) -> set[str]:
         """The ``run_id`` of every row."""
-        pq = _need("pyarrow.parquet")
-        return {i for p in self.parts() for i in pq.read_table(p, columns=["run_id"]).column("run_id").to_pylist()}
+        return set(self.builds())
 
-    def other_builds(self, run_ids: set[str], build: str | None = None) -> dict[str, int]:
-        """Of the rows of ``run_ids``, how many each build other than ``build`` (default this
-        process's, :func:`build_id`) made; rows from before builds were recorded count as
-        ``"unknown"``."""
+    def builds(self) -> dict[str, str | None]:
+        """Each row's ``run_id`` -> the ``build`` that made it (None for rows from before builds
+        were recorded)."""
         pq = _need("pyarrow.parquet")
-        build = build_id() if build is None else build
-        counts: dict[str, int] = {}
+        out: dict[str, str | None] = {}
         for p in self.parts():
-            names = pq.read_schema(p).names
-            cols = ["run_id"] + (["build"] if "build" in names else [])
+            cols = ["run_id"] + (["build"] if "build" in pq.read_schema(p).names else [])
             t = pq.read_table(p, columns=cols).to_pydict()
-            for rid, b in zip(t["run_id"], t.get("build", [None] * len(t["run_id"]))):
-                if rid in run_ids and b != build:
-                    counts[b or "unknown"] = counts.get(b or "unknown", 0) + 1
-        return counts
+            out.update(zip(t["run_id"], t.get("build", [None] * len(t["run_id"]))))
+        return out
 
     def rows(self) -> list[dict]:
         """Every row (dicts, the dataset's columns)."""
@@ -568,14 +583,14 @@ def cmd_sweep(args) -> int:
     runs = plan(args.scenario, grid, seeds, fixed)
     ds = Dataset(args.out)
     _need("distributed")
-    done = ds.run_ids() & {r.run_id for r in runs}
+    builds = ds.builds()
+    done = builds.keys() & {r.run_id for r in runs}
     print(f"sweep {args.scenario}: {len(runs)} runs ({len(runs) // len(seeds)} combinations x {len(seeds)} seeds), "
           f"{len(done)} already in {args.out}", file=sys.stderr)
-    other = ds.other_builds(done) if done else {}
+    other = other_builds(builds, done)
     if other:
-        print(f"warning: {sum(other.values())} of those rows were made by another build "
-              f"({', '.join(f'{b}: {n}' for b, n in sorted(other.items()))}; this is {build_id()}) and are not run "
-              "again: give a new --out to run them with this code", file=sys.stderr)
+        print(f"warning: of those rows {other_builds_text(other)}; they are not run again: give a new --out to "
+              "run them with this code", file=sys.stderr)
 
     def stop(signum, frame):  # SIGTERM ends like Ctrl-C: the finished rows are written first
         raise KeyboardInterrupt
