@@ -66,6 +66,20 @@ def test_same_seed_same_log_bit_for_bit():
     assert not np.array_equal(a["dcm_est"], c["dcm_est"])  # the seed drives the sensor noise
 
 
+def test_the_zmp_baseline_repeats_bit_for_bit_in_one_process():
+    """A sweep worker runs many scenarios in one process: a run must not depend on what ran before
+    it. The ZMP baseline's QP (proxsuite's iterate depended on where its arrays sat in memory) is
+    run three times, the heap moved on between runs."""
+    sc = load_scenario("flat", ["duration=1.0", 'controller.mpc.kind="zmp_fixed"'])
+    rng, held, logs = np.random.default_rng(0), [], []
+    for _ in range(3):
+        held.append([bytearray(int(rng.integers(1, 5000))) for _ in range(20)])
+        logs.append(simulate(sc, load_robot("biped12")).log)
+    for log in logs[1:]:
+        for k in ("qpos", "cop_cmd", "com_cmd"):
+            assert np.array_equal(logs[0][k], log[k]), k
+
+
 def test_nan_measurement_raises_state_error():
     from wbc_dcm.controller import WalkingController
     from wbc_dcm.errors import StateError

@@ -95,3 +95,32 @@ def test_infeasible_raises():
         mpc.solve(np.zeros((3, 2)), np.zeros((N, 2)), A, b)
     with pytest.raises(SolverError, match="non-finite"):
         mpc.solve(np.full((3, 2), np.nan), np.zeros((N, 2)), A, b)
+
+
+def test_a_solve_does_not_depend_on_where_the_solver_sits_in_memory():
+    """The same problem on fresh solvers, each made after a different amount of the heap is taken:
+    one result, bit for bit. proxsuite's own iterate differs in its last bits with its work arrays'
+    placement (here 2-3 different results over 40 solvers), so a run would depend on what ran before it
+    in the same process; the exact solve on proxsuite's active set does not."""
+    rng = np.random.default_rng(0)
+    zr = np.tile([0.0, -0.2], (N, 1))
+    A, b = polygons(np.ones(N), 0.0)
+    results, held = set(), []
+    for _ in range(40):
+        held.append(bytearray(int(rng.integers(1, 5000))))  # move the small-object heap on
+        mpc = ZmpMpc(OMEGA, DT, N)
+        sol = mpc.solve(np.zeros((3, 2)), zr, A, b)
+        assert sol.status == "PROXQP_SOLVED" and sol.n_active > 0
+        results.add(sol.jerk.tobytes())
+        held.append(mpc)
+    assert len(results) == 1
+
+
+def test_unconstrained_optimum_is_the_exact_minimiser():
+    mpc = ZmpMpc(OMEGA, DT, N)
+    zr = np.tile([0.01, -0.02], (N, 1))
+    A, b = polygons(np.zeros(N), 1.0)  # the double-support box about the start: the reference is well inside
+    sol = mpc.solve(np.zeros((3, 2)), zr, A, b)
+    assert sol.status == "UNCONSTRAINED_OPTIMAL" and sol.iterations == 0
+    g = 2.0 * mpc.Pu.T @ (-zr)  # z_free = 0 from rest; w_zmp = 1
+    np.testing.assert_allclose(mpc._Hs @ sol.jerk, -g, rtol=0, atol=1e-12)

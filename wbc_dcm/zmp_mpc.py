@@ -13,8 +13,19 @@ Condensed over N stages: Z = [z_1 .. z_N] = Pz s_0 + Pu J. Cost (Wieber 2006):
 
 Constraints: A_k z_k <= b_k for k = 1..N, the support polygon at that stage, in the same padded
 (N, m, 2) / (N, m) format as :class:`wbc_dcm.mpc.DcmMpc` (``zmp_ref[k]``, ``A[k]``, ``b[k]`` refer
-to stage k+1, one period ahead). Decision vector [j_x (N), j_y (N)]. proxsuite dense QP built once
-(n = 2N, n_eq = 0, n_in = N m), updated and warm started every tick.
+to stage k+1, one period ahead). Decision vector J = [j_x (N), j_y (N)]; the QP is
+min 1/2 J^T H J + g^T J s.t. C J <= u, with H = kron(I_2, Hs) fixed.
+
+Solve. As in the DCM-MPC, the unconstrained minimiser J0 = -H^-1 g (Hs^-1 built once) is the
+optimum when it satisfies every polygon row, and is returned as is (``"UNCONSTRAINED_OPTIMAL"``;
+walking on flat ground no row is ever active). Otherwise proxsuite's dense QP (built once: n = 2N,
+n_eq = 0, n_in = N m; updated and warm started every tick) finds the active set, and the solution
+is the exact optimum on that set (rows with a positive multiplier W: J = J0 - H^-1 C_W^T lambda,
+(C_W H^-1 C_W^T) lambda = C_W J0 - u_W), kept when lambda >= 0 and every row holds within
+``POLISH_TOL``. proxsuite's own iterate is not returned: its last bits depend on where its work
+arrays sit in memory (the same problem on 40 fresh solver objects gave 2 different results), so a
+run's result would depend on what ran before it in the same process (a sweep worker); the exact
+solve on the active set depends only on that set.
 
 Frames and units: world frame, x forward, y left; metres, seconds.
 """
@@ -31,6 +42,7 @@ from .mpc import pad_polygons
 
 _INF = 1e20
 ACTIVE_TOL = 1e-6  # m: a polygon row within this of equality counts as active
+POLISH_TOL = 1e-9  # m: the exact solve on proxsuite's active set may exceed an inactive row by this (else proxsuite's iterate stands)
 
 
 @dataclass(frozen=True)
@@ -109,6 +121,7 @@ class ZmpMpc:
         hs = 2.0 * (self.w_zmp * self.Pu.T @ self.Pu + self.w_jerk * np.eye(n_)
                     + self.w_vel * self._Pv_j.T @ self._Pv_j)
         self._Hs = hs
+        self._Hs_inv = np.linalg.inv(hs)  # condition number about 6e4 at 75 stages of 0.02 s
         self._H = np.kron(np.eye(2), hs)
         self._n_in = n_ * self.n_poly_rows
         self._l = np.full(self._n_in, -_INF)
@@ -164,7 +177,32 @@ class ZmpMpc:
         C = np.concatenate([A[:, :, 0, None] * self.Pu[:, None, :], A[:, :, 1, None] * self.Pu[:, None, :]],
                            axis=2).reshape(self._n_in, 2 * n_)
         u = (b - np.einsum("kmi,ki->km", A, z_free)).ravel()
-        qp = self._qp
+        x, z, iterations, status = self._solve_qp(g, C, u)
+        slack = C @ x - u
+        viol = float(np.max(slack))
+        if viol > 1e-4:
+            self.reset()
+            raise SolverError(f"zmp mpc: solution violates the support polygon by {viol:.2e} m")
+        self._x_prev, self._z_prev = x, z
+        jerk = x.reshape(2, n_).T.copy()
+        com = self.predict(s0, jerk)
+        zmp = com[1:, 0, :] - com[1:, 2, :] / self.omega**2
+        return ZmpMpcSolution(zmp=zmp, com=com, jerk=jerk, first_jerk=jerk[0].copy(), next_state=com[1].copy(),
+                              iterations=iterations, status=status,
+                              n_active=int(np.count_nonzero(slack > -ACTIVE_TOL)))
+
+    def _h_inv(self, v: np.ndarray) -> np.ndarray:
+        """H^-1 v for v (2N,) or (2N, k), H = kron(I_2, Hs): Hs^-1 on each axis's block."""
+        n_ = self.horizon
+        return np.concatenate([self._Hs_inv @ v[:n_], self._Hs_inv @ v[n_:]])
+
+    def _solve_qp(self, g: np.ndarray, C: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, str]:
+        """min 1/2 J^T H J + g^T J s.t. C J <= u (module docstring): (J, multipliers (N m,),
+        proxsuite's iterations, status)."""
+        x0 = -self._h_inv(g)
+        if np.all(C @ x0 <= u):
+            return x0, np.zeros(self._n_in), 0, "UNCONSTRAINED_OPTIMAL"
+        qp, n_, m = self._qp, self.horizon, self.n_poly_rows
         if not self._initialised:
             qp.init(self._H, g, None, None, C, self._l, u)
             self._initialised = True
@@ -182,20 +220,21 @@ class ZmpMpc:
             qp.solve(x_ws, None, z_ws)
         info = qp.results.info
         x = np.asarray(qp.results.x, dtype=float).copy()
+        z = np.asarray(qp.results.z, dtype=float).copy()
         if info.status != proxqp.QPSolverOutput.PROXQP_SOLVED or not np.isfinite(x).all():
             self.reset()
             raise SolverError(f"zmp mpc: proxsuite returned {info.status.name} after {info.iter} iterations "
                               f"(primal residual {info.pri_res:.2e}); support polygons infeasible or problem ill-posed")
-        slack = C @ x - u
-        viol = float(np.max(slack))
-        if viol > 1e-4:
-            self.reset()
-            raise SolverError(f"zmp mpc: solution violates the support polygon by {viol:.2e} m")
-        self._x_prev = x
-        self._z_prev = np.asarray(qp.results.z, dtype=float).copy()
-        jerk = x.reshape(2, n_).T.copy()
-        com = self.predict(s0, jerk)
-        zmp = com[1:, 0, :] - com[1:, 2, :] / self.omega**2
-        return ZmpMpcSolution(zmp=zmp, com=com, jerk=jerk, first_jerk=jerk[0].copy(), next_state=com[1].copy(),
-                              iterations=int(info.iter), status=info.status.name,
-                              n_active=int(np.count_nonzero(slack > -ACTIVE_TOL)))
+        rows = np.flatnonzero((z > 0.0) & (C @ x - u > -ACTIVE_TOL))  # the active set: binding, with a multiplier
+        if len(rows):
+            Ca = C[rows]
+            HiCt = self._h_inv(Ca.T)  # H^-1 C_W^T (2N, k)
+            try:
+                lam = np.linalg.solve(Ca @ HiCt, Ca @ x0 - u[rows])
+            except np.linalg.LinAlgError:  # dependent rows: proxsuite's iterate stands
+                return x, z, int(info.iter), info.status.name
+            exact = x0 - HiCt @ lam
+            if np.all(lam >= 0.0) and np.all(C @ exact - u <= POLISH_TOL):
+                x, z = exact, np.zeros(self._n_in)
+                z[rows] = lam
+        return x, z, int(info.iter), info.status.name
