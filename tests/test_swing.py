@@ -3,7 +3,7 @@
 import numpy as np
 import pytest
 
-from wbc_dcm.swing import SwingFoot, swing_position, swing_state
+from wbc_dcm.swing import CLEARANCE_SAMPLES, SwingFoot, swing_clearance, swing_position, swing_state
 
 
 def test_swing_trajectory_ends_apex_and_velocity():
@@ -77,3 +77,35 @@ def test_a_foot_behind_its_target_is_held_up_and_not_landed_on_the_clock():
     assert foot.target()[2] == pytest.approx(0.025)
     foot.measure(foot.goal)
     assert not foot.lagging
+
+
+def _tread(edge: float, drop: float):
+    """Ground at 0 up to x = edge, ``drop`` (m, negative: lower) beyond: a step down along x."""
+    return lambda x, y: np.where(np.asarray(x) < edge, 0.0, drop)
+
+
+def test_clearance_counts_the_heel_crossing_a_tread_edge():
+    """Steps seed 7's landing: from x 0.07 on the upper tread to 0.415 on one 38 mm lower whose edge
+    is at 0.30. The centre passes the edge early; the heel (0.11 m behind) is still over the upper
+    tread at the last sample before the landing, where the straight path has come down 10/11 of the
+    drop: that is the clearance. The centre alone saw only the drop at the last sample before x 0.30."""
+    ground = _tread(0.30, -0.038)
+    p0, p1 = np.array([0.07, -0.07, 0.0]), np.array([0.415, -0.07, -0.038])
+    a = np.linspace(0.0, 1.0, CLEARANCE_SAMPLES)
+    last_heel_over_upper = a[(p0[0] + a * (p1[0] - p0[0]) - 0.11) < 0.30][-1]
+    assert swing_clearance(ground, p0, p1, np.eye(3), 0.22) == pytest.approx(0.038 * last_heel_over_upper, abs=1e-12)
+    centre_only = swing_clearance(ground, p0, p1, np.eye(3), 0.0)
+    assert centre_only == pytest.approx(0.038 * a[(p0[0] + a * (p1[0] - p0[0])) < 0.30][-1], abs=1e-12)
+    assert centre_only < 0.8 * swing_clearance(ground, p0, p1, np.eye(3), 0.22)
+
+
+def test_clearance_is_zero_over_flat_ground_and_along_a_slope_the_sole_lies_on():
+    p0, p1 = np.array([0.0, 0.0, 0.0]), np.array([0.3, 0.0, 0.0])
+    assert swing_clearance(lambda x, y: np.zeros_like(x), p0, p1, np.eye(3), 0.22) == 0.0
+    slope = np.radians(12.0)  # ground z = x tan(slope); the sole landing on it is pitched with it
+    R = np.array([[np.cos(slope), 0.0, -np.sin(slope)], [0.0, 1.0, 0.0], [np.sin(slope), 0.0, np.cos(slope)]])
+    up = np.array([0.3, 0.0, 0.3 * np.tan(slope)])
+    ground = lambda x, y: np.asarray(x) * np.tan(slope)
+    assert swing_clearance(ground, p0, up, R, 0.22) == pytest.approx(0.0, abs=1e-12)
+    # held level instead, its toe would dig into the slope by half a sole times its grade
+    assert swing_clearance(ground, p0, up, np.eye(3), 0.22) == pytest.approx(0.11 * np.tan(slope), abs=1e-12)

@@ -47,10 +47,9 @@ from .lipm import GRAVITY, omega as lipm_omega
 from .robot import KINDS, RobotSpec, ankle_axes, build_placo, leg_stiffness
 from .sensors import Measurement, Processed, SensorProcessor
 from .step_adaptation import StepAdaptationPolicy
-from .swing import SwingFoot
+from .swing import SwingFoot, swing_clearance
 from .task_stack import TaskDef, TaskStack, read_tasks
 
-SWING_CLEARANCE_SAMPLES = 12  # points along a swing's straight path checked against known terrain
 LANDING_MOVED = 1e-3  # m: a settling landing that moved more than this moves its footstep at once
 # rad, m: a larger angle or distance between the measured trunk and the task stack's model trunk
 # (trunk_discrepancy) is a kinematics glitch and the last correction is kept. Measured on
@@ -290,8 +289,7 @@ class WalkingController:
         in flight, or None once it has landed."""
         foot, gait = self.swing_foot, self.gait
         if not foot.active:
-            foot.start(gait.positions[swing.src], gait.positions[swing.dst],
-                       self._clearance(gait.positions[swing.src], gait.positions[swing.dst]))
+            foot.start(gait.positions[swing.src], gait.positions[swing.dst], self._clearance(swing))
             if self.adaptation is not None:
                 self.adaptation.new_swing()
         else:
@@ -428,14 +426,13 @@ class WalkingController:
             self.stack.update_targets(t)
         return self.stack.solve(self._ticks)
 
-    def _clearance(self, p0: np.ndarray, p1: np.ndarray) -> float:
-        """Extra apex (m) so the swing clears known terrain bulging above its straight path."""
+    def _clearance(self, swing: Swing) -> float:
+        """Extra apex (m) so the swing sole clears known terrain (:func:`~wbc_dcm.swing.swing_clearance`)."""
         if self.height_map is None:
             return 0.0
-        a = np.linspace(0.0, 1.0, SWING_CLEARANCE_SAMPLES)
-        path = p0[None, :] + a[:, None] * (p1 - p0)[None, :]
-        bump = self.height_map.height_at(path[:, 0], path[:, 1]) - path[:, 2]
-        return float(max(0.0, np.max(bump)))
+        g = self.gait
+        return swing_clearance(self.height_map.height_at, g.positions[swing.src], g.positions[swing.dst],
+                               g.foot_pose(swing.dst)[:3, :3], self.spec.sole_size[0])
 
     def _ground_height(self, x: float, y: float) -> float:
         return float(self.height_map.height_at(x, y))

@@ -40,6 +40,38 @@ def swing_position(p0, p1, height: float, s: float) -> np.ndarray:
     return swing_state(p0, p1, height, s)[0]
 
 
+# evenly spaced points along a swing's straight path, lift-off to landing, checked against known
+# terrain (the lift-off point itself is not: the sole stands there)
+CLEARANCE_SAMPLES = 12
+
+
+def swing_clearance(height_at, p0, p1, R, sole_length: float) -> float:
+    """Extra apex (m) so that a swing from ``p0`` to ``p1`` (3,) clears known terrain bulging above
+    its straight path: the most the ground (``height_at(x, y)``, vectorised) rises above the sole's
+    heel, centre or toe, the sole turned as it will land (``R`` (3, 3), world from sole; the swing
+    holds its landing orientation), at the ``CLEARANCE_SAMPLES`` points but lift-off; 0 when nothing
+    does.
+
+    The heel and toe lie ``sole_length / 2`` fore and aft of the centre: a sole stepping down past a
+    tread edge crosses it with its heel after its centre has passed, and one stepping up meets the
+    riser with its toe first (steps seed 7: a landing whose heel was to clear the edge by 5 mm came
+    down 26 mm short, onto the rim, and the robot fell). Measured with the centre alone against heel,
+    centre and toe (``wbc-dcm sweep steps``): random treads seeds 1-20 walked 16 / 18 of 20, 21-30
+    7 / 9 of 10, 31-40 8 / 10 of 10; on the random heightfield the apex rises 2-3 mm on average, on
+    treads 6 mm (at most 35). It raises the apex only: the quintic blend still finishes the
+    horizontal motion last, so a heel that passes a rim just before touchdown passes it low (seed 7's
+    landing: 22 mm under the rim's top at phase 0.88 with either apex, were the foot on its path).
+    """
+    p0, p1, R = (np.asarray(a, dtype=float) for a in (p0, p1, R))
+    a = np.linspace(0.0, 1.0, CLEARANCE_SAMPLES)[1:]
+    path = p0[None, :] + a[:, None] * (p1 - p0)[None, :]
+    half = 0.5 * float(sole_length)
+    offsets = np.array([-half, 0.0, half])[:, None] * R[:, 0][None, :]  # heel, centre, toe (3, 3)
+    points = (path[:, None, :] + offsets[None, :, :]).reshape(-1, 3)
+    bump = np.asarray(height_at(points[:, 0], points[:, 1]), dtype=float) - points[:, 2]
+    return float(max(0.0, np.max(bump)))
+
+
 class SwingFoot:
     """The swing in flight.
 
