@@ -27,6 +27,7 @@ within the step limits after the shortest allowed swing).
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import json
 import math
@@ -100,7 +101,7 @@ class Engine:
         self.progress, self.desc = progress, desc
         self.bar = None
         self.reused = 0  # runs whose rows were already in ``out`` (an earlier, interrupted or finished, study)
-        self.other_builds: dict[str, int] = {}  # of those, how many each other build made (sweep.other_builds)
+        self.other_builds = collections.Counter()  # of those, how many each other build made (sweep.other_builds)
 
     def __enter__(self):
         from . import progress as prog
@@ -123,8 +124,7 @@ class Engine:
         builds = sweep.Dataset(self.out).builds()
         done = {r.run_id for r in runs} & builds.keys()
         self.reused += len(done)
-        for b, n in sweep.other_builds(builds, done).items():
-            self.other_builds[b] = self.other_builds.get(b, 0) + n
+        self.other_builds.update(sweep.other_builds(builds, done))
         return sweep.execute(runs, self.out, self.client, bar=self.bar)
 
     def reuse(self) -> dict:

@@ -60,6 +60,7 @@ Workers need this package installed and, for a scenario given as a path, that pa
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import functools
 import hashlib
@@ -263,12 +264,7 @@ def other_builds(builds: dict[str, str | None], run_ids, build: str | None = Non
     if not run_ids:
         return {}  # (nothing reused: no git call)
     build = build_id() if build is None else build
-    counts: dict[str, int] = {}
-    for rid in run_ids:
-        b = builds.get(rid, build)
-        if b != build:
-            counts[b or "unknown"] = counts.get(b or "unknown", 0) + 1
-    return counts
+    return dict(collections.Counter(b or "unknown" for b in (builds.get(rid, build) for rid in run_ids) if b != build))
 
 
 def other_builds_text(counts: dict[str, int]) -> str:

@@ -177,8 +177,7 @@ class ZmpMpc:
         C = np.concatenate([A[:, :, 0, None] * self.Pu[:, None, :], A[:, :, 1, None] * self.Pu[:, None, :]],
                            axis=2).reshape(self._n_in, 2 * n_)
         u = (b - np.einsum("kmi,ki->km", A, z_free)).ravel()
-        x, z, iterations, status = self._solve_qp(g, C, u)
-        slack = C @ x - u
+        x, z, slack, iterations, status = self._solve_qp(g, C, u)
         viol = float(np.max(slack))
         if viol > 1e-4:
             self.reset()
@@ -196,12 +195,13 @@ class ZmpMpc:
         n_ = self.horizon
         return np.concatenate([self._Hs_inv @ v[:n_], self._Hs_inv @ v[n_:]])
 
-    def _solve_qp(self, g: np.ndarray, C: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, int, str]:
-        """min 1/2 J^T H J + g^T J s.t. C J <= u (module docstring): (J, multipliers (N m,),
-        proxsuite's iterations, status)."""
+    def _solve_qp(self, g: np.ndarray, C: np.ndarray, u: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, int, str]:
+        """min 1/2 J^T H J + g^T J s.t. C J <= u (module docstring): (J, multipliers (N m,), the
+        rows' slack C J - u, proxsuite's iterations, status)."""
         x0 = -self._h_inv(g)
-        if np.all(C @ x0 <= u):
-            return x0, np.zeros(self._n_in), 0, "UNCONSTRAINED_OPTIMAL"
+        slack0 = C @ x0 - u
+        if np.all(slack0 <= 0.0):
+            return x0, np.zeros(self._n_in), slack0, 0, "UNCONSTRAINED_OPTIMAL"
         qp, n_, m = self._qp, self.horizon, self.n_poly_rows
         if not self._initialised:
             qp.init(self._H, g, None, None, C, self._l, u)
@@ -225,16 +225,18 @@ class ZmpMpc:
             self.reset()
             raise SolverError(f"zmp mpc: proxsuite returned {info.status.name} after {info.iter} iterations "
                               f"(primal residual {info.pri_res:.2e}); support polygons infeasible or problem ill-posed")
-        rows = np.flatnonzero((z > 0.0) & (C @ x - u > -ACTIVE_TOL))  # the active set: binding, with a multiplier
+        slack = C @ x - u
+        rows = np.flatnonzero((z > 0.0) & (slack > -ACTIVE_TOL))  # the active set: binding, with a multiplier
         if len(rows):
             Ca = C[rows]
             HiCt = self._h_inv(Ca.T)  # H^-1 C_W^T (2N, k)
             try:
                 lam = np.linalg.solve(Ca @ HiCt, Ca @ x0 - u[rows])
             except np.linalg.LinAlgError:  # dependent rows: proxsuite's iterate stands
-                return x, z, int(info.iter), info.status.name
+                return x, z, slack, int(info.iter), info.status.name
             exact = x0 - HiCt @ lam
-            if np.all(lam >= 0.0) and np.all(C @ exact - u <= POLISH_TOL):
-                x, z = exact, np.zeros(self._n_in)
+            exact_slack = C @ exact - u
+            if np.all(lam >= 0.0) and np.all(exact_slack <= POLISH_TOL):
+                x, z, slack = exact, np.zeros(self._n_in), exact_slack
                 z[rows] = lam
-        return x, z, int(info.iter), info.status.name
+        return x, z, slack, int(info.iter), info.status.name
