@@ -19,7 +19,12 @@ seen through the leg's encoders, gives a full rotation ``R_kin`` of the trunk. W
 ``kinematic > 0`` (rad/s) each update adds the rotation error ``e_k = vee(skew(R^T R_kin)) / 2``
 with that gain (and into the bias integral), which holds roll, pitch and yaw to the feet while a
 foot stands (Mahony et al. 2008's filter with a second, direct measurement); 0 leaves gyro and
-accelerometer alone. The caller decides when a foot "stands" (the walking controller: a loaded
+accelerometer alone. ``kinematic_tilt`` (rad/s) weighs the roll and pitch part of ``e_k`` (about
+the horizontal axes) apart from its yaw part: on ground the controller does not know, a footstep's
+tilt is itself measured through this filter when the sole lands, so the feet would hold whatever
+roll and pitch error the filter had then (biped12 blind on the random ground, seed 2: the pitch
+settled 2.3-3.5 degrees off, the believed footstep heights climbed 3.5 mm a step and the kinematic
+CoM ran 4 cm behind the body; with ``kinematic_tilt`` = ``kp`` the error stayed under 0.8 degrees). The caller decides when a foot "stands" (the walking controller: a loaded
 sole whose CoP is not at its edge, where it may be tipping). Walking accelerations tilt ``f`` away
 from the vertical (about 0.6 m/s^2 of lateral sway, 3.5 degrees); a low ``k_p`` averages them out
 over the gait cycle and the correction is skipped when ``|f|`` is far from ``g`` or its direction
@@ -104,15 +109,18 @@ class AttitudeFilter:
         acc_gate: the correction is skipped when ``| |f| - g |`` exceeds this [m/s^2].
         max_error: the correction is also skipped when the reading's direction and the estimate's
             disagree by more than this angle [rad] (the start-up jolts read 15-20 degrees off).
+        kinematic: gain of the standing sole's rotation error [rad/s] (module docstring); 0: unused.
+        kinematic_tilt: its gain about the horizontal axes (roll, pitch) [rad/s]; None: ``kinematic``.
         start_age: the start-up gain is 1 / (start_age + time since reset) while that exceeds kp
             (a running average of the level, which a still robot would have), so that the first
             readings, often a jolt, do not set the level alone [s].
     """
 
     def __init__(self, dt: float, kp: float, ki: float, acc_gate: float, max_error: float = 0.1,
-                 start_age: float = 0.1, kinematic: float = 0.0) -> None:
+                 start_age: float = 0.1, kinematic: float = 0.0, kinematic_tilt: float | None = None) -> None:
         self.dt, self.kp, self.ki, self.acc_gate = float(dt), float(kp), float(ki), float(acc_gate)
         self.kinematic = float(kinematic)
+        self.kinematic_tilt = self.kinematic if kinematic_tilt is None else float(kinematic_tilt)
         self.max_sin_error = float(np.sin(max_error))
         self.start_age = float(start_age)
         self.quat = pin.Quaternion.Identity()
@@ -176,6 +184,9 @@ class AttitudeFilter:
         e_k = np.zeros(3)  # the feet's rotation error
         if R_kin is not None and self.kinematic > 0.0:
             e_k = pin.unSkew(R.T @ np.asarray(R_kin, dtype=float))  # vee of the skew part
+            if self.kinematic_tilt != self.kinematic:  # roll and pitch weighed apart from the heading
+                heading = (e_k @ R[2]) * R[2]
+                e_k = heading + (self.kinematic_tilt / self.kinematic) * (e_k - heading)
         self.bias -= self.ki * (e + e_k) * self.dt
         kp = max(self.kp, 1.0 / self.age)  # at the start: a running average of the readings
         rate = gyro - self.bias + kp * e + self.kinematic * e_k

@@ -196,6 +196,14 @@ class CopLoopConfig(_Checked):
         "the realisation's errors; a push is the balance part's and the servos' to answer (measured: with 0.15 rad "
         "the loop cancelled the servos' own push response and +40, -25 N s fell)"))
     min_load: float = _f(0.05, 0.0, 1.0, doc="share of m g below which a sole's CoP is not tracked (its CoP is noise)")
+    conform_limit: float = _f(0.25, 0.0, 1.0, doc=(
+        "rad, blind on uneven ground (terrain.known = false): largest ankle offset per axis with which a landed "
+        "sole turns to lie on ground of unknown tilt while its landing settles, its CoP driven to the sole's "
+        "centre; the footstep then takes the tilt the sole came to rest at. 0: no conforming"))
+    conform_load: float = _f(0.4, 0.0, 2.0, doc=(
+        "share of m g: a conforming sole's loop gain is at least that of this load (a landing sole carries little "
+        "yet, and the loop's gain grows with the load: at 0 it turned 5 degrees in 0.6 s, slower than a landing). "
+        "Blind seeds 1-20: 0.4 walked 13 of 20, 1.0 10, no conforming (conform_limit 0) 10"))
 
 
 @dataclass(frozen=True)

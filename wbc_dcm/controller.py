@@ -25,6 +25,12 @@ targets are held. What the runner, the bench and the viewer need leaves as one
 
 Controller side: numpy, pinocchio/placo and proxsuite only; no MuJoCo, no Meshcat, no truth. On
 known terrain it reads the height map it is given (:class:`~wbc_dcm.gait.HeightMap`), nothing else.
+Blind on uneven ground (``terrain.known = false``) it has no map: each landed sole's height and
+tilt are measured once its landing settles, the next footstep is expected on the plane that sole
+stands on (:meth:`~wbc_dcm.gait.GaitState.extend_ground`), a landing sole turns to lie on the
+ground (``controller.cop_loop.conform_limit``), a landed sole that hangs unloaded is lowered until
+it stands (:meth:`WalkingController._seek_ground`, on known ground too), and the feet correct the
+attitude filter's roll and pitch no more than gravity does (:mod:`wbc_dcm.attitude`).
 """
 
 from __future__ import annotations
@@ -136,7 +142,7 @@ class WalkingController:
         # the servo targets: the actuated joints (the 12 leg joints, then a robot's free joints)
         self.joint_idx_q = np.array([model.joints[model.getJointId(n)].idx_q for n in spec.joints])
         self.q_stand = self.stack.converge() if self.extra_tasks else self.robot.state.q.copy()
-        self.sensing = SensorProcessor(spec, cfg.tick, sc.gait.direction, cfg.estimator)
+        self.sensing = SensorProcessor(spec, cfg.tick, sc.gait.direction, cfg.estimator, ground_known=not self.blind)
         self.weight = self.sensing.mass * GRAVITY
         self.estimator = DcmEkf(cfg.tick, cfg.estimator) if cfg.ekf else RawEstimator(cfg.tick, cfg.estimator)
         self.cop_cmd = self.plan.cops[0].copy()
@@ -154,6 +160,7 @@ class WalkingController:
         self.anchor = Side(sc.gait.first_swing).other  # the sole the kinematics are anchored on
         self.settling: tuple[float, Side, int] | None = None  # (until, side, footstep) of a landing
         self._landing: np.ndarray | None = None  # its filtered measured position (2,)
+        self._sought = 0.0  # m the landing's footstep was lowered to find the ground (_seek_ground)
         self.ground = 0.0  # low-passed support height (terrain)
         self.R_trunk = np.array([[np.cos(sc.gait.direction), -np.sin(sc.gait.direction), 0.0],
                                  [np.sin(sc.gait.direction), np.cos(sc.gait.direction), 0.0], [0.0, 0.0, 1.0]])
@@ -178,7 +185,7 @@ class WalkingController:
         return CopTracking(kappa, k_ff, ankle_axes(spec, self.sensing.model), ankle_kp,
                            leg_stiffness(spec, self.sensing.model), self.gains["bandwidth"],
                            loop.release, self.gains["limit"], spec.sole_size, cfg.mpc.margin, loop.min_load * self.weight,
-                           cfg.dt)
+                           cfg.dt, loop.conform_limit, loop.conform_load * self.weight)
 
     # -- interface for the runner ------------------------------------------------------------
     def initial_q(self) -> np.ndarray:
@@ -319,6 +326,7 @@ class WalkingController:
         self.swing_foot.active = False
         self._replan(t)
         self.settling = (t + self.cfg.swing.settle_time, swing.side, swing.dst)
+        self._sought = 0.0
 
     def _follow_landing(self, t: float, sensed: Processed, loads: dict) -> None:
         """While a landing settles: follow the landed sole's measured position, low-passed over
@@ -332,6 +340,8 @@ class WalkingController:
         believed world ahead of the true one (flat seed 1: the single-support CoP's sagittal mean
         error -3.1 mm with every tick of the window measured, -2.2 without the unloaded ones)."""
         until, side, i = self.settling
+        if (self.height_map is not None or self.blind) and loads[side] < self.cfg.swing.contact_load * self.weight:
+            until = self._seek_ground(t, side, i, until)
         measured = sensed.feet[side.frame][:3, 3]
         if self._landing is None:
             self._landing = measured.copy()
@@ -344,8 +354,26 @@ class WalkingController:
             rest = sensed.feet[side.frame].copy()
             rest[:3, 3] = self._landing
             self.gait.place(i, rest)
+            if self.blind and isinstance(self.realisation, CopTracking):
+                self.realisation.absorb(side)  # the footstep has the tilt its sole turned to
             self.settling, self._landing = None, None
             self._replan(t)
+
+    def _seek_ground(self, t: float, side: Side, i: int, until: float) -> float:
+        """Uneven ground: a landed sole that carries no load (it met the ground with an edge and
+        tipped back, or bounced) is lowered at ``controller.swing.late_descent``, at most
+        ``late_max`` in all, and its landing's window stays open: its pose is taken once it stands.
+        Returns the window's end. (Blind on the random ground, seeds 1-10: soles planned in contact
+        hung 5-80 mm above the ground for 80-260 ticks of each run; none on known ground where the
+        walk succeeds.)"""
+        late = self.cfg.swing
+        if self._sought < late.late_max:
+            step = late.late_descent * self.cfg.tick
+            self.gait.lower(i, step)
+            self._sought += step
+            until = max(until, t + self.cfg.tick)
+            self.settling = (until, side, i)
+        return until
 
     def _replan(self, t: float, xi: np.ndarray | None = None) -> None:
         """Rebuild the DCM reference from ``t`` with the current footsteps and timing, starting
@@ -366,7 +394,9 @@ class WalkingController:
         for side in Side:
             pose = sensed.feet[side.frame]
             local, fz = soles[side]
-            feet[side] = FootState(pose, fz, world_cop(pose, local), side in planned)
+            conform = (self.blind and self.cfg.cop_loop.conform_limit > 0 and self.settling is not None
+                       and self.settling[1] == side)  # a landing on ground of unknown tilt
+            feet[side] = FootState(pose, fz, world_cop(pose, local), side in planned, conform)
         return feet
 
     def _servo_targets(self, q: np.ndarray, realised: Realised) -> np.ndarray:

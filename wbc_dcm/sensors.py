@@ -108,9 +108,13 @@ class SensorProcessor:
         dt: processing period [s] (the attitude filter's step).
         yaw0: the trunk's initial yaw [rad] (the scenario's walking direction).
         config: the attitude filter's gains and the CoP's minimum force (EstimatorConfig).
+        ground_known: the stance footsteps' tilts come from a known height map; False (blind), the
+            standing sole corrects the filter's roll and pitch with the gravity gain ``attitude_kp`` at
+            most, its heading with ``attitude_kinematic`` (:mod:`wbc_dcm.attitude`, ``kinematic_tilt``).
     """
 
-    def __init__(self, spec: RobotSpec, dt: float = 0.005, yaw0: float = 0.0, config: EstimatorConfig | None = None):
+    def __init__(self, spec: RobotSpec, dt: float = 0.005, yaw0: float = 0.0, config: EstimatorConfig | None = None,
+                 ground_known: bool = True):
         cfg = EstimatorConfig() if config is None else config
         self.spec = spec
         self.model = pin_model(spec)
@@ -122,7 +126,8 @@ class SensorProcessor:
         self.mass = float(pin.computeTotalMass(self.model))
         self.yaw0 = float(yaw0)
         self.attitude = AttitudeFilter(dt, cfg.attitude_kp, cfg.attitude_ki, cfg.attitude_gate,
-                                       cfg.attitude_max_error, cfg.attitude_start_age, cfg.attitude_kinematic)
+                                       cfg.attitude_max_error, cfg.attitude_start_age, cfg.attitude_kinematic,
+                                       None if ground_known else min(cfg.attitude_kp, cfg.attitude_kinematic))
 
     def process(self, m: Measurement, stance: str, stance_pose: np.ndarray, stance_loaded: bool = False,
                 still: bool = False) -> Processed:

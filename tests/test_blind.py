@@ -1,0 +1,169 @@
+"""Walking blind on uneven ground (``terrain.known = false``): the plan continues on the plane of the
+last landing, a landed sole that hangs is lowered until it stands, a landing sole turns to lie on
+the ground, and the feet hold the attitude filter's heading but not its tilt."""
+
+import numpy as np
+import pinocchio as pin
+import pytest
+
+from wbc_dcm.attitude import AttitudeFilter
+from wbc_dcm.config import load_scenario
+from wbc_dcm.cop_realisation import CopTracking, FootState
+from wbc_dcm.footsteps import plan_footsteps
+from wbc_dcm.gait import GROUND_SLOPE_SHARE, GROUND_TILT_MAX, GaitState, Side, pose, tilt_rotation
+from wbc_dcm.lipm import GRAVITY
+from wbc_dcm.robot import load_robot
+from wbc_dcm.sim import simulate
+
+SOLE = (0.22, 0.12)
+
+
+def _blind_gait() -> GaitState:
+    sc = load_scenario("terrain", ["terrain.known=false"])
+    return GaitState(plan_footsteps(sc.gait, sole_size=SOLE), SOLE, measured_ground=True)
+
+
+def _on_slope(position, slope) -> np.ndarray:
+    """A sole pose at ``position`` lying on ground that rises by -slope . d (heading 0)."""
+    n = np.array([slope[0], slope[1], 1.0]) / np.hypot(1.0, np.hypot(*slope))
+    return pose(np.asarray(position, dtype=float), 0.0, tilt_rotation(n))
+
+
+def test_the_next_footstep_is_expected_on_the_plane_of_the_last_landing():
+    gait = _blind_gait()
+    i = 5
+    p = gait.positions[i] + [0.01, -0.005, 0.0]
+    p[2] = 0.012
+    slope = np.array([0.10, -0.05])  # the ground falls 10 % forward and rises 5 % to the left
+    gait.place(i, _on_slope(p, slope))
+    np.testing.assert_allclose(gait.positions[i], p, atol=1e-12)
+    d = gait.positions[i + 1, :2] - gait.positions[i, :2]
+    expected = p[2] - GROUND_SLOPE_SHARE * slope @ d
+    assert gait.positions[i + 1, 2] == pytest.approx(expected, abs=1e-12)
+    np.testing.assert_allclose(gait.positions[i + 2:, 2], expected, atol=1e-12)  # later: at its height
+    n_next = gait.foot_pose(i + 1)[:3, 2]  # the next sole lies on the shrunk plane
+    np.testing.assert_allclose(n_next[:2] / n_next[2], GROUND_SLOPE_SHARE * slope, atol=1e-12)
+    assert np.allclose(gait.tilts[i + 2], np.eye(3))  # the one after waits for its own turn
+
+
+def test_the_expected_slope_is_bounded():
+    gait = _blind_gait()
+    gait.place(4, _on_slope(gait.positions[4], [0.8, 0.0]))  # a 39 degree reading (a sole tipping over)
+    n = gait.foot_pose(5)[:3, 2]
+    assert np.degrees(np.arccos(n[2])) == pytest.approx(np.degrees(GROUND_TILT_MAX), abs=1e-9)
+
+
+def test_an_adapted_landing_is_expected_on_the_stance_soles_plane_one_sole_length_off_at_most():
+    gait = _blind_gait()
+    gait.k = 4
+    sw = gait.swing
+    slope = np.array([0.0, 0.2])  # the stance sole lies on ground falling 20 % to the left
+    gait.place(sw.stance, _on_slope(gait.positions[sw.stance], slope))
+    p = gait.positions[sw.stance]
+    near = p[:2] + [0.10, 0.08 * sw.side.sign]
+    gait.adapt(5.0, near, float(gait.bounds[gait.k + 1]))
+    assert gait.positions[sw.dst, 2] == pytest.approx(p[2] - GROUND_SLOPE_SHARE * slope @ (near - p[:2]), abs=1e-12)
+    far = p[:2] + [0.40, 0.30 * sw.side.sign]  # a long step: the plane is followed one sole length
+    gait.adapt(5.0, far, float(gait.bounds[gait.k + 1]))
+    d = (far - p[:2]) * SOLE[0] / np.hypot(*(far - p[:2]))
+    assert gait.positions[sw.dst, 2] == pytest.approx(p[2] - GROUND_SLOPE_SHARE * slope @ d, abs=1e-12)
+
+
+def test_a_hanging_footstep_is_lowered_with_the_ground_expected_after_it():
+    blind = _blind_gait()
+    before = blind.positions[:, 2].copy()
+    version = blind.version
+    blind.lower(6, 0.004)
+    np.testing.assert_allclose(blind.positions[6:, 2], before[6:] - 0.004)
+    np.testing.assert_array_equal(blind.positions[:6, 2], before[:6])
+    assert blind.version > version  # foot poses are rebuilt
+    sc = load_scenario("terrain")
+    known = GaitState(plan_footsteps(sc.gait, sole_size=SOLE), SOLE)  # heights of a map: only that one
+    before = known.positions[:, 2].copy()
+    known.lower(6, 0.004)
+    assert known.positions[6, 2] == pytest.approx(before[6] - 0.004)
+    np.testing.assert_array_equal(np.delete(known.positions[:, 2], 6), np.delete(before, 6))
+
+
+def _loop(limit=0.02, conform_limit=0.25, conform_load=300.0) -> CopTracking:
+    axes = {side: np.array([[0.0, -1.0], [1.0, 0.0]]) for side in Side}  # CoP shift per ankle torque / load
+    return CopTracking(30.0, 1 / 30.0, axes, ankle_kp=3000.0, leg_stiffness=1e5, bandwidth=28.0, release=0.05,
+                       limit=limit, sole=SOLE, margin=0.015, min_load=37.0, dt=0.005,
+                       conform_limit=conform_limit, conform_load=conform_load)
+
+
+def test_a_landing_sole_turns_to_lie_on_the_ground_beyond_the_loops_authority():
+    """A sole that landed on its heel (its CoP 10 cm behind its centre, 150 N) with the stance
+    sole carrying the rest: conforming, its offsets drive its CoP to its centre at the gain of
+    ``conform_load`` and pass the tracking loop's limit; not conforming, they stop at that limit."""
+    centre = np.array([0.40, 0.07])
+    heel = centre + [-0.10, 0.0]
+
+    def feet(conform):
+        landing = FootState(pose(np.array([*centre, 0.0]), 0.0), 150.0, heel, True, conform)
+        stance = FootState(pose(np.array([0.30, -0.07, 0.0]), 0.0), 580.0, np.array([0.30, -0.07]), True)
+        return {Side.LEFT: landing, Side.RIGHT: stance}
+
+    cop_cmd, com = np.array([0.32, -0.05]), np.array([0.31, -0.03])
+    loop = _loop()
+    d = loop.realise(com, cop_cmd, cop_cmd, feet(True)).ankle[Side.LEFT]
+    J_inv = np.linalg.inv(np.array([[0.0, -1.0], [1.0, 0.0]]))
+    np.testing.assert_allclose(d, 0.005 * 28.0 * 300.0 / 3000.0 * (J_inv @ [0.10, 0.0]), atol=1e-12)
+    for _ in range(200):
+        d = loop.realise(com, cop_cmd, cop_cmd, feet(True)).ankle[Side.LEFT]
+    assert np.max(np.abs(d)) == pytest.approx(0.25)  # the conforming authority, not the loop's 0.02
+    loop.absorb(Side.LEFT)  # its footstep took the tilt: the offsets are the stack's target now
+    np.testing.assert_array_equal(loop.offsets[Side.LEFT], [0.0, 0.0])
+    plain = _loop()
+    for _ in range(200):
+        d = plain.realise(com, cop_cmd, cop_cmd, feet(False)).ankle[Side.LEFT]
+    assert np.max(np.abs(d)) == pytest.approx(0.02)
+
+
+def test_the_feet_hold_the_heading_and_gravity_holds_the_tilt():
+    """A still trunk whose standing sole's believed orientation is 3 degrees off in pitch and 2 in
+    yaw: the filter settles where the gravity and feet corrections balance (e + r e_k = 0 about
+    the horizontal axes, r = kinematic_tilt / kinematic): pitch 3 r / (1 + r) off the truth, so
+    1.5 degrees at r = 1 and 0.69 at r = 0.3 (kinematic_tilt = kp, blind); the yaw follows the feet."""
+    yaw0 = 0.3
+    R_true = pin.rpy.rpyToMatrix(0.0, 0.0, yaw0)
+    R_kin = pin.rpy.rpyToMatrix(0.0, np.radians(3.0), yaw0 + np.radians(2.0))
+    acc = R_true.T @ [0.0, 0.0, GRAVITY]
+    pitch = {}
+    for tilt_gain in (None, 0.3):
+        f = AttitudeFilter(0.005, kp=0.3, ki=0.03, acc_gate=2.0, kinematic=1.0, kinematic_tilt=tilt_gain)
+        f.reset(acc, yaw=yaw0, R_kin=R_true)
+        for _ in range(int(400.0 / 0.005)):
+            f.update(np.zeros(3), acc, R_kin)
+        rpy = pin.rpy.matrixToRpy(f.R)
+        pitch[tilt_gain] = np.degrees(rpy[1])
+        assert np.degrees(rpy[2] - yaw0) == pytest.approx(2.0, abs=0.05)
+    assert pitch[None] == pytest.approx(1.5, abs=0.05)
+    assert pitch[0.3] == pytest.approx(3.0 * 0.3 / 1.3, abs=0.05)
+
+
+def test_blind_walking_over_the_random_ground():
+    """Terrain seed 5 blind: 22 steps, 2.1 m, upright. Before the plan continued on the last
+    landing's plane and hanging soles were lowered, every seed of 1-20 fell blind (this one after
+    16 steps at 11.7 s), and soles the plan had in contact hung unloaded more than 5 mm above the
+    ground for 113 ticks of this run (3 now)."""
+    from wbc_dcm.terrain import make_terrain
+
+    sc = load_scenario("terrain", ["seed=5", "terrain.known=false"])
+    spec = load_robot("biped12")
+    ground = make_terrain(sc.terrain, sc.seed)
+    hanging = []
+
+    def on_tick(st):
+        truth = st.truth
+        for k, side in enumerate(Side):  # (the log's feet order: left, right)
+            if st.report.swing_side == side.value or truth["fz"][k] > 20.0:
+                continue
+            x, y, z = truth["feet_pos"][k]
+            if z - ground.plane_under(x, y, 0.0, *SOLE)[0] > 0.005:
+                hanging.append(st.t)
+
+    s = simulate(sc, spec, terrain=ground, on_tick=on_tick).summary
+    assert not s["fell"] and s["error"] is None, s
+    assert s["steps"] >= 20 and s["distance"] >= 1.8, s
+    assert len(hanging) < 10, hanging
