@@ -22,10 +22,11 @@ foot stands (Mahony et al. 2008's filter with a second, direct measurement); 0 l
 accelerometer alone. ``kinematic_tilt`` (rad/s) weighs the roll and pitch part of ``e_k`` (about
 the horizontal axes) apart from its yaw part: on ground the controller does not know, a footstep's
 tilt is itself measured through this filter when the sole lands, so the feet would hold whatever
-roll and pitch error the filter had then (biped12 blind on the random ground, seed 2: the pitch
-settled 2.3-3.5 degrees off, the believed footstep heights climbed 3.5 mm a step and the kinematic
-CoM ran 4 cm behind the body; with ``kinematic_tilt`` = ``kp`` the error stayed under 0.8 degrees). The caller decides when a foot "stands" (the walking controller: a loaded
-sole whose CoP is not at its edge, where it may be tipping). Walking accelerations tilt ``f`` away
+roll and pitch error the filter had then (biped12 blind on the random ground, seed 2, with the full
+gain: the pitch settled 2.3-3.5 degrees off, the believed footstep heights climbed 3.5 mm a step
+and the kinematic CoM ran 4 cm behind the body; with ``kinematic_tilt`` = ``kp`` the error's 2 s
+means stayed within 0.6 degrees). The caller decides when a foot "stands" (the walking controller:
+a loaded sole whose CoP is not at its edge, where it may be tipping). Walking accelerations tilt ``f`` away
 from the vertical (about 0.6 m/s^2 of lateral sway, 3.5 degrees); a low ``k_p`` averages them out
 over the gait cycle and the correction is skipped when ``|f|`` is far from ``g`` or its direction
 far from the estimate's (a jolt, an impact).

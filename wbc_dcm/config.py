@@ -202,7 +202,8 @@ class CopLoopConfig(_Checked):
         "centre; the footstep then takes the tilt the sole came to rest at. 0: no conforming"))
     conform_load: float = _f(0.4, 0.0, 2.0, doc=(
         "share of m g: a conforming sole's loop gain is at least that of this load (a landing sole carries little "
-        "yet, and the loop's gain grows with the load: at 0 it turned 5 degrees in 0.6 s, slower than a landing). "
+        "yet, and the loop's gain grows with the load: by its law a sole on its heel edge under 150 N turns at "
+        "0.15 rad/s, 5 degrees in 0.6 s, slower than a landing). "
         "Blind seeds 1-20: 0.4 walked 13 of 20, 1.0 10, no conforming (conform_limit 0) 10"))
 
 

@@ -84,7 +84,9 @@ class Swing:
 # and its height within 3.2 mm on average, against 4.8 degrees and 8.6 mm for level ground at the
 # last landing's height; its slope shrunk to 0.85 of itself does best (2.6 degrees, 3.1 mm).
 GROUND_SLOPE_SHARE = 0.85
-GROUND_TILT_MAX = 0.25  # rad: the steepest ground expected (the random ground's walked band: 11-21 degrees at most)
+# rad (14 degrees): the steepest ground expected (a sole tipping over reads far steeper); blind seeds
+# 1-20 walked as many with 0.10 or 0.15 rad (12 of 20 each, 12 at 0.25 before the one-sole-length reach)
+GROUND_TILT_MAX = 0.25
 
 
 def tilt_rotation(normal: np.ndarray) -> np.ndarray:
