@@ -130,6 +130,7 @@ class WalkingController:
         # blind on uneven ground: footstep heights and tilts come from the landings, and a swing that
         # finds no ground on time keeps descending, as on known terrain
         self.blind = sc.terrain.kind != "flat" and not sc.terrain.known
+        self.uneven = self.height_map is not None or self.blind  # ground a landing may not find where it was aimed
         self.gait = GaitState(plan, spec.sole_size, self.height_map, cop_inset=sc.gait.cop_inset,
                               measured_ground=self.blind)
         self.schedule = ContactSchedule(self.gait, rows=8, margin=cfg.mpc.margin)
@@ -144,6 +145,7 @@ class WalkingController:
         self.q_stand = self.stack.converge() if self.extra_tasks else self.robot.state.q.copy()
         self.sensing = SensorProcessor(spec, cfg.tick, sc.gait.direction, cfg.estimator, ground_known=not self.blind)
         self.weight = self.sensing.mass * GRAVITY
+        self.contact_force = cfg.swing.contact_load * self.weight  # N: a sole carrying more stands
         self.estimator = DcmEkf(cfg.tick, cfg.estimator) if cfg.ekf else RawEstimator(cfg.tick, cfg.estimator)
         self.cop_cmd = self.plan.cops[0].copy()
         self.balance = make_balance(self.omega, cfg, self.cop_cmd)
@@ -218,7 +220,7 @@ class WalkingController:
             self._early_liftoff(t)
         swing = self._swing_at(t)
         self._choose_anchor(swing, loads)
-        contact = self.cfg.swing.contact_load * self.weight  # N: a sole carrying more stands
+        contact = self.contact_force
         anchored = loads[self.anchor] > contact and self._flat(soles[self.anchor][0])
         still = self.gait.k == 0 and swing is None and min(loads.values()) > contact  # the standing start
         sensed = self.sensing.process(meas, self.anchor.frame, self.gait.stance_pose(self.anchor), anchored, still)
@@ -302,9 +304,8 @@ class WalkingController:
         else:
             foot.advance(t, swing.t_land)
         foot.measure(sensed.feet[swing.side.frame][:3, 3])
-        contact = loads[swing.side] > self.cfg.swing.contact_load * self.weight
-        uneven = self.height_map is not None or self.blind
-        if foot.ended and (uneven or foot.lagging) and not contact and foot.can_descend():
+        contact = loads[swing.side] > self.contact_force
+        if foot.ended and (self.uneven or foot.lagging) and not contact and foot.can_descend():
             foot.descend()  # no ground yet (uneven ground, or a foot behind its target): extend the single support
             gait.shift_events(swing.t_land, t + self.cfg.dt - swing.t_land)
             self._replan(t)
@@ -340,7 +341,7 @@ class WalkingController:
         believed world ahead of the true one (flat seed 1: the single-support CoP's sagittal mean
         error -3.1 mm with every tick of the window measured, -2.2 without the unloaded ones)."""
         until, side, i = self.settling
-        if (self.height_map is not None or self.blind) and loads[side] < self.cfg.swing.contact_load * self.weight:
+        if self.uneven and loads[side] < self.contact_force:
             until = self._seek_ground(t, side, i, until)
         measured = sensed.feet[side.frame][:3, 3]
         if self._landing is None:

@@ -287,7 +287,6 @@ class GaitState:
         self.move_footsteps(swing.dst, np.asarray(target_xy, dtype=float) - self.positions[swing.dst, :2])
         if self.measured_ground:  # the landing moved on the ground the stance sole expects
             self.extend_ground(swing.stance, swing.dst)
-            self._changed(timing=False)
         self.adaptations.append((t, self.k, swing.t_land, *self.positions[swing.dst, :2]))
 
     def place(self, i: int, pose: np.ndarray) -> None:
@@ -302,7 +301,6 @@ class GaitState:
             self.positions[i, 2] = pose[2, 3]
             self.tilts[i] = pose[:3, :3] @ rotation_z(self.yaws[i]).T
             self.extend_ground(i)
-            self._changed(timing=False)
 
     def extend_ground(self, i: int, nxt: int | None = None) -> None:
         """Ground the controller does not know: the footsteps from ``nxt`` (default ``i + 1``) on are
@@ -312,6 +310,7 @@ class GaitState:
         footstep ``nxt`` lies on it, tilted as it, and the later ones at its height until their turn
         comes."""
         nxt = i + 1 if nxt is None else nxt
+        self._changed(timing=False)
         if nxt >= len(self.positions):
             return
         n = self.tilts[i][:, 2]  # the plane's normal (world)
