@@ -264,7 +264,8 @@ def other_builds(builds: dict[str, str | None], run_ids, build: str | None = Non
     if not run_ids:
         return {}  # (nothing reused: no git call)
     build = build_id() if build is None else build
-    return dict(collections.Counter(b or "unknown" for b in (builds.get(rid, build) for rid in run_ids) if b != build))
+    made_by = (builds.get(rid, build) for rid in run_ids)  # (a run id the dataset lacks: this build's)
+    return dict(collections.Counter(b or "unknown" for b in made_by if b != build))
 
 
 def other_builds_text(counts: dict[str, int]) -> str:
