@@ -146,7 +146,7 @@ def test_blind_walking_over_the_random_ground():
     """Terrain seed 5 blind: 22 steps, 2.1 m, upright. Before the plan continued on the last
     landing's plane and hanging soles were lowered, every seed of 1-20 fell blind (this one after
     16 steps at 11.7 s), and soles the plan had in contact hung unloaded more than 5 mm above the
-    ground for 113 ticks of this run (3 now)."""
+    ground for 113 ticks of this run (none now)."""
     from wbc_dcm.terrain import make_terrain
 
     sc = load_scenario("terrain", ["seed=5", "terrain.known=false"])
@@ -167,3 +167,25 @@ def test_blind_walking_over_the_random_ground():
     assert not s["fell"] and s["error"] is None, s
     assert s["steps"] >= 20 and s["distance"] >= 1.8, s
     assert len(hanging) < 10, hanging
+
+
+def test_blind_every_loaded_sole_may_turn_as_far_as_a_conforming_one():
+    """Blind, a footstep's tilt is only what its sole came to rest at: the CoP loop's authority
+    (``limit = "auto"``) is ``conform_limit`` for every loaded sole, not only while a landing
+    settles; on a known map it is the model's 0.75 (L / 2) m g / kp_ankle, and a given limit stands
+    either way."""
+    from wbc_dcm.controller import WalkingController
+    from wbc_dcm.cop_realisation import LIMIT_SHARE
+
+    spec = load_robot("biped12")
+
+    def loop(*ov):
+        return WalkingController(load_scenario("terrain", list(ov)), spec).realisation
+
+    blind = loop("terrain.known=false")
+    assert blind.limit == load_scenario("terrain").controller.cop_loop.conform_limit == 0.25
+    known = loop()
+    mass = float(pin.computeTotalMass(WalkingController(load_scenario("terrain"), spec).sensing.model))
+    assert known.limit == pytest.approx(LIMIT_SHARE * 0.5 * SOLE[0] * mass * GRAVITY / known.ankle_kp)
+    assert 0.015 < known.limit < 0.025
+    assert loop("terrain.known=false", "controller.cop_loop.limit=0.05").limit == 0.05

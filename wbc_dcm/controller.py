@@ -184,6 +184,8 @@ class WalkingController:
         if cfg.cop_mode == "com_offset":
             return ComOffset(kappa, k_ff)
         loop = cfg.cop_loop
+        if self.blind and loop.limit == "auto" and loop.conform_limit > 0:
+            self.gains["limit"] = loop.conform_limit  # ground of unknown tilt: see CopLoopConfig.limit
         return CopTracking(kappa, k_ff, ankle_axes(spec, self.sensing.model), ankle_kp,
                            leg_stiffness(spec, self.sensing.model), self.gains["bandwidth"],
                            loop.release, self.gains["limit"], spec.sole_size, cfg.mpc.margin, loop.min_load * self.weight,

@@ -29,7 +29,9 @@ centre, its offsets may reach ``controller.cop_loop.conform_limit`` and its gain
 the load ``conform_load``; once its footstep has taken the tilt it came to rest at, its offsets are
 that footstep's (:meth:`CopTracking.absorb`). Its authority is bounded
 (``controller.cop_loop.limit``): the loop corrects the realisation's errors, and a push is left to
-the balance part and to the servos' own response, which an unbounded loop cancels. In double
+the balance part and to the servos' own response, which an unbounded loop cancels. Blind, that
+bound is ``conform_limit`` for every loaded sole: a footstep's tilt there is only what its sole
+came to rest at, and a sole left on its toe or heel edge has to turn onto the ground under it. In double
 support the load shares are controlled too (foot force difference control, Kajita et al. 2010):
 the soles' height targets move apart by ``dz``, ``dz_dot = omega_c (Delta f_wanted - Delta f) / k``
 with ``k`` the legs' vertical stiffness on their servos (:func:`wbc_dcm.robot.leg_stiffness`). An unloaded
