@@ -208,7 +208,8 @@ class CopLoopConfig(_Checked):
         "share of m g: a conforming sole's loop gain is at least that of this load (a landing sole carries little "
         "yet, and the loop's gain grows with the load: by its law a sole on its heel edge under 150 N turns at "
         "0.15 rad/s, 5 degrees in 0.6 s, slower than a landing). "
-        "Blind seeds 1-20: 0.4 walked 13 of 20, 1.0 10, no conforming (conform_limit 0) 10"))
+        "Blind seeds 1-20: 0.4 walked 17 of 20, 0.2 16, 0.7 15 (before every loaded sole had conform_limit: "
+        "0.4 13, 1.0 10, no conforming 10)"))
 
 
 @dataclass(frozen=True)
