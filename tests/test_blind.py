@@ -1,6 +1,6 @@
 """Walking blind on uneven ground (``terrain.known = false``): the plan continues on the plane of the
-last landing, a landed sole that hangs is lowered until it stands, a landing sole turns to lie on
-the ground, and the feet hold the attitude filter's heading but not its tilt."""
+last landing, a landed sole that hangs is lowered until it stands, a loaded sole may turn far
+enough to lie on the ground, and the feet hold the attitude filter's heading but not its tilt."""
 
 import numpy as np
 import pinocchio as pin
@@ -85,39 +85,32 @@ def test_a_hanging_footstep_is_lowered_with_the_ground_expected_after_it():
     np.testing.assert_array_equal(np.delete(known.positions[:, 2], 6), np.delete(before, 6))
 
 
-def _loop(limit=0.02, conform_limit=0.25, conform_load=300.0) -> CopTracking:
+def _loop(limit) -> CopTracking:
     axes = {side: np.array([[0.0, -1.0], [1.0, 0.0]]) for side in Side}  # CoP shift per ankle torque / load
     return CopTracking(30.0, 1 / 30.0, axes, ankle_kp=3000.0, leg_stiffness=1e5, bandwidth=28.0, release=0.05,
-                       limit=limit, sole=SOLE, margin=0.015, min_load=37.0, dt=0.005,
-                       conform_limit=conform_limit, conform_load=conform_load)
+                       limit=limit, sole=SOLE, margin=0.015, min_load=37.0, dt=0.005)
 
 
-def test_a_landing_sole_turns_to_lie_on_the_ground_beyond_the_loops_authority():
-    """A sole that landed on its heel (its CoP 10 cm behind its centre, 150 N) with the stance
-    sole carrying the rest: conforming, its offsets drive its CoP to its centre at the gain of
-    ``conform_load`` and pass the tracking loop's limit; not conforming, they stop at that limit."""
+def test_a_sole_on_its_heel_edge_turns_as_far_as_the_blind_bound():
+    """The stance sole stands on its heel edge (its CoP 10 cm behind its centre, 700 N) and the
+    command is at its centre: the loop's offsets move at its law's rate (bandwidth f_z / kp J^-1 e)
+    and, as long as the CoP stays on the edge, grow to the bound: the blind one (0.25 rad) turns the
+    sole 14 degrees, the known-ground one (0.02) one. Once the footstep took the tilt the sole came
+    to rest at, the offsets are that footstep's and return to zero."""
     centre = np.array([0.40, 0.07])
     heel = centre + [-0.10, 0.0]
-
-    def feet(conform):
-        landing = FootState(pose(np.array([*centre, 0.0]), 0.0), 150.0, heel, True, conform)
-        stance = FootState(pose(np.array([0.30, -0.07, 0.0]), 0.0), 580.0, np.array([0.30, -0.07]), True)
-        return {Side.LEFT: landing, Side.RIGHT: stance}
-
-    cop_cmd, com = np.array([0.32, -0.05]), np.array([0.31, -0.03])
-    loop = _loop()
-    d = loop.realise(com, cop_cmd, cop_cmd, feet(True)).ankle[Side.LEFT]
+    feet = {Side.LEFT: FootState(pose(np.array([*centre, 0.0]), 0.0), 700.0, heel, True),
+            Side.RIGHT: FootState(pose(np.array([0.30, -0.07, 0.0]), 0.0), 0.0, np.full(2, np.nan), False)}
     J_inv = np.linalg.inv(np.array([[0.0, -1.0], [1.0, 0.0]]))
-    np.testing.assert_allclose(d, 0.005 * 28.0 * 300.0 / 3000.0 * (J_inv @ [0.10, 0.0]), atol=1e-12)
-    for _ in range(200):
-        d = loop.realise(com, cop_cmd, cop_cmd, feet(True)).ankle[Side.LEFT]
-    assert np.max(np.abs(d)) == pytest.approx(0.25)  # the conforming authority, not the loop's 0.02
-    loop.absorb(Side.LEFT)  # its footstep took the tilt: the offsets are the stack's target now
-    np.testing.assert_array_equal(loop.offsets[Side.LEFT], [0.0, 0.0])
-    plain = _loop()
-    for _ in range(200):
-        d = plain.realise(com, cop_cmd, cop_cmd, feet(False)).ankle[Side.LEFT]
-    assert np.max(np.abs(d)) == pytest.approx(0.02)
+    for bound in (0.25, 0.02):
+        loop = _loop(bound)
+        d = loop.realise(centre, centre, centre, feet).ankle[Side.LEFT]
+        np.testing.assert_allclose(d, 0.005 * 28.0 * 700.0 / 3000.0 * (J_inv @ [0.10, 0.0]), atol=1e-12)
+        for _ in range(400):
+            d = loop.realise(centre, centre, centre, feet).ankle[Side.LEFT]
+        assert np.max(np.abs(d)) == pytest.approx(bound)
+        loop.absorb(Side.LEFT)
+        np.testing.assert_array_equal(loop.offsets[Side.LEFT], [0.0, 0.0])
 
 
 def test_the_feet_hold_the_heading_and_gravity_holds_the_tilt():
@@ -169,11 +162,10 @@ def test_blind_walking_over_the_random_ground():
     assert len(hanging) < 10, hanging
 
 
-def test_blind_every_loaded_sole_may_turn_as_far_as_a_conforming_one():
+def test_blind_the_cop_loops_bound_is_the_blind_one():
     """Blind, a footstep's tilt is only what its sole came to rest at: the CoP loop's authority
-    (``limit = "auto"``) is ``conform_limit`` for every loaded sole, not only while a landing
-    settles; on a known map it is the model's 0.75 (L / 2) m g / kp_ankle, and a given limit stands
-    either way."""
+    (``limit = "auto"``) is ``blind_limit``; on a known map it is the model's 0.75 (L / 2) m g /
+    kp_ankle, and a given limit stands either way."""
     from wbc_dcm.controller import WalkingController
     from wbc_dcm.cop_realisation import LIMIT_SHARE
 
@@ -183,7 +175,7 @@ def test_blind_every_loaded_sole_may_turn_as_far_as_a_conforming_one():
         return WalkingController(load_scenario("terrain", list(ov)), spec).realisation
 
     blind = loop("terrain.known=false")
-    assert blind.limit == load_scenario("terrain").controller.cop_loop.conform_limit == 0.25
+    assert blind.limit == load_scenario("terrain").controller.cop_loop.blind_limit == 0.25
     known = loop()
     mass = float(pin.computeTotalMass(WalkingController(load_scenario("terrain"), spec).sensing.model))
     assert known.limit == pytest.approx(LIMIT_SHARE * 0.5 * SOLE[0] * mass * GRAVITY / known.ankle_kp)

@@ -195,21 +195,13 @@ class CopLoopConfig(_Checked):
         "quarters of the half sole length, 0.75 (L / 2) m g / kp_ankle (0.020 rad on biped12). The loop corrects "
         "the realisation's errors; a push is the balance part's and the servos' to answer (measured: with 0.15 rad "
         "the loop cancelled the servos' own push response and +40, -25 N s fell). Blind on uneven ground "
-        "(terrain.known = false) auto is conform_limit: there a footstep's tilt is only what its sole came to rest "
-        "at, and a sole left on its toe or heel edge must turn onto the ground under it at any time of its stance "
-        "(blind seeds 1-20: 17 of 20 walked with 0.25, 17 with 0.08, 13 with 0.020; seeds 21-40: 14, 14, 9)"))
+        "(terrain.known = false) auto is blind_limit"))
     min_load: float = _f(0.05, 0.0, 1.0, doc="share of m g below which a sole's CoP is not tracked (its CoP is noise)")
-    conform_limit: float = _f(0.25, 0.0, 1.0, doc=(
-        "rad, blind on uneven ground (terrain.known = false): largest ankle offset per axis with which a landed "
-        "sole turns to lie on ground of unknown tilt while its landing settles, its CoP driven to the sole's "
-        "centre; the footstep then takes the tilt the sole came to rest at. It is also the loop's authority for "
-        "every loaded sole on such ground (limit = auto). 0: no conforming"))
-    conform_load: float = _f(0.4, 0.0, 2.0, doc=(
-        "share of m g: a conforming sole's loop gain is at least that of this load (a landing sole carries little "
-        "yet, and the loop's gain grows with the load: by its law a sole on its heel edge under 150 N turns at "
-        "0.15 rad/s, 5 degrees in 0.6 s, slower than a landing). "
-        "Blind seeds 1-20: 0.4 walked 17 of 20, 0.2 16, 0.7 15 (before every loaded sole had conform_limit: "
-        "0.4 13, 1.0 10, no conforming 10)"))
+    blind_limit: float = _f(0.25, 0.0, 1.0, doc=(
+        "rad, blind on uneven ground (terrain.known = false): the loop's largest ankle offset per axis when limit is "
+        "auto. There a footstep's tilt is only what its sole came to rest at, and a sole left on its heel or toe "
+        "edge has to turn onto the ground under it, which the known-ground bound (0.02 rad) does not allow. Blind "
+        "seeds 1-20: 0.25 walked 18 of 20, 0.1 16, the known-ground bound 8"))
 
 
 @dataclass(frozen=True)

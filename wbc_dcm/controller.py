@@ -27,8 +27,8 @@ Controller side: numpy, pinocchio/placo and proxsuite only; no MuJoCo, no Meshca
 known terrain it reads the height map it is given (:class:`~wbc_dcm.gait.HeightMap`), nothing else.
 Blind on uneven ground (``terrain.known = false``) it has no map: each landed sole's height and
 tilt are measured once its landing settles, the next footstep is expected on the plane that sole
-stands on (:meth:`~wbc_dcm.gait.GaitState.extend_ground`), a landing sole turns to lie on the
-ground (``controller.cop_loop.conform_limit``), a landed sole that hangs unloaded is lowered until
+stands on (:meth:`~wbc_dcm.gait.GaitState.extend_ground`), a loaded sole may turn far enough to
+lie on the ground (``controller.cop_loop.blind_limit``), a landed sole that hangs unloaded is lowered until
 it stands (:meth:`WalkingController._seek_ground`, on known ground too), and the feet correct the
 attitude filter's roll and pitch no more than gravity does (:mod:`wbc_dcm.attitude`).
 """
@@ -184,12 +184,12 @@ class WalkingController:
         if cfg.cop_mode == "com_offset":
             return ComOffset(kappa, k_ff)
         loop = cfg.cop_loop
-        if self.blind and loop.limit == "auto" and loop.conform_limit > 0:
-            self.gains["limit"] = loop.conform_limit  # ground of unknown tilt: see CopLoopConfig.limit
+        if self.blind and loop.limit == "auto":
+            self.gains["limit"] = loop.blind_limit  # ground of unknown tilt: see CopLoopConfig.blind_limit
         return CopTracking(kappa, k_ff, ankle_axes(spec, self.sensing.model), ankle_kp,
                            leg_stiffness(spec, self.sensing.model), self.gains["bandwidth"],
                            loop.release, self.gains["limit"], spec.sole_size, cfg.mpc.margin, loop.min_load * self.weight,
-                           cfg.dt, loop.conform_limit, loop.conform_load * self.weight)
+                           cfg.dt)
 
     # -- interface for the runner ------------------------------------------------------------
     def initial_q(self) -> np.ndarray:
@@ -397,9 +397,7 @@ class WalkingController:
         for side in Side:
             pose = sensed.feet[side.frame]
             local, fz = soles[side]
-            conform = (self.blind and self.cfg.cop_loop.conform_limit > 0 and self.settling is not None
-                       and self.settling[1] == side)  # a landing on ground of unknown tilt
-            feet[side] = FootState(pose, fz, world_cop(pose, local), side in planned, conform)
+            feet[side] = FootState(pose, fz, world_cop(pose, local), side in planned)
         return feet
 
     def _servo_targets(self, q: np.ndarray, realised: Realised) -> np.ndarray:

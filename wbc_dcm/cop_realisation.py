@@ -23,15 +23,13 @@ pitch and roll servo targets integrate its CoP error. Loop model: an ankle targe
 the servo torque ``kp d`` about the joint axis, which the ground balances by moving that sole's CoP
 by ``kp J d / f_z`` (``J``: the ankle axes in the sole frame, ``f_z`` the sole's normal load); an
 integral law ``d_dot = (omega_c f_z / kp) J^-1 e`` then closes the CoP loop at the bandwidth
-``omega_c`` (``controller.cop_loop.bandwidth``). A sole landing on ground of unknown tilt
-(``FootState.conform``, blind walking) is driven to lie on it instead: its CoP target is the sole's
-centre, its offsets may reach ``controller.cop_loop.conform_limit`` and its gain is at least that of
-the load ``conform_load``; once its footstep has taken the tilt it came to rest at, its offsets are
-that footstep's (:meth:`CopTracking.absorb`). Its authority is bounded
+``omega_c`` (``controller.cop_loop.bandwidth``). Its authority is bounded
 (``controller.cop_loop.limit``): the loop corrects the realisation's errors, and a push is left to
-the balance part and to the servos' own response, which an unbounded loop cancels. Blind, that
-bound is ``conform_limit`` for every loaded sole: a footstep's tilt there is only what its sole
-came to rest at, and a sole left on its toe or heel edge has to turn onto the ground under it. In double
+the balance part and to the servos' own response, which an unbounded loop cancels. Blind on uneven
+ground the bound is ``controller.cop_loop.blind_limit``, an order of magnitude wider: a footstep's
+tilt there is only what its sole came to rest at, and a sole left on its heel or toe edge has to
+turn onto the ground under it; once its footstep has taken the tilt it came to rest at, its offsets
+are that footstep's (:meth:`CopTracking.absorb`). In double
 support the load shares are controlled too (foot force difference control, Kajita et al. 2010):
 the soles' height targets move apart by ``dz``, ``dz_dot = omega_c (Delta f_wanted - Delta f) / k``
 with ``k`` the legs' vertical stiffness on their servos (:func:`wbc_dcm.robot.leg_stiffness`). An unloaded
@@ -63,7 +61,6 @@ class FootState:
     fz: float
     cop: np.ndarray
     planned: bool
-    conform: bool = False  # a landing on ground of unknown tilt: the sole turns to lie on it (CopTracking)
 
 
 @dataclass(frozen=True)
@@ -165,13 +162,11 @@ class CopTracking(ComOffset):
     ``axes`` (side -> (2, 2)): ``J``, the CoP shift per unit ankle (pitch, roll) torque over the
     load, in the sole frame; ``ankle_kp`` (N m/rad); ``bandwidth`` (rad/s); ``release`` (s);
     ``limit`` (rad) on each offset; ``sole`` (length, width) and ``margin`` (m): CoP targets stay
-    that far inside the sole; ``min_load`` (N): a sole carrying less is not tracked;
-    ``conform_limit`` (rad) and ``conform_load`` (N): a conforming sole's (module docstring).
+    that far inside the sole; ``min_load`` (N): a sole carrying less is not tracked.
     """
 
     def __init__(self, kappa: float, k_ff: float, axes: dict, ankle_kp: float, leg_stiffness: float, bandwidth: float,
-                 release: float, limit: float, sole: tuple[float, float], margin: float, min_load: float, dt: float,
-                 conform_limit: float = 0.0, conform_load: float = 0.0):
+                 release: float, limit: float, sole: tuple[float, float], margin: float, min_load: float, dt: float):
         super().__init__(kappa, k_ff)
         self.leg_stiffness = leg_stiffness
         self.dz = 0.0  # height difference of the soles' targets, left minus right (m)
@@ -181,7 +176,6 @@ class CopTracking(ComOffset):
         self.min_load, self.dt = min_load, dt
         self.release_decay = float(np.exp(-dt / release))  # one control period of the release's decay
         self.offsets = {side: np.zeros(2) for side in Side}
-        self.conform_limit, self.conform_load = conform_limit, conform_load
 
     def absorb(self, side: Side) -> None:
         """The ``side`` sole's footstep has taken the tilt that sole came to rest at: the task
@@ -215,13 +209,9 @@ class CopTracking(ComOffset):
             d = self.offsets[side]
             if side in targets and np.isfinite(feet[side].cop).all():
                 foot = feet[side]
-                if foot.conform:  # turn to lie on the ground: the CoP to the sole's centre
-                    target, load, limit = foot.pose[:2, 3], max(foot.fz, self.conform_load), self.conform_limit
-                else:
-                    target, load, limit = targets[side], foot.fz, self.limit
-                error = foot.pose[:2, :2].T @ (target - foot.cop)  # sole frame
-                gain = self.bandwidth * load / self.ankle_kp
-                d = (d + self.dt * gain * (self.J_inv[side] @ error)).clip(-limit, limit)
+                error = foot.pose[:2, :2].T @ (targets[side] - foot.cop)  # sole frame
+                gain = self.bandwidth * foot.fz / self.ankle_kp
+                d = (d + self.dt * gain * (self.J_inv[side] @ error)).clip(-self.limit, self.limit)
             elif not feet[side].planned:  # swinging: back to zero, to land flat
                 d = d * self.release_decay
             self.offsets[side] = d
