@@ -368,7 +368,10 @@ class WalkingController:
         ``late_max`` in all, and its landing's window stays open: its pose is taken once it stands.
         Returns the window's end. (Blind on the random ground, seeds 1-10: soles planned in contact
         hung 5-80 mm above the ground for 80-260 ticks of each run; none on known ground where the
-        walk succeeds.)"""
+        walk succeeds.) On a known map the lowering mostly does not hold: a settling landing that
+        moves its footstep (``move_footsteps``) has its height fitted to the map again (correlation
+        0.2 m seed 4: lowered 36 mm in 0.25 s, aimed 1 mm above the map's plane throughout). Keeping
+        the drop walked known seeds 1-20 20 of 20 (19 without) but 21-40 17 (19), so it is not kept."""
         late = self.cfg.swing
         if self._sought < late.late_max:
             step = late.late_descent * self.cfg.tick
