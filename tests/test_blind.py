@@ -171,13 +171,16 @@ def test_blind_the_cop_loops_bound_is_the_blind_one():
 
     spec = load_robot("biped12")
 
+    def controller(*ov):
+        return WalkingController(load_scenario("terrain", list(ov)), spec)
+
     def loop(*ov):
-        return WalkingController(load_scenario("terrain", list(ov)), spec).realisation
+        return controller(*ov).realisation
 
     blind = loop("terrain.known=false")
     assert blind.limit == load_scenario("terrain").controller.cop_loop.blind_limit == 0.25
-    known = loop()
-    mass = float(pin.computeTotalMass(WalkingController(load_scenario("terrain"), spec).sensing.model))
+    on_map = controller()
+    known, mass = on_map.realisation, on_map.sensing.mass
     assert known.limit == pytest.approx(LIMIT_SHARE * 0.5 * SOLE[0] * mass * GRAVITY / known.ankle_kp)
     assert 0.015 < known.limit < 0.025
     assert loop("terrain.known=false", "controller.cop_loop.limit=0.05").limit == 0.05

@@ -357,7 +357,7 @@ class WalkingController:
             rest = sensed.feet[side.frame].copy()
             rest[:3, 3] = self._landing
             self.gait.place(i, rest)
-            if self.blind and isinstance(self.realisation, CopTracking):
+            if self.blind:
                 self.realisation.absorb(side)  # the footstep has the tilt its sole turned to
             self.settling, self._landing = None, None
             self._replan(t)

@@ -82,6 +82,10 @@ class CopRealisation(Protocol):
     def realise(self, com_ref: np.ndarray, cop_cmd: np.ndarray, cop_ref: np.ndarray,
                 feet: dict[Side, FootState]) -> Realised: ...
 
+    def absorb(self, side: Side) -> None:
+        """The ``side`` sole's footstep has taken the tilt that sole came to rest at (blind walking):
+        whatever ankle offsets turned it are that footstep's now."""
+
 
 def pendulum_gains(mass: float, height: float, ankle_kp: float) -> tuple[float, float]:
     """``(kappa, k_ff)`` of the body as an inverted pendulum on its ankle servo (module docstring)."""
@@ -154,6 +158,9 @@ class ComOffset:
     def realise(self, com_ref, cop_cmd, cop_ref, feet) -> Realised:
         return Realised(self.com_target(com_ref, cop_cmd, cop_ref), {side: np.zeros(2) for side in Side},
                         {side: 0.0 for side in Side}, {})
+
+    def absorb(self, side: Side) -> None:
+        """No ankle offsets here: nothing to hand over."""
 
 
 class CopTracking(ComOffset):
