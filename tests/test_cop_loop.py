@@ -46,8 +46,10 @@ def test_the_true_cop_stays_inside_the_stance_sole(walks):
         local = R @ (log["cop"][k] - log["feet_pos"][k, i, :2])
         inside.append(min(L / 2 - abs(local[0]), W / 2 - abs(local[1])))
     assert np.percentile(inside, 1) > 0.025
-    # the summary's figure leaves out 40 ms around contact changes: it can only be larger
-    assert cop_tracking(log)["cop_inside_sole_p1"] >= np.percentile(inside, 1) - 1e-9
+    # the summary's figure leaves out 40 ms around contact changes, a few per cent of the ticks: the same
+    # figure within a millimetre (measured 40.61 and 40.62 mm; not larger by construction, since a percentile of
+    # fewer samples can fall either way)
+    assert cop_tracking(log)["cop_inside_sole_p1"] == pytest.approx(np.percentile(inside, 1), abs=1e-3)
 
 
 def test_gains_from_the_model():

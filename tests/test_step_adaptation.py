@@ -186,3 +186,35 @@ def test_foothold_stretch_is_the_nearest_free_run_preferring_clearance():
     lo, hi = foothold_stretch(narrow, [0.35, 0.0], 0.0, search=0.08)
     assert narrow(lo, 0.0, 0.0, 0.0) and narrow(hi, 0.0, 0.0, 0.0) and hi - lo >= 0.02 - 1e-9
     assert not narrow(lo, 0.0, 0.0, FOOTHOLD_CLEARANCE)
+
+
+def test_a_landing_the_swing_cannot_reach_in_time_gets_the_time_it_needs():
+    """A forward push at mid support with the swinging sole still at its lift-off point: the free
+    answer asks the sole to cover its step faster than ``step.swing_speed``; with the sole's
+    position the policy gives the step the time it needs (and the landing moves on with the DCM)."""
+    from wbc_dcm.config import load_scenario
+    from wbc_dcm.dcm_planner import plan_from_gait
+    from wbc_dcm.footsteps import plan_footsteps
+    from wbc_dcm.gait import GaitState
+    from wbc_dcm.step_adaptation import StepAdaptationPolicy
+
+    sc = load_scenario("flat", [])
+    sole = (0.22, 0.12)
+    planned = plan_footsteps(sc.gait, sole_size=sole)
+    cfg = sc.controller
+    assert cfg.step.swing_speed == 1.5
+
+    def answer(swing_xy):
+        gait = GaitState(planned, sole)
+        plan = plan_from_gait(planned, OMEGA)
+        policy = StepAdaptationPolicy(OMEGA, cfg.step, planned.t_ds, planned.ds_split, cfg.replan_steps)
+        sw = gait.swing
+        t = 0.5 * (sw.t_lift + sw.t_land)
+        u, t_end = policy.propose(t, 0.5, gait, plan, plan.dcm(t)[0] + [0.12, 0.0], swing_xy)
+        return u, t_end - t, gait.positions[sw.src, :2], policy.ds_part
+
+    u_free, T_free, lift, ds_part = answer(None)
+    assert np.linalg.norm(u_free - lift) / 1.5 + ds_part > T_free + 0.05  # too fast for the sole (measured: 67 ms short)
+    u, T, _, _ = answer(lift)
+    assert T == pytest.approx(np.linalg.norm(u - lift) / 1.5 + ds_part, abs=1e-3)  # just reachable
+    assert T > T_free + 0.06 and u[0] > u_free[0] + 0.02  # later, so farther on (to the step box's end)

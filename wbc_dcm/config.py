@@ -145,6 +145,12 @@ class StepConfig(_Checked):
         "map seed 0, +x 25/25/30 -> 30/35/35 N s, -x 25/25/25 -> 35/35/25); flat walking never reaches 0.035"))
     until_phase: float = _f(0.8, 0.0, 1.0, doc="share of a swing after which it is no longer adapted")
     min_swing_left: float = _f(0.15, 0.0, 1.0, doc="s of swing kept after an adaptation (the foot must get there)")
+    swing_speed: float = _f(1.5, 0.0, 100.0, doc=(
+        "m/s, fastest mean speed over the ground an adapted swing may ask of the sole: a landing farther from the "
+        "sole than this times the swing left gets the time to get there (0: no limit). Measured (biped12, push "
+        "map seeds 0-1, the plant's true CoM fed to the controller): without it a +30 N s push at mid support was "
+        "answered by a 0.35 m step due 0.165 s later; the sole landed 0.155 s late, the stance sole rolled over its "
+        "toe first, and the robot fell (+x 50 %: 20 N s recovered, 40 with 1.0-1.5 m/s)"))
     inward_late_phase: float = _f(0.3, 0.0, 1.0, doc=(
         "a disturbance toward the stance side starting past this share of a swing leaves it unadapted "
         "(the next swing adapts; measured: -15 N s recovered 1/3 -> 3/3 seeds)"))
@@ -220,8 +226,12 @@ class EstimatorConfig(_Checked):
     sigma_acc: float = _f(0.3, 0.0, 100.0, lo_open=True, doc=(
         "m/s^2, IMU acceleration noise as the EKF sees it (the trunk's jolts on stiff servos included): "
         "0.1 let a start-up jolt blow the estimate up; 1.0 noticed pushes too late"))
-    sigma_acc_model: float = _f(0.5, 0.0, 100.0, lo_open=True, doc=(
-        "m/s^2, horizontal acceleration model error (arms, angular momentum, unmodelled forces), process noise"))
+    sigma_acc_model: float = _f(0.7, 0.0, 100.0, lo_open=True, doc=(
+        "m/s^2, horizontal acceleration model error (arms, angular momentum, unmodelled forces), process noise. "
+        "It sets how fast the velocity estimate follows a push: after -30 N s at 25 % of the right single support "
+        "(seed 0) the DCM estimate was 45 mm rms off the truth over 0.4 s at 0.5, 25 mm at 1. Push map (seeds "
+        "0-3, with step.swing_speed): -x at 75 % 25 -> 55 N s from 0.5 to 0.7; 1.0 gained more backward but lost "
+        "forward (the short +30..+40 N s pushes of tests/test_robust.py fell on 5 of 6 runs) and blind terrain"))
     sigma_cop_walk: float = _f(0.2, 0.0, 10.0, lo_open=True, doc=(
         "m/sqrt(s), CoP random walk: how fast the realised CoP may leave the command"))
     tau_cop: float = _f(0.02, 0.0, 1.0, lo_open=True, doc="s, time constant of the realised CoP following the command")

@@ -316,7 +316,8 @@ class WalkingController:
             self._touchdown(t, swing, sensed)
             return None
         elif self.adaptation is not None:
-            proposal = self.adaptation.propose(t, min(foot.phase, 1.0), gait, self.plan, est.dcm)
+            proposal = self.adaptation.propose(t, min(foot.phase, 1.0), gait, self.plan, est.dcm,
+                                               None if foot.measured is None else foot.measured[:2])
             if proposal is not None:
                 gait.adapt(t, *proposal)
                 self._replan(t, xi=est.dcm)

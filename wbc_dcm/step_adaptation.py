@@ -47,6 +47,7 @@ from .errors import ConfigError, SolverError
 from .footsteps import FOOTHOLD_SEARCH, foothold_grade
 
 _INF = 1e20
+_REACH_ITERATIONS = 3  # QP solves of one adaptation at most: each round gives the swing the time its landing needs
 
 
 @dataclass(frozen=True)
@@ -141,9 +142,11 @@ class StepAdapter:
         self._initialised = False
         self._x_prev: np.ndarray | None = None
 
-    def tau_bounds(self, t_elapsed: float) -> tuple[float, float]:
-        """Bounds on tau = e^{omega T_remaining} given the time already spent in the step."""
-        lo = max(self.T_min - t_elapsed, self.min_remaining)
+    def tau_bounds(self, t_elapsed: float, min_remaining: float | None = None) -> tuple[float, float]:
+        """Bounds on tau = e^{omega T_remaining} given the time already spent in the step (and
+        ``min_remaining``, a larger least remaining time than the QP's own, if given)."""
+        floor = self.min_remaining if min_remaining is None else max(min_remaining, self.min_remaining)
+        lo = max(self.T_min - t_elapsed, floor)
         hi = max(self.T_max - t_elapsed, lo)
         return float(np.exp(self.omega * lo)), float(np.exp(self.omega * hi))
 
@@ -159,6 +162,7 @@ class StepAdapter:
         b_nom,
         stance_foot=None,
         fwd_bounds: tuple[float, float] | None = None,
+        min_remaining: float | None = None,
     ) -> StepAdaptation:
         """Adapt the next step.
 
@@ -186,7 +190,7 @@ class StepAdapter:
         scalars = np.array([t_elapsed, stance_yaw, T_nom_remaining], dtype=float)
         if not all(np.isfinite(a).all() for a in (xi, p, u_nom, b_nom, f, scalars)):
             raise SolverError(f"step adaptation: non-finite input at t_elapsed={t_elapsed}")
-        tau_lo, tau_hi = self.tau_bounds(t_elapsed)
+        tau_lo, tau_hi = self.tau_bounds(t_elapsed, min_remaining)
         tau_nom = float(np.exp(self.omega * T_nom_remaining))
         x_nom = np.array([u_nom[0], u_nom[1], tau_nom, b_nom[0], b_nom[1]])
         g = -2.0 * self._w * x_nom
@@ -274,6 +278,9 @@ class StepAdaptationPolicy:
     so the DCM ends the step at its nominal offset from the new footstep. Bounds are on the whole
     step of the instant-transfer model (single support + DSP), and at least ``min_swing_left`` of
     swing is kept after an adaptation (the foot must be able to get there). A disturbance toward
+    A landing the swinging sole cannot reach in the time left at ``swing_speed`` (m/s over the
+    ground) is solved again with that time as the least remaining (the DCM then runs on for longer,
+    so the landing moves: a few rounds settle it). A disturbance toward
     the stance side that starts past ``inward_late_phase`` of the swing leaves it unadapted: this
     swing cannot catch it (no crossing), and shortening it would only hand the support to the far
     foot sooner; the next swing (the other foot) adapts (measured: -15 N s recovered on 1/3 ->
@@ -286,6 +293,7 @@ class StepAdaptationPolicy:
         self.foothold = foothold  # known steps: where a sole may land (footsteps.sole_foothold)
         self.cfg = cfg
         self.replan_steps = replan_steps
+        self.ds_part = ds_split * t_ds  # the share of the DSP inside a step of the instant-transfer model
         self.qp = StepAdapter(omega, cfg.min_duration + t_ds, cfg.max_duration + t_ds, cfg.max_length, cfg.min_width,
                               cfg.max_width, min_remaining=cfg.min_swing_left + ds_split * t_ds)
         self.failures: list[tuple[float, str]] = []  # (t, message) of QPs that failed
@@ -294,9 +302,11 @@ class StepAdaptationPolicy:
     def new_swing(self) -> None:
         self._onset = None
 
-    def propose(self, t: float, phase: float, gait, plan, xi: np.ndarray) -> tuple[np.ndarray, float] | None:
+    def propose(self, t: float, phase: float, gait, plan, xi: np.ndarray,
+                swing_xy: np.ndarray | None = None) -> tuple[np.ndarray, float] | None:
         """The new landing point (2,) and step end (s) of ``gait``'s swing under way at phase
-        ``phase`` for the estimated DCM ``xi``, or None to keep the step."""
+        ``phase`` for the estimated DCM ``xi``, or None to keep the step; ``swing_xy`` (2,): where the
+        swinging sole is (its measured position), for the reach bound (none without it)."""
         from .dcm_planner import end_of_step_dcm
 
         cfg, swing = self.cfg, gait.swing
@@ -320,8 +330,18 @@ class StepAdaptationPolicy:
 
         def solve(fwd_bounds=None) -> StepAdaptation | None:
             try:
-                return self.qp.solve(t - t_start, xi, cops[0], yaw, swing.side.value, u_nom, step_end - t, b_nom,
-                                     stance_foot=gait.positions[swing.stance, :2], fwd_bounds=fwd_bounds)
+                res, need = None, None
+                for _ in range(_REACH_ITERATIONS):
+                    res = self.qp.solve(t - t_start, xi, cops[0], yaw, swing.side.value, u_nom, step_end - t, b_nom,
+                                        stance_foot=gait.positions[swing.stance, :2], fwd_bounds=fwd_bounds,
+                                        min_remaining=need)
+                    if swing_xy is None or cfg.swing_speed <= 0.0:
+                        break
+                    # the sole must get there: at least the distance over swing_speed, and the DSP's share
+                    need = float(np.linalg.norm(res.u - swing_xy)) / cfg.swing_speed + self.ds_part
+                    if res.T_remaining >= need - 1e-3:
+                        break
+                return res
             except SolverError as e:
                 self.failures.append((t, str(e)))
                 return None
