@@ -178,6 +178,8 @@ class StepAdapter:
             stance_foot: (2,) stance foot position the step box is relative to (default: stance_cop).
             fwd_bounds: optional (lo, hi) [m] on e_fwd . u (world frame), intersected with the step
                 box: the stretch of ground along the walk the landing must stay on (a tread).
+            min_remaining: optional least remaining time of the step [s], raising the QP's own
+                (``StepAdaptationPolicy``'s reach bound: the time the swinging sole needs).
         Raises SolverError on non-finite inputs, an infeasible QP or a failed solve.
         """
         if side not in ("left", "right"):
@@ -277,7 +279,7 @@ class StepAdaptationPolicy:
     the dead band around the reference, the QP chooses the landing point and the end of the step
     so the DCM ends the step at its nominal offset from the new footstep. Bounds are on the whole
     step of the instant-transfer model (single support + DSP), and at least ``min_swing_left`` of
-    swing is kept after an adaptation (the foot must be able to get there). A disturbance toward
+    swing is kept after an adaptation (the foot must be able to get there).
     A landing the swinging sole cannot reach in the time left at ``swing_speed`` (m/s over the
     ground) is solved again with that time as the least remaining (the DCM then runs on for longer,
     so the landing moves: a few rounds settle it). A disturbance toward
