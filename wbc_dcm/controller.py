@@ -177,15 +177,13 @@ class WalkingController:
         """The CoP realisation ``controller.cop_mode`` names, its gains from the robot model."""
         cfg, spec = self.cfg, self.spec
         ankle_kp = spec.actuators[spec.leg_joints[KINDS.index("ankle_pitch")]].kp
-        self.gains = model_gains(cfg, self.sensing.mass, self.z_c, ankle_kp, spec.sole_size[0])
+        self.gains = model_gains(cfg, self.sensing.mass, self.z_c, ankle_kp, spec.sole_size[0], blind=self.blind)
         kappa, k_ff = self.gains["cop_gain"], self.gains["compliance_ff"]
         # the ankle (pitch, roll) servo targets the CoP loop offsets, per side
         self.ankle_idx = {side: [6 * side.index + KINDS.index(k) for k in ("ankle_pitch", "ankle_roll")] for side in Side}
         if cfg.cop_mode == "com_offset":
             return ComOffset(kappa, k_ff)
         loop = cfg.cop_loop
-        if self.blind and loop.limit == "auto":
-            self.gains["limit"] = loop.blind_limit  # ground of unknown tilt: see CopLoopConfig.blind_limit
         return CopTracking(kappa, k_ff, ankle_axes(spec, self.sensing.model), ankle_kp,
                            leg_stiffness(spec, self.sensing.model), self.gains["bandwidth"],
                            loop.release, self.gains["limit"], spec.sole_size, cfg.mpc.margin, loop.min_load * self.weight,

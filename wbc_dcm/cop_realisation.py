@@ -96,10 +96,11 @@ def pendulum_gains(mass: float, height: float, ankle_kp: float) -> tuple[float, 
     return ws2 / w2 - 1.0, w2 / (ws2 - w2)
 
 
-def model_gains(cfg, mass: float, height: float, ankle_kp: float, sole_length: float) -> dict:
-    """The CoP realisation's gains for a robot: ``cop_gain`` (kappa), ``compliance_ff`` and the CoP
-    loop's ``bandwidth`` (rad/s), each the configured number or, for ``"auto"``, the formula of the
-    module docstring and of :class:`~wbc_dcm.config.CopLoopConfig`."""
+def model_gains(cfg, mass: float, height: float, ankle_kp: float, sole_length: float, blind: bool = False) -> dict:
+    """The CoP realisation's gains for a robot: ``cop_gain`` (kappa), ``compliance_ff``, the CoP
+    loop's ``bandwidth`` (rad/s) and ``limit`` (rad), each the configured number or, for ``"auto"``,
+    the formula of the module docstring and of :class:`~wbc_dcm.config.CopLoopConfig`; ``blind``
+    (uneven ground without a map): an auto ``limit`` is ``cop_loop.blind_limit``."""
     kappa, k_ff = pendulum_gains(mass, height, ankle_kp)
     omega = float(np.sqrt(GRAVITY / height))
 
@@ -108,7 +109,8 @@ def model_gains(cfg, mass: float, height: float, ankle_kp: float, sole_length: f
 
     return {"cop_gain": pick(cfg.cop_gain, kappa), "compliance_ff": pick(cfg.compliance_ff, k_ff),
             "bandwidth": pick(cfg.cop_loop.bandwidth, BANDWIDTH_PER_OMEGA * omega),
-            "limit": pick(cfg.cop_loop.limit, LIMIT_SHARE * 0.5 * sole_length * mass * GRAVITY / ankle_kp)}
+            "limit": pick(cfg.cop_loop.limit, cfg.cop_loop.blind_limit if blind
+                          else LIMIT_SHARE * 0.5 * sole_length * mass * GRAVITY / ankle_kp)}
 
 
 LIFT_LIMIT = 0.01  # m, largest height difference of the soles' targets the load control may ask

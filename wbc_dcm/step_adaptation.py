@@ -297,7 +297,7 @@ class StepAdaptationPolicy:
         self.replan_steps = replan_steps
         self.ds_part = ds_split * t_ds  # the share of the DSP inside a step of the instant-transfer model
         self.qp = StepAdapter(omega, cfg.min_duration + t_ds, cfg.max_duration + t_ds, cfg.max_length, cfg.min_width,
-                              cfg.max_width, min_remaining=cfg.min_swing_left + ds_split * t_ds)
+                              cfg.max_width, min_remaining=cfg.min_swing_left + self.ds_part)
         self.failures: list[tuple[float, str]] = []  # (t, message) of QPs that failed
         self._onset: tuple[float, bool] | None = None  # (phase, inward) where this swing's disturbance began
 
