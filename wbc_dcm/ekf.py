@@ -78,10 +78,8 @@ _ROWS_ALL = np.arange(7)
 _ROWS_NO_FT = np.array([0, 1, 2, 5, 6])  # c_kin, a_xy: the measurement rows without the F/T CoP
 # The model's constant matrices (module docstring), x = [c (3), cdot (3), p (2)]:
 _C_ACC = np.hstack([_I2, np.zeros((2, 4)), -_I2])  # c_xy - p = _C_ACC x (the pendulum's lever)
-_H0 = np.zeros((7, N_STATE))  # the measurement's linear part: c_kin = c, p_ft = p
+_H0 = np.zeros((7, N_STATE))  # the measurement's linear part: c_kin = c, p_ft = p (a_xy rows 5-6: zero)
 _H0[0:3, 0:3], _H0[3:5, 6:8] = _I3, _I2
-_E_ACC = np.zeros((7, 2))  # where the modelled a_xy enters the measurement
-_E_ACC[5:7] = _I2
 
 
 @dataclass(frozen=True)
@@ -203,11 +201,13 @@ class DcmEkf:
 
     def h(self, x: np.ndarray, a_z: float = 0.0) -> np.ndarray:
         """Full measurement model [c (3), p (2), a_xy (2)] (7,)."""
-        return _H0 @ x + _E_ACC @ (self.omega2(x[2], a_z) * (_C_ACC @ x))
+        return np.concatenate([x[:3], x[6:8], self.omega2(x[2], a_z) * (_C_ACC @ x)])
 
     def measurement_jacobian(self, x: np.ndarray, a_z: float = 0.0) -> np.ndarray:
-        """H = dh/dx (7, 8) at x."""
-        return _H0 + _E_ACC @ self.acceleration_jacobian(x, a_z)
+        """H = dh/dx (7, 8) at x: the linear part _H0 with the a_xy rows d a_xy / dx."""
+        H = _H0.copy()
+        H[5:7] = self.acceleration_jacobian(x, a_z)
+        return H
 
     # ------------------------------------------------------------------ filter
     def _set_heights(self, z_ground, cop_z) -> None:
