@@ -193,7 +193,7 @@ class AttitudeFilter:
         rate = gyro - self.bias + kp * e + self.kinematic * e_k
         self.quat = self.quat * pin.Quaternion(pin.exp3(rate * self.dt))
         self.quat.normalize()
-        if not np.isfinite(self.quat.coeffs()).all():
+        if not math.isfinite(self.quat.norm()):  # (a normalised quaternion's norm is nan iff a coefficient is not finite)
             raise StateError("attitude: orientation became non-finite")
         return self.R
 
