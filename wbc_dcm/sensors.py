@@ -32,6 +32,7 @@ from .robot import RobotSpec, pin_model
 
 SIDES = ("left_foot", "right_foot")
 _FRAMES = ("trunk", *SIDES)
+_GRAVITY = np.array([0.0, 0.0, GRAVITY])  # world frame
 
 
 @dataclass
@@ -160,7 +161,7 @@ class SensorProcessor:
             raise StateError(f"t={m.t:.3f} s: kinematic CoM is not finite")
         cop, fz = cop_from_wrenches({s: oMf[s] for s in SIDES}, m.force, m.torque, self.min_force)
         valid = bool(np.isfinite(cop).all())
-        acc_world = R @ np.asarray(m.acc, dtype=float) - [0.0, 0.0, GRAVITY]
+        acc_world = R @ np.asarray(m.acc, dtype=float) - _GRAVITY
         return Processed(com=com, feet={s: oMf[s].homogeneous for s in SIDES}, trunk=oMf["trunk"].homogeneous,
                          fz=fz, cop=cop[:2], cop_valid=valid,
                          cop_z=float(cop[2]) if valid else float(oMf[stance].translation[2]), acc_world=acc_world)
