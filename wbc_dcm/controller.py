@@ -35,6 +35,7 @@ attitude filter's roll and pitch no more than gravity does (:mod:`wbc_dcm.attitu
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -72,8 +73,8 @@ def trunk_discrepancy(model: pin.SE3, measured: pin.SE3) -> tuple[float, float]:
     the distance (m) between their origins. Both are independent of where in the world the robot
     stands, unlike the translation of ``model * measured.inverse()``, which also carries the
     rotation times the distance from the world origin (a 3 degree pitch 1.9 m out reads 0.1 m)."""
-    return (float(pin.AngleAxis(model.rotation @ measured.rotation.T).angle),
-            float(np.linalg.norm(model.translation - measured.translation)))
+    d = model.translation - measured.translation
+    return float(pin.AngleAxis(model.rotation @ measured.rotation.T).angle), math.sqrt(d @ d)
 
 
 @dataclass(frozen=True)
