@@ -71,20 +71,19 @@ def cop_from_wrenches(soles: dict, force: dict, torque: dict, min_force: float) 
 
     Returns (p (3,): x, y, z0, all nan when F_z <= min_force; side -> normal reaction >= 0 [N]).
     """
-    F, n, z_weighted = np.zeros(3), np.zeros(3), 0.0
+    total, z_weighted = pin.Force.Zero(), 0.0
     fz = {}
     for s in SIDES:
         w = -soles[s].act(pin.Force(np.asarray(force[s], dtype=float), np.asarray(torque[s], dtype=float)))
-        f = w.linear
-        fz[s] = max(float(f[2]), 0.0)
+        fz[s] = max(float(w.linear[2]), 0.0)
         if fz[s] > 0.0:
-            F += f
-            n += w.angular
+            total += w
             z_weighted += fz[s] * soles[s].translation[2]
-    if not F[2] > min_force:
+    (Fx, Fy, Fz), (nx, ny, _) = total.linear.tolist(), total.angular.tolist()
+    if not Fz > min_force:
         return np.full(3, np.nan), fz
-    z0 = z_weighted / F[2]
-    return np.array([(z0 * F[0] - n[1]) / F[2], (n[0] + z0 * F[1]) / F[2], z0]), fz
+    z0 = z_weighted / Fz
+    return np.array([(z0 * Fx - ny) / Fz, (nx + z0 * Fy) / Fz, z0]), fz
 
 
 @dataclass
