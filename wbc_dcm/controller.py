@@ -215,8 +215,11 @@ class WalkingController:
         t = meas.t
         decide = self._ticks % self.ticks_per_decision == 0
         self._ticks += 1
-        loads = {side: -float(meas.force[side.frame][2]) for side in Side}  # sole normal loads (N)
-        soles = {side: local_cop(meas.force[side.frame], meas.torque[side.frame]) for side in Side}  # (CoP, load)
+        loads, soles = {}, {}  # side -> sole normal load (N); side -> (its own CoP, load) (local_cop)
+        for side in Side:
+            frame = side.frame
+            loads[side] = -float(meas.force[frame][2])
+            soles[side] = local_cop(meas.force[frame], meas.torque[frame])
         if decide:
             self._early_liftoff(t)
         swing = self._swing_at(t)
