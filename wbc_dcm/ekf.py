@@ -74,7 +74,7 @@ _MIN_HEIGHT = 0.05  # [m] c_z - z_s below this is not a walking state
 # the trunk IMU reads jolts of the stiff servos far outside it (-0.2 to 17 m/s^2 in the first 50 ms
 # of a flat run, measured), which are not the pendulum's and would flip the sign of omega^2.
 _SPECIFIC_FORCE_BAND = (0.5 * GRAVITY, 1.5 * GRAVITY)
-_ROWS_ALL = np.arange(7)
+_ROWS_ALL = slice(None)  # every measurement row (a view, not a copy)
 _ROWS_NO_FT = np.array([0, 1, 2, 5, 6])  # c_kin, a_xy: the measurement rows without the F/T CoP
 # The model's constant matrices (module docstring), x = [c (3), cdot (3), p (2)]:
 _C_ACC = np.hstack([_I2, np.zeros((2, 4)), -_I2])  # c_xy - p = _C_ACC x (the pendulum's lever)
