@@ -114,12 +114,12 @@ class MpcConfig(_Checked):
     SECTION = 'controller.mpc.'
 
     horizon: int = _f(30, 2, 400, doc="number of stages")
-    margin: float = _f(0.005, 0.0, 0.2, doc=(
+    margin: float = _f(0.0075, 0.0, 0.2, doc=(
         "m: the stage polygons are the soles' hull shrunk by this much, so a CoP on an edge is still inside the "
-        "real sole by the CoP loop's tracking error. 0.015 before: on biped12 (sole 0.22 x 0.12 m) 0.005 leaves "
-        "the lateral CoP 22 % more room (4.5 -> 5.5 cm from the centre); push map, seed 0, cells meeting "
-        "issue 14's minimum 8 -> 10 of 12 (-x at 25 % 30 -> 45 N s, +y at 25 % 25 -> 35), seed 1 10 -> 10; "
-        "flat, the push ladder and terrain seeds 1-16 and 21-40 unchanged in outcome"))
+        "real sole by the CoP loop's tracking error. 0.015 before: on biped12 (sole 0.22 x 0.12 m) push-map "
+        "cells meeting issue 14's minimum, seed 0, 8 -> 10 of 12 (-x at 25 % 30 -> 50 N s, +y at 25 % 25 -> 35), "
+        "seed 1 10 -> 10; cells at 45 N s forward and backward on both seeds 3 -> 4 of 6. 0.005 gave the same "
+        "minimum but lost the short +40 N s forward push on seed 0 (tests/test_robust.py), 0.0075 keeps it"))
     dt: float = _f(0.02, 0.001, 0.5, lo_open=True, doc="s, stage period T of eq. 17")
     q: float = _f(1.0, 0.0, 1e9, lo_open=True, doc="DCM tracking weight (eq. 31)")
     s: float = _f(2.0, 0.0, 1e9, lo_open=True, doc="CoP deviation weight (eq. 31)")
